@@ -1,0 +1,407 @@
+"""Scenario files: references, sensors, actuators, disturbances, drop-outs, perturbations.
+
+A scenario is a TOML file parsed once into the frozen :class:`Scenario`. Shipped scenarios
+live in ``sim/scenarios/`` and are loaded by name (``"default"``, ``"paper_disturbances"``,
+...) or by path. Every field has a unit in its name, a default and a validation rule;
+an unknown key, a wrong type or a non-finite number is a :class:`ConfigError` naming the
+field. The format is documented in ``docs/scenarios.md``.
+"""
+
+from __future__ import annotations
+
+import bisect
+import itertools
+import math
+import tomllib
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from sim.errors import ConfigError
+from sim.model import VARIANTS, TRMSParams
+
+__all__ = [
+    "ActuatorSpec",
+    "Disturbance",
+    "DisturbanceWindow",
+    "Dropout",
+    "PerturbationSpec",
+    "Reference",
+    "Scenario",
+    "SensorSpec",
+    "available_scenarios",
+    "load_scenario",
+    "parse_scenario",
+]
+
+SCENARIO_DIR = Path(__file__).with_name("scenarios")
+ENCODER_4096_RAD = 2.0 * math.pi / 4096.0
+
+
+# ------------------------------------------------------------------ validation helpers
+class _Table:
+    """Typed access to one TOML table that reports unknown keys and bad values."""
+
+    def __init__(self, data: Any, where: str) -> None:
+        if not isinstance(data, Mapping):
+            raise ConfigError(f"{where}: expected a table, got {type(data).__name__}")
+        self.data = dict(data)
+        self.where = where
+        self.used: set[str] = set()
+
+    def _get(self, key: str, default: Any) -> Any:
+        self.used.add(key)
+        return self.data.get(key, default)
+
+    def number(
+        self,
+        key: str,
+        default: float,
+        *,
+        lo: float | None = None,
+        hi: float | None = None,
+        lo_open: bool = False,
+    ) -> float:
+        v = self._get(key, default)
+        if isinstance(v, bool) or not isinstance(v, int | float):
+            raise ConfigError(f"{self.where}.{key}: expected a number, got {v!r}")
+        v = float(v)
+        if not math.isfinite(v):
+            raise ConfigError(f"{self.where}.{key}: not a finite number ({v!r})")
+        if lo is not None and (v <= lo if lo_open else v < lo):
+            raise ConfigError(f"{self.where}.{key}: must be {'>' if lo_open else '>='} {lo}, got {v}")
+        if hi is not None and v > hi:
+            raise ConfigError(f"{self.where}.{key}: must be <= {hi}, got {v}")
+        return v
+
+    def integer(self, key: str, default: int, *, lo: int | None = None) -> int:
+        v = self._get(key, default)
+        if isinstance(v, bool) or not isinstance(v, int):
+            raise ConfigError(f"{self.where}.{key}: expected an integer, got {v!r}")
+        if lo is not None and v < lo:
+            raise ConfigError(f"{self.where}.{key}: must be >= {lo}, got {v}")
+        return v
+
+    def string(self, key: str, default: str, choices: tuple[str, ...] | None = None) -> str:
+        v = self._get(key, default)
+        if not isinstance(v, str):
+            raise ConfigError(f"{self.where}.{key}: expected a string, got {v!r}")
+        if choices is not None and v not in choices:
+            raise ConfigError(f"{self.where}.{key}: must be one of {', '.join(choices)}; got {v!r}")
+        return v
+
+    def numbers(self, key: str, default: list[float]) -> tuple[float, ...]:
+        v = self._get(key, default)
+        if not isinstance(v, list):
+            raise ConfigError(f"{self.where}.{key}: expected a list of numbers, got {v!r}")
+        out = []
+        for i, e in enumerate(v):
+            if isinstance(e, bool) or not isinstance(e, int | float) or not math.isfinite(e):
+                raise ConfigError(f"{self.where}.{key}[{i}]: expected a finite number, got {e!r}")
+            out.append(float(e))
+        return tuple(out)
+
+    def table(self, key: str) -> _Table:
+        return _Table(self._get(key, {}), f"{self.where}.{key}")
+
+    def tables(self, key: str) -> list[_Table]:
+        v = self._get(key, [])
+        if not isinstance(v, list):
+            raise ConfigError(f"{self.where}.{key}: expected an array of tables, got {v!r}")
+        return [_Table(e, f"{self.where}.{key}[{i}]") for i, e in enumerate(v)]
+
+    def done(self) -> None:
+        unknown = sorted(set(self.data) - self.used)
+        if unknown:
+            raise ConfigError(f"{self.where}: unknown field {unknown[0]!r}")
+
+
+# ------------------------------------------------------------------ dataclasses
+@dataclass(frozen=True)
+class AxisSteps:
+    """Piecewise-constant reference of one axis: ``values_rad[i]`` from ``times_s[i]`` on."""
+
+    initial_rad: float = 0.0
+    times_s: tuple[float, ...] = ()
+    values_rad: tuple[float, ...] = ()
+
+    def value_at(self, t_s: float) -> float:
+        i = bisect.bisect_right(self.times_s, t_s)
+        return self.initial_rad if i == 0 else self.values_rad[i - 1]
+
+
+@dataclass(frozen=True)
+class Reference:
+    """Step references of both axes [rad]."""
+
+    pitch: AxisSteps = AxisSteps()
+    yaw: AxisSteps = AxisSteps()
+
+    def reference_at(self, t_s: float) -> tuple[float, float]:
+        """(pitch_rad, yaw_rad) at time ``t_s``."""
+        return self.pitch.value_at(t_s), self.yaw.value_at(t_s)
+
+    @property
+    def step_times_s(self) -> tuple[float, ...]:
+        """All step instants of both axes, sorted."""
+        return tuple(sorted(set(self.pitch.times_s) | set(self.yaw.times_s)))
+
+
+@dataclass(frozen=True)
+class SensorSpec:
+    """Measurement model: encoder quantization, Gaussian noise, delay."""
+
+    encoder_resolution_rad: float = ENCODER_4096_RAD
+    noise_std_rad: tuple[float, float] = (0.0, 0.0)
+    rate_noise_std_rad_s: tuple[float, float] = (0.0, 0.0)
+    rotor_speed_noise_std_rad_s: float = 0.0
+    delay_s: float = 0.0
+
+
+@dataclass(frozen=True)
+class ActuatorSpec:
+    """Actuator model: symmetric voltage saturation."""
+
+    saturation_v: float = 2.5
+
+
+@dataclass(frozen=True)
+class Disturbance:
+    """Disturbance in force at one instant: plant-input voltage and axis torque."""
+
+    voltage_v: tuple[float, float] = (0.0, 0.0)
+    torque_nm: tuple[float, float] = (0.0, 0.0)
+
+
+@dataclass(frozen=True)
+class DisturbanceWindow:
+    """A disturbance active for ``start_s <= t < end_s``.
+
+    ``kind`` is ``"input_voltage"`` (added to the motor voltages after saturation, the
+    ``d`` of the paper's Eq. 30 with ``Gd = I``) or ``"torque"`` (added to the pitch and yaw
+    torque balances).
+    """
+
+    start_s: float
+    end_s: float
+    kind: str
+    pitch: float
+    yaw: float
+
+
+@dataclass(frozen=True)
+class Dropout:
+    """No sensor frame is sent for ``start_s <= t < end_s``."""
+
+    start_s: float
+    end_s: float
+
+
+@dataclass(frozen=True)
+class PerturbationSpec:
+    """Uniform relative perturbation of every physical parameter (0 = nominal plant)."""
+
+    relative: float = 0.0
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """One experiment: timing, references, sensor/actuator models, faults.
+
+    Notes
+    -----
+    Build with :func:`load_scenario` or :func:`parse_scenario`; all times in seconds,
+    angles in radians, voltages in volts, torques in N·m.
+    """
+
+    name: str = "unnamed"
+    description: str = ""
+    duration_s: float = 80.0
+    rate_hz: float = 100.0
+    seed: int = 0
+    plant_variant: int = 6
+    substeps: int = 4
+    reference: Reference = Reference()
+    sensors: SensorSpec = SensorSpec()
+    actuators: ActuatorSpec = ActuatorSpec()
+    disturbances: tuple[DisturbanceWindow, ...] = ()
+    dropouts: tuple[Dropout, ...] = ()
+    perturbation: PerturbationSpec = PerturbationSpec()
+    source: str = field(default="", compare=False)
+
+    @property
+    def period_s(self) -> float:
+        """Control period [s]."""
+        return 1.0 / self.rate_hz
+
+    @property
+    def n_steps(self) -> int:
+        """Number of control periods in the run."""
+        return round(self.duration_s * self.rate_hz)
+
+    def reference_at(self, t_s: float) -> tuple[float, float]:
+        """(pitch_rad, yaw_rad) reference at ``t_s``."""
+        return self.reference.reference_at(t_s)
+
+    def disturbance_at(self, t_s: float) -> Disturbance:
+        """Sum of the disturbance windows active at ``t_s``."""
+        v1 = v2 = m1 = m2 = 0.0
+        for w in self.disturbances:
+            if w.start_s <= t_s < w.end_s:
+                if w.kind == "input_voltage":
+                    v1 += w.pitch
+                    v2 += w.yaw
+                else:
+                    m1 += w.pitch
+                    m2 += w.yaw
+        return Disturbance(voltage_v=(v1, v2), torque_nm=(m1, m2))
+
+    def in_dropout(self, t_s: float) -> bool:
+        """True if the sensor is silent at ``t_s``."""
+        return any(d.start_s <= t_s < d.end_s for d in self.dropouts)
+
+    def plant_params(self, base: TRMSParams | None = None) -> TRMSParams:
+        """The plant's parameters: ``base`` (nominal by default), perturbed if requested."""
+        base = base if base is not None else TRMSParams()
+        if self.perturbation.relative == 0.0:
+            return base
+        rng = np.random.default_rng(self.perturbation.seed)
+        return base.perturbed(rng, self.perturbation.relative)
+
+
+# ------------------------------------------------------------------ parsing
+def _axis(t: _Table) -> AxisSteps:
+    initial = t.number("initial_rad", 0.0, lo=-math.pi, hi=math.pi)
+    times = t.numbers("times_s", [])
+    values = t.numbers("values_rad", [])
+    t.done()
+    if len(times) != len(values):
+        raise ConfigError(
+            f"{t.where}: times_s and values_rad differ in length ({len(times)} vs {len(values)})"
+        )
+    if any(b <= a for a, b in itertools.pairwise(times)):
+        raise ConfigError(f"{t.where}.times_s: must be strictly increasing")
+    if any(x < 0 for x in times):
+        raise ConfigError(f"{t.where}.times_s: must be >= 0")
+    if any(abs(v) > math.pi for v in (initial, *values)):
+        raise ConfigError(f"{t.where}.values_rad: |value| must be <= pi")
+    return AxisSteps(initial_rad=initial, times_s=times, values_rad=values)
+
+
+def _pair(t: _Table, key: str, default: tuple[float, float], lo: float = 0.0) -> tuple[float, float]:
+    v = t.numbers(key, list(default))
+    if len(v) != 2:
+        raise ConfigError(f"{t.where}.{key}: expected [pitch, yaw], got {len(v)} values")
+    if any(x < lo for x in v):
+        raise ConfigError(f"{t.where}.{key}: values must be >= {lo}")
+    return (v[0], v[1])
+
+
+def parse_scenario(data: Mapping[str, Any], where: str = "scenario") -> Scenario:
+    """Validate a parsed TOML document and build the :class:`Scenario`."""
+    root = _Table(data, where)
+    sc = root.table("scenario")
+    name = sc.string("name", "unnamed")
+    description = sc.string("description", "")
+    duration_s = sc.number("duration_s", 80.0, lo=0.0, lo_open=True, hi=86400.0)
+    rate_hz = sc.number("rate_hz", 100.0, lo=1.0, hi=10000.0)
+    seed = sc.integer("seed", 0, lo=0)
+    variant = sc.integer("plant_variant", 6)
+    if variant not in VARIANTS:
+        raise ConfigError(f"{sc.where}.plant_variant: must be 6 or 7, got {variant}")
+    substeps = sc.integer("substeps", 4, lo=1)
+    sc.done()
+
+    ref = root.table("reference")
+    reference = Reference(pitch=_axis(ref.table("pitch")), yaw=_axis(ref.table("yaw")))
+    ref.done()
+
+    se = root.table("sensors")
+    sensors = SensorSpec(
+        encoder_resolution_rad=se.number("encoder_resolution_rad", ENCODER_4096_RAD, lo=0.0),
+        noise_std_rad=_pair(se, "noise_std_rad", (0.0, 0.0)),
+        rate_noise_std_rad_s=_pair(se, "rate_noise_std_rad_s", (0.0, 0.0)),
+        rotor_speed_noise_std_rad_s=se.number("rotor_speed_noise_std_rad_s", 0.0, lo=0.0),
+        delay_s=se.number("delay_s", 0.0, lo=0.0, hi=1.0),
+    )
+    se.done()
+
+    ac = root.table("actuators")
+    actuators = ActuatorSpec(saturation_v=ac.number("saturation_v", 2.5, lo=0.0, lo_open=True))
+    ac.done()
+
+    disturbances = []
+    for t in root.tables("disturbance"):
+        w = DisturbanceWindow(
+            start_s=t.number("start_s", 0.0, lo=0.0),
+            end_s=t.number("end_s", duration_s, lo=0.0),
+            kind=t.string("kind", "input_voltage", ("input_voltage", "torque")),
+            pitch=t.number("pitch", 0.0),
+            yaw=t.number("yaw", 0.0),
+        )
+        t.done()
+        if w.end_s <= w.start_s:
+            raise ConfigError(f"{t.where}: end_s must be > start_s")
+        disturbances.append(w)
+
+    dropouts = []
+    for t in root.tables("dropout"):
+        d = Dropout(start_s=t.number("start_s", 0.0, lo=0.0), end_s=t.number("end_s", 0.0, lo=0.0))
+        t.done()
+        if d.end_s <= d.start_s:
+            raise ConfigError(f"{t.where}: end_s must be > start_s")
+        dropouts.append(d)
+
+    pe = root.table("perturbation")
+    perturbation = PerturbationSpec(
+        relative=pe.number("relative", 0.0, lo=0.0, hi=0.5),
+        seed=pe.integer("seed", 0, lo=0),
+    )
+    pe.done()
+    root.done()
+    return Scenario(
+        name=name,
+        description=description,
+        duration_s=duration_s,
+        rate_hz=rate_hz,
+        seed=seed,
+        plant_variant=variant,
+        substeps=substeps,
+        reference=reference,
+        sensors=sensors,
+        actuators=actuators,
+        disturbances=tuple(disturbances),
+        dropouts=tuple(dropouts),
+        perturbation=perturbation,
+        source=where,
+    )
+
+
+def available_scenarios() -> tuple[str, ...]:
+    """Names of the shipped scenarios."""
+    return tuple(sorted(p.stem for p in SCENARIO_DIR.glob("*.toml")))
+
+
+def load_scenario(name_or_path: str | Path = "default") -> Scenario:
+    """Load a shipped scenario by name, or a scenario file by path."""
+    text = str(name_or_path)
+    path = Path(text)
+    if not text.endswith(".toml") and path.parent == Path(".") and "/" not in text:
+        path = SCENARIO_DIR / f"{text}.toml"
+        if not path.exists():
+            raise ConfigError(
+                f"unknown scenario {text!r}; shipped: {', '.join(available_scenarios())}"
+            )
+    try:
+        raw = path.read_text()
+    except FileNotFoundError:
+        raise ConfigError(f"scenario file not found: {path}") from None
+    try:
+        data = tomllib.loads(raw)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML: {exc}") from None
+    return parse_scenario(data, where=str(path))

@@ -1,0 +1,5 @@
+import sys
+
+from trms_hil.cli import main
+
+sys.exit(main())

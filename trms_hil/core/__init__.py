@@ -1,0 +1,1 @@
+"""Types, configuration and errors shared by the service and the toolchain."""

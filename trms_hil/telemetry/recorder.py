@@ -1,0 +1,308 @@
+"""The recorder: O(1) row hand-off from the loop, a writer thread fanning out to sinks.
+
+The loop thread calls :meth:`Recorder.record` once per cycle with a row tuple laid out as
+the recorder's :class:`~trms_hil.telemetry.schema.TelemetrySchema`. ``record`` appends
+the tuple to a bounded :class:`collections.deque` (one ``len`` and one ``append``: no
+I/O, no allocation beyond the caller's tuple, lock-free for one producer and one
+consumer under the GIL). When the queue is full the row is dropped and counted: the
+newest row is dropped rather than the oldest, so the archive has no silent holes before
+the drop counter starts.
+
+A writer thread wakes every ``flush_period_s`` (default 50 ms, at most 100 ms), drains
+the queue, converts the batch to typed numpy columns and hands it to every sink:
+
+    sink.write_batch(columns: dict[str, np.ndarray]) -> None
+    sink.write_events(events: list[Event]) -> None
+    sink.close() -> None
+
+A failing sink is counted (``sink_errors``) and the others keep receiving data; a sink
+that failed :data:`MAX_SINK_FAILURES` times in a row is detached.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections import deque
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import numpy as np
+
+from trms_hil.telemetry.schema import LOOP_SCHEMA, TelemetrySchema
+
+__all__ = ["Event", "Recorder", "RecorderStats", "Sink"]
+
+#: consecutive failures after which a sink is detached
+MAX_SINK_FAILURES = 5
+
+
+@dataclass(frozen=True)
+class Event:
+    """One event: state change, failsafe reason, operator command ..."""
+
+    t_s: float
+    kind: str
+    text: str
+
+
+class Sink(Protocol):
+    """What the writer thread calls; all calls come from one thread."""
+
+    def write_batch(self, columns: dict[str, np.ndarray]) -> None: ...
+
+    def write_events(self, events: list[Event]) -> None: ...
+
+    def close(self) -> None: ...
+
+
+@dataclass(frozen=True)
+class RecorderStats:
+    """Counters of a recorder (a snapshot).
+
+    Attributes
+    ----------
+    rows_recorded : int
+        Rows accepted by :meth:`Recorder.record`.
+    rows_dropped : int
+        Rows refused because the queue was full.
+    rows_written : int
+        Rows handed to the sinks.
+    rows_bad : int
+        Rows dropped by the writer because they did not fit the schema.
+    events_recorded, events_dropped : int
+        The same for the event stream.
+    batches : int
+        Batches handed to the sinks.
+    sink_errors : int
+        Exceptions raised by sinks (all sinks together).
+    last_sink_error : str
+        The last of them, one line ("" if none).
+    max_queue_depth : int
+        Largest queue length seen by the writer when it drained.
+    capacity : int
+        Queue capacity in rows.
+    """
+
+    rows_recorded: int
+    rows_dropped: int
+    rows_written: int
+    rows_bad: int
+    events_recorded: int
+    events_dropped: int
+    batches: int
+    sink_errors: int
+    last_sink_error: str
+    max_queue_depth: int
+    capacity: int
+
+    def to_json(self) -> dict[str, Any]:
+        """The counters as a JSON-ready dict."""
+        return dict(self.__dict__)
+
+
+class Recorder:
+    """Bounded row queue plus a writer thread.
+
+    Parameters
+    ----------
+    schema : TelemetrySchema
+        Row layout (default :data:`LOOP_SCHEMA`).
+    sinks : sequence of Sink
+        Receivers of the batches (archive, rerun ...). The recorder closes them.
+    capacity : int
+        Queue capacity in rows (default 65536: 65 s at 1 kHz).
+    flush_period_s : float
+        Writer wake-up period, 0 < period <= 0.1 s.
+    start : bool
+        Start the writer thread now (False: call :meth:`flush` yourself, e.g. in tests
+        and lockstep runs that want determinism).
+
+    Examples
+    --------
+    >>> with Recorder(LOOP_SCHEMA, [sink]) as rec:        # doctest: +SKIP
+    ...     rec.record(row)
+    """
+
+    def __init__(
+        self,
+        schema: TelemetrySchema = LOOP_SCHEMA,
+        sinks: Sequence[Sink] = (),
+        *,
+        capacity: int = 65536,
+        event_capacity: int = 4096,
+        flush_period_s: float = 0.05,
+        start: bool = True,
+    ) -> None:
+        if capacity < 1 or event_capacity < 1:
+            raise ValueError("capacity must be >= 1")
+        if not 0.0 < flush_period_s <= 0.1:
+            raise ValueError(f"flush_period_s must be in (0, 0.1], got {flush_period_s}")
+        self.schema = schema
+        self._sinks: list[Sink] = list(sinks)
+        self._failures = [0] * len(self._sinks)
+        self._capacity = capacity
+        self._event_capacity = event_capacity
+        self._flush_period_s = flush_period_s
+        self._rows: deque[tuple[Any, ...]] = deque()
+        self._events: deque[Event] = deque()
+        # producer-side counters (only the loop thread writes them)
+        self._recorded = 0
+        self._dropped = 0
+        self._events_recorded = 0
+        self._events_dropped = 0
+        # consumer-side counters (only under _drain_lock)
+        self._written = 0
+        self._bad = 0
+        self._batches = 0
+        self._sink_errors = 0
+        self._last_error = ""
+        self._max_depth = 0
+        self._drain_lock = threading.Lock()
+        self._stop = threading.Event()
+        self._closed = False
+        self._thread: threading.Thread | None = None
+        if start:
+            self._thread = threading.Thread(
+                target=self._run, name="trms-telemetry-writer", daemon=True
+            )
+            self._thread.start()
+
+    # ---------------------------------------------------------------- producer side
+    def record(self, row: tuple[Any, ...]) -> bool:
+        """Queue one row (loop thread; O(1), no I/O).
+
+        Returns
+        -------
+        bool
+            False if the queue was full and the row was dropped (counted).
+        """
+        rows = self._rows
+        if len(rows) >= self._capacity:
+            self._dropped += 1
+            return False
+        rows.append(row)
+        self._recorded += 1
+        return True
+
+    def record_event(self, t_s: float, kind: str, text: str = "") -> bool:
+        """Queue one event (any thread that is the single event producer)."""
+        if len(self._events) >= self._event_capacity:
+            self._events_dropped += 1
+            return False
+        self._events.append(Event(float(t_s), str(kind), str(text)))
+        self._events_recorded += 1
+        return True
+
+    # ---------------------------------------------------------------- consumer side
+    def _run(self) -> None:
+        while not self._stop.wait(self._flush_period_s):
+            self.flush()
+        self.flush()
+
+    def flush(self) -> int:
+        """Drain the queues now and hand everything to the sinks (not from the loop thread).
+
+        Returns
+        -------
+        int
+            Rows written by this call.
+        """
+        with self._drain_lock:
+            rows = self._rows
+            n = len(rows)
+            self._max_depth = max(self._max_depth, n)
+            batch = [rows.popleft() for _ in range(n)]
+            ne = len(self._events)
+            events = [self._events.popleft() for _ in range(ne)]
+            written = 0
+            if batch:
+                try:
+                    cols = self.schema.rows_to_columns(batch)
+                except (ValueError, TypeError):
+                    cols = self._convert_row_by_row(batch)
+                k = len(next(iter(cols.values())))
+                if k:
+                    self._dispatch("write_batch", cols)
+                    self._written += k
+                    self._batches += 1
+                    written = k
+            if events:
+                self._dispatch("write_events", events)
+            return written
+
+    def _convert_row_by_row(self, batch: list[tuple[Any, ...]]) -> dict[str, np.ndarray]:
+        good = []
+        for r in batch:
+            try:
+                self.schema.rows_to_columns([r])
+            except (ValueError, TypeError):
+                self._bad += 1
+            else:
+                good.append(r)
+        return self.schema.rows_to_columns(good)
+
+    def _dispatch(self, method: str, payload: Any) -> None:
+        for i, sink in enumerate(self._sinks):
+            if self._failures[i] >= MAX_SINK_FAILURES:
+                continue
+            try:
+                getattr(sink, method)(payload)
+            except Exception as exc:  # a broken sink must not stop the others
+                self._failures[i] += 1
+                self._sink_errors += 1
+                self._last_error = f"{type(sink).__name__}.{method}: " + " ".join(str(exc).split())
+            else:
+                self._failures[i] = 0
+
+    # ---------------------------------------------------------------- lifecycle
+    def close(self) -> RecorderStats:
+        """Stop the writer, flush everything, close the sinks (idempotent).
+
+        Returns
+        -------
+        RecorderStats
+            The final counters.
+        """
+        if self._closed:
+            return self.stats()
+        self._closed = True
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join()
+        self.flush()
+        with self._drain_lock:
+            for sink in self._sinks:
+                try:
+                    sink.close()
+                except Exception as exc:
+                    self._sink_errors += 1
+                    self._last_error = f"{type(sink).__name__}.close: " + " ".join(str(exc).split())
+        return self.stats()
+
+    def stats(self) -> RecorderStats:
+        """A snapshot of the counters."""
+        return RecorderStats(
+            rows_recorded=self._recorded,
+            rows_dropped=self._dropped,
+            rows_written=self._written,
+            rows_bad=self._bad,
+            events_recorded=self._events_recorded,
+            events_dropped=self._events_dropped,
+            batches=self._batches,
+            sink_errors=self._sink_errors,
+            last_sink_error=self._last_error,
+            max_queue_depth=self._max_depth,
+            capacity=self._capacity,
+        )
+
+    @property
+    def closed(self) -> bool:
+        """Whether :meth:`close` was called."""
+        return self._closed
+
+    def __enter__(self) -> Recorder:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

@@ -19,7 +19,8 @@ Equations (the paper's Eqs. 1-13 with the corrections of ``docs/model.md``)::
 Variant 6 keeps only the high-frequency gain of the reaction torque, ``M_R = (T0/Tp)*kc*M1``.
 Variant 7 keeps the lead-lag of Eq. 9, ``M_R = kc*(T0 s + 1)/(Tp s + 1) M1``, realised as
 ``Tp*z' = M1 - z``, ``M_R = kc*((T0/Tp)*M1 + (1 - T0/Tp)*z)``, and adds Coulomb friction
-``B2th*sign(th')`` and ``B2phi*sign(phi')``.
+``B2th*sign(th')`` and ``B2phi*sign(phi')``, regularised as ``B2*tanh(rate/width)`` with
+``width = coulomb_width_rad_s`` (0.01 rad/s) so that fixed-step RK4 does not chatter.
 
 The single-trajectory RK4 works on plain Python floats (faster than numpy for 6 states,
 see ``tools/bench_sim.py``); :class:`BatchPlant` steps N parameter sets at once with numpy.
@@ -114,6 +115,14 @@ class TRMSParams:
     T0: float = _p(3.5, "s", "Eq. 9", "lead of the reaction-torque lead-lag (not in Table 2)")
     Tp: float = _p(2.0, "s", "Eq. 9", "lag of the reaction-torque lead-lag (not in Table 2)")
     c_cf: float = _p(0.0326, "kg·m²", "Eq. 10", "centrifugal term (c_cf/2)*sin(2θ)*phi_dot²")
+    coulomb_width_rad_s: float = _p(
+        0.01,
+        "rad/s",
+        "assumed",
+        "Coulomb friction B2*sign(rate) is regularised as B2*tanh(rate/width) so that RK4 "
+        "does not chatter at rest; variant 7 only",
+        physical=False,
+    )
     omega1_per_tau: float = _p(
         100.0,
         "rad/s",
@@ -137,7 +146,7 @@ class TRMSParams:
             if not math.isfinite(v):
                 raise ConfigError(f"field {f.name!r}: not a finite number ({v!r})")
             object.__setattr__(self, f.name, float(v))
-        for name in ("I1", "I2", "T11", "T10", "T21", "T20", "Tp", "k1", "k2"):
+        for name in ("I1", "I2", "T11", "T10", "T21", "T20", "Tp", "k1", "k2", "coulomb_width_rad_s"):
             if getattr(self, name) <= 0.0:
                 raise ConfigError(f"field {name!r}: must be > 0, got {getattr(self, name)!r}")
         for name in ("a1", "b1", "a2", "b2"):
@@ -289,6 +298,7 @@ class Plant:
             1.0 / p.Tp,
             p.B2_theta,
             p.B2_phi,
+            1.0 / p.coulomb_width_rad_s,
         )
 
     def x0(self) -> list[float]:
@@ -307,7 +317,7 @@ class Plant:
     ) -> list[float]:
         """State derivative ``f(x, u)``; ``dist_torque`` adds (pitch, yaw) torques [N·m]."""
         (a1, b1, a2, b2, iI1, iI2, Mg, hc, B1t, B1p, kgy, r1, g1, r2, g2, kr, kz, iTp, B2t,
-         B2p) = self._c  # fmt: skip
+         B2p, iw) = self._c  # fmt: skip
         th, thd, _ph, phd, t1, t2 = x[0], x[1], x[2], x[3], x[4], x[5]
         m1 = a1 * t1 * abs(t1) + b1 * t1
         m2 = a2 * t2 * abs(t2) + b2 * t2
@@ -321,8 +331,8 @@ class Plant:
             return out
         z = x[6]
         my -= kr * m1 + kz * z
-        mp -= B2t * _sign(thd)
-        my -= B2p * _sign(phd)
+        mp -= B2t * math.tanh(thd * iw)
+        my -= B2p * math.tanh(phd * iw)
         return [thd, (mp + dist_torque[0]) * iI1, phd, (my + dist_torque[1]) * iI2,
                 -r1 * t1 + g1 * u[0], -r2 * t2 + g2 * u[1], (m1 - z) * iTp]  # fmt: skip
 
@@ -382,7 +392,7 @@ class Plant:
     ) -> list[float]:
         """RK4 for variant 6, fully inlined on plain floats (the hot path)."""
         (a1, b1, a2, b2, iI1, iI2, Mg, hc, B1t, B1p, kgy, r1, g1, r2, g2, kr, _kz, _iTp,
-         _B2t, _B2p) = self._c  # fmt: skip
+         _B2t, _B2p, _iw) = self._c  # fmt: skip
         sin = math.sin
         cos = math.cos
         h = dt_s / substeps
@@ -462,14 +472,11 @@ class Plant:
         return [th, thd, ph, phd, t1, t2]
 
 
-def _sign(v: float) -> float:
-    return 1.0 if v > 0.0 else (-1.0 if v < 0.0 else 0.0)
-
-
 # ------------------------------------------------------------------ batched plant
 _BATCH_FIELDS = (
     "a1", "b1", "a2", "b2", "I1", "I2", "Mg", "c_cf", "B1_theta", "B1_phi", "kgy",
     "T10", "T11", "T20", "T21", "k1", "k2", "kc", "T0", "Tp", "B2_theta", "B2_phi",
+    "coulomb_width_rad_s",
 )  # fmt: skip
 
 
@@ -509,6 +516,7 @@ class BatchPlant:
         self._kr, self._kz = col["kc"] * rg, col["kc"] * (1.0 - rg)
         self._iTp = 1.0 / col["Tp"]
         self._B2t, self._B2p = col["B2_theta"], col["B2_phi"]
+        self._iw = 1.0 / col["coulomb_width_rad_s"]
 
     def deriv(
         self,
@@ -528,8 +536,8 @@ class BatchPlant:
         my = m2 - self._B1p * phd - self._kr * m1
         out = np.empty_like(X)
         if self.variant == 7:
-            my -= self._kz * X[6] + self._B2p * np.sign(phd)
-            mp -= self._B2t * np.sign(thd)
+            my -= self._kz * X[6] + self._B2p * np.tanh(phd * self._iw)
+            mp -= self._B2t * np.tanh(thd * self._iw)
             out[6] = (m1 - X[6]) * self._iTp
         if dist_torque is not None:
             mp = mp + dist_torque[0]
@@ -635,12 +643,12 @@ def jacobians(
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Analytic Jacobians ``(df/dx, df/du)`` of :meth:`Plant.deriv` at ``(x, u)``.
 
-    Coulomb friction (variant 7) is not differentiable at zero rate; its derivative is
-    taken as zero everywhere (it only shifts the vector field away from zero rate).
+    Variant 7 includes the derivative of the regularised Coulomb friction
+    ``B2*tanh(rate/width)``, which near zero rate acts as a large viscous damping.
     """
     p = params
     n = variant
-    th, _thd, phd, t1, t2 = x[0], x[1], x[3], x[4], x[5]
+    th, thd, phd, t1, t2 = x[0], x[1], x[3], x[4], x[5]
     m1 = thrust_moment(p.a1, p.b1, t1)
     dm1 = 2.0 * p.a1 * abs(t1) + p.b1
     dm2 = 2.0 * p.a2 * abs(t2) + p.b2
@@ -661,6 +669,9 @@ def jacobians(
         A[3, 6] = -p.kc * (1.0 - p.reaction_gain) / p.I2
         A[6, 4] = dm1 / p.Tp
         A[6, 6] = -1.0 / p.Tp
+        iw = 1.0 / p.coulomb_width_rad_s
+        A[1, 1] -= p.B2_theta * iw / math.cosh(thd * iw) ** 2 / p.I1
+        A[3, 3] -= p.B2_phi * iw / math.cosh(phd * iw) ** 2 / p.I2
     B = np.zeros((n, 2))
     B[4, 0] = p.k1 / p.T11
     B[5, 1] = p.k2 / p.T21

@@ -1,0 +1,112 @@
+"""MAVLink link: the firmware_iface codec on a UDP, TCP or serial byte endpoint.
+
+Decoding works on whole datagrams / stream chunks with the codec's buffer scanner, never
+byte by byte. Raw traffic can be logged to a .tlog (``tlog=PATH``).
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Any
+
+from firmware_iface.errors import WireError
+from firmware_iface.frames import Frame
+from firmware_iface.mavlink.codec import MavlinkCodec
+from firmware_iface.mavlink.signing import SigningConfig
+from firmware_iface.transport import open_endpoint, parse_link_url
+from trms_hil.core.errors import ConfigError, LinkError
+from trms_hil.links.base import Link
+
+#: The service's MAVLink identity on the rig link (the rig is system 2 by default).
+DEFAULT_SYSTEM_ID = 1
+DEFAULT_RIG_SYSTEM_ID = 2
+
+
+class MavlinkLink(Link):
+    """MAVLink 2 link to a rig.
+
+    Parameters
+    ----------
+    url : str
+        ``mavlink:udpin:HOST:PORT`` etc. (see :mod:`firmware_iface.transport`).
+    system_id, component_id : int
+        Our identity.
+    rig_system_id : int or None
+        Accept frames only from this system (None: any).
+    signing_key : path or None
+        32-byte key file; turns signing on (unsigned or wrong-key input refused).
+    tlog : path or None
+        Write every frame sent and received to this .tlog file.
+    """
+
+    lockstep_capable = True
+
+    def __init__(
+        self,
+        url: str,
+        *,
+        system_id: int = DEFAULT_SYSTEM_ID,
+        component_id: int = 1,
+        rig_system_id: int | None = DEFAULT_RIG_SYSTEM_ID,
+        signing_key: str | Path | None = None,
+        tlog: str | Path | None = None,
+    ) -> None:
+        super().__init__(url)
+        try:
+            parsed = parse_link_url(url)
+            signing = None if signing_key is None else SigningConfig.from_file(signing_key)
+            self.codec = MavlinkCodec(
+                system_id, component_id, peer_system=rig_system_id, signing=signing
+            )
+            self.endpoint = open_endpoint(parsed)
+        except WireError as exc:
+            raise LinkError(f"{url}: {exc}") from None
+        self._stream = bool(getattr(self.endpoint, "is_stream", False))
+        self._tlog: Any = None
+        if tlog is not None:
+            from trms_hil.telemetry.rawlog import TlogWriter
+
+            self._tlog = TlogWriter(tlog)
+
+    def _send_frame(self, frame: Frame) -> None:
+        data = self.codec.encode(frame)
+        self.endpoint.send(data)
+        if self._tlog is not None:
+            self._tlog.write(data, time.time())
+
+    def _recv(self, timeout_s: float) -> list[Any]:
+        out: list[Any] = []
+        decode = self.codec.feed if self._stream else self.codec.decode
+        data = self.endpoint.recv(timeout_s)
+        while data:
+            if self._tlog is not None:
+                self._tlog.write(data, time.time())
+            out.extend(decode(data))
+            data = self.endpoint.recv(0.0)
+        return out
+
+    def send_raw(self, data: bytes) -> None:
+        """Send already encoded bytes (ground-station helpers, tests)."""
+        self.endpoint.send(data)
+
+    def bad_frames(self) -> int:
+        return self.codec.counters.dropped
+
+    def codec_counters(self) -> dict[str, int]:
+        from dataclasses import asdict
+
+        return asdict(self.codec.counters)
+
+    def _close(self) -> None:
+        self.endpoint.close()
+        if self._tlog is not None:
+            self._tlog.close()
+
+
+def open(url: str, **options: Any) -> MavlinkLink:
+    known = {"system_id", "component_id", "rig_system_id", "signing_key", "tlog"}
+    unknown = set(options) - known
+    if unknown:
+        raise ConfigError(f"mavlink link: unknown option {sorted(unknown)[0]!r}")
+    return MavlinkLink(url, **options)

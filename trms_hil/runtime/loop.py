@@ -1,0 +1,318 @@
+"""The service loop: read -> safety -> reference -> controller -> write -> telemetry.
+
+One :meth:`ServiceLoop.cycle` is one control period. Time is passed in (the pacer's
+monotonic clock in real time, the rig's sample time in lockstep), so the same code runs
+both. The loop never blocks on disk, Rerun or logging: it hands one row per cycle to the
+recorder (O(1)).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+from firmware_iface.frames import (
+    ActuatorFrame,
+    ArmCommand,
+    CommandAck,
+    Heartbeat,
+    ModeFlags,
+    SensorFrame,
+    StatusFlags,
+)
+from trms_hil.links.base import Link
+from trms_hil.runtime.state import (
+    FailsafeReason,
+    SafetyLimits,
+    SafetyMonitor,
+    State,
+    StateMachine,
+)
+
+NAN = math.nan
+
+
+class ControllerLike(Protocol):
+    """What the loop needs of a controller (trms_hil.control.controller.Controller)."""
+
+    def initial_state(self, meas: Any, ref: tuple[float, float]) -> Any: ...
+
+    def step(self, state: Any, meas: Any, ref: tuple[float, float]) -> tuple[Any, Any]: ...
+
+
+class RecorderLike(Protocol):
+    def record(self, row: tuple[Any, ...]) -> bool: ...
+
+    def record_event(self, t_s: float, kind: str, text: str = "") -> bool: ...
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    """Loop parameters (SI).
+
+    Attributes
+    ----------
+    period_s : float
+        Control period (default 0.01 s = 100 Hz; up to 1 kHz).
+    limits : SafetyLimits
+        Failsafe thresholds.
+    safe_command_v : (float, float)
+        What goes out in DISARMED and FAILSAFE (default 0 V on both motors).
+    arm_retry_s : float
+        Re-send the arm command at this interval until the rig confirms.
+    """
+
+    period_s: float = 0.01
+    limits: SafetyLimits = field(default_factory=SafetyLimits)
+    safe_command_v: tuple[float, float] = (0.0, 0.0)
+    arm_retry_s: float = 0.2
+
+
+@dataclass
+class LoopCounters:
+    """What the loop counted (all cumulative)."""
+
+    cycles: int = 0
+    sensor_frames: int = 0
+    stale_frames: int = 0
+    missed_periods: int = 0
+    failsafes: int = 0
+    rig_heartbeats: int = 0
+    acks: int = 0
+    other_frames: int = 0
+
+    def to_json(self) -> dict[str, int]:
+        return dict(self.__dict__)
+
+
+class ServiceLoop:
+    """The control loop of the HIL service.
+
+    Parameters
+    ----------
+    link : Link
+        To the rig (or virtual rig).
+    controller : ControllerLike
+        Runs in RUNNING; seeded bumplessly when the rig confirms arming.
+    reference : callable
+        ``reference(t_s) -> (pitch_rad, yaw_rad)`` with ``t_s`` measured from :meth:`start`.
+    config : LoopConfig
+    recorder : RecorderLike or None
+        Receives one row per cycle (schema ``trms_hil.telemetry.schema.LOOP_SCHEMA``).
+    perf_counter : callable
+        Clock for compute-time measurement (injected in tests).
+    """
+
+    def __init__(
+        self,
+        link: Link,
+        controller: ControllerLike,
+        reference: Callable[[float], tuple[float, float]],
+        config: LoopConfig,
+        recorder: RecorderLike | None = None,
+        perf_counter: Callable[[], float] = time.perf_counter,
+    ) -> None:
+        self.link = link
+        self.controller = controller
+        self.reference = reference
+        self.config = config
+        self.recorder = recorder
+        self.perf = perf_counter
+        self.sm = StateMachine()
+        self.safety = SafetyMonitor(config.limits)
+        self.counters = LoopCounters()
+        self.ctrl_state: Any = None
+        self.last_sensor: SensorFrame | None = None
+        self._new_sensor = False
+        self._periods_without_sensor = 0
+        self._seq = 0
+        self._t0: float | None = None
+        self._t_prev: float | None = None
+        self._arm_requested = False
+        self._arm_sent_at = -math.inf
+        self._disarm_requested = False
+        self._overruns: Callable[[], int] = lambda: 0
+        self._n_transitions = 0
+        self.last_u = config.safe_command_v
+        self.listeners: list[Callable[[float, State, State, str], None]] = []
+
+    # ------------------------------------------------------------------ operator API
+    def request_arm(self) -> None:
+        """Ask the rig to arm; the loop re-sends until the rig confirms."""
+        self._arm_requested = True
+        self._disarm_requested = False
+
+    def request_disarm(self) -> None:
+        """Disarm the rig (also clears a latched FAILSAFE)."""
+        self._disarm_requested = True
+        self._arm_requested = False
+
+    def set_overrun_source(self, fn: Callable[[], int]) -> None:
+        self._overruns = fn
+
+    @property
+    def state(self) -> State:
+        return self.sm.state
+
+    def start(self, t_s: float) -> None:
+        """Fix the time origin of the reference."""
+        self._t0 = t_s
+
+    # ------------------------------------------------------------------ one cycle
+    def ingest(self, frames: list[Any]) -> None:
+        """Take in what the link delivered since the last cycle."""
+        for f in frames:
+            if isinstance(f, SensorFrame):
+                last = self.last_sensor
+                if last is not None and f.seq <= last.seq:
+                    self.counters.stale_frames += 1
+                    continue
+                self.last_sensor = f
+                self._new_sensor = True
+                self.counters.sensor_frames += 1
+            elif isinstance(f, Heartbeat):
+                self.counters.rig_heartbeats += 1
+            elif isinstance(f, CommandAck):
+                self.counters.acks += 1
+            else:
+                self.counters.other_frames += 1
+
+    def cycle(self, now_s: float, t_read_s: float | None = None) -> ActuatorFrame:
+        """Run one control period at time ``now_s`` on what :meth:`ingest` took in.
+
+        ``t_read_s`` is the perf-counter time when the frames were decoded (for the
+        compute-time column); default: now.
+        """
+        t_c0 = self.perf() if t_read_s is None else t_read_s
+        cfg = self.config
+        sm = self.sm
+        if self._t0 is None:
+            self._t0 = now_s
+        t_rel = now_s - self._t0
+        self.counters.cycles += 1
+        period_meas = NAN if self._t_prev is None else now_s - self._t_prev
+        self._t_prev = now_s
+
+        # ---- operator requests
+        if self._disarm_requested:
+            self._disarm_requested = False
+            if sm.state != State.DISARMED:
+                sm.disarm(t_rel, "operator disarm")
+            self.link.send(ArmCommand(arm=False))
+
+        # ---- read: age of the newest sensor frame
+        meas = self.last_sensor
+        if self._new_sensor:
+            self._periods_without_sensor = 0
+        else:
+            self._periods_without_sensor += 1
+            self.counters.missed_periods += 1
+        self._new_sensor = False
+
+        # ---- safety
+        if meas is not None and sm.state in (State.ARMED, State.RUNNING):
+            if self._periods_without_sensor >= cfg.limits.sensor_timeout_periods:
+                self._failsafe(t_rel, FailsafeReason.SENSOR_TIMEOUT,
+                               f"no sensor frame for {self._periods_without_sensor} periods")  # fmt: skip
+            else:
+                reason, detail = self.safety.check(
+                    meas.pitch_rad, meas.yaw_rad, meas.pitch_rate_rad_s, meas.yaw_rate_rad_s,
+                    meas.main_rotor_rad_s, meas.tail_rotor_rad_s,
+                )  # fmt: skip
+                if reason != FailsafeReason.NONE:
+                    self._failsafe(t_rel, reason, detail)
+                elif meas.status & StatusFlags.FAULT:
+                    self._failsafe(t_rel, FailsafeReason.RIG_FAULT, "rig reports a fault")
+                elif meas.status & StatusFlags.MOTOR_CUT_TIMEOUT:
+                    self._failsafe(t_rel, FailsafeReason.MOTOR_CUT, "rig cut the motors")
+                elif not meas.status & StatusFlags.ARMED:
+                    self._failsafe(t_rel, FailsafeReason.RIG_FAULT, "rig disarmed itself")
+        elif meas is None and sm.state in (State.ARMED, State.RUNNING):
+            self._failsafe(t_rel, FailsafeReason.SENSOR_TIMEOUT, "no sensor frame")
+
+        # ---- arming handshake
+        if self._arm_requested and sm.state == State.DISARMED:
+            if meas is not None and meas.status & StatusFlags.ARMED and self._new_or_fresh():
+                self._arm_requested = False
+                sm.armed_by_rig(t_rel)
+            elif t_rel - self._arm_sent_at >= cfg.arm_retry_s:
+                self.link.send(ArmCommand(arm=True))
+                self._arm_sent_at = t_rel
+
+        # ---- reference and controller
+        ref = self.reference(t_rel)
+        u_cmd = v = cfg.safe_command_v
+        u = cfg.safe_command_v
+        if sm.state == State.ARMED and meas is not None:
+            self.ctrl_state = self.controller.initial_state(meas, ref)
+            sm.start_running(t_rel)
+        if sm.state == State.RUNNING and meas is not None:
+            self.ctrl_state, out = self.controller.step(self.ctrl_state, meas, ref)
+            u_cmd, u, v = out.u_cmd, out.u, out.v
+            if not (math.isfinite(u[0]) and math.isfinite(u[1])):
+                self._failsafe(t_rel, FailsafeReason.NON_FINITE, "controller output not finite")
+                u_cmd = u = v = cfg.safe_command_v
+
+        # ---- write
+        flags = ModeFlags.NONE
+        if sm.state in (State.ARMED, State.RUNNING):
+            flags = ModeFlags.ARMED | ModeFlags.RUNNING
+        elif sm.state == State.FAILSAFE:
+            flags = ModeFlags.FAILSAFE | ModeFlags.ARMED
+        echo = meas.seq if meas is not None else 0
+        self._seq = (self._seq + 1) & 0xFFFFFFFF
+        frame = ActuatorFrame(self._seq, echo, float(u[0]), float(u[1]), flags)
+        self.link.send(frame)
+        self.last_u = (float(u[0]), float(u[1]))
+        compute_s = self.perf() - t_c0
+
+        # ---- telemetry
+        self._emit_transitions()
+        if self.recorder is not None:
+            m = meas
+            lc = self.link.counters
+            self.recorder.record((
+                t_rel, ref[0], ref[1],
+                NAN if m is None else m.pitch_rad, NAN if m is None else m.yaw_rad,
+                NAN if m is None else m.pitch_rate_rad_s, NAN if m is None else m.yaw_rate_rad_s,
+                NAN if m is None else m.main_rotor_rad_s, NAN if m is None else m.tail_rotor_rad_s,
+                float(u_cmd[0]), float(u_cmd[1]), float(u[0]), float(u[1]),
+                float(v[0]), float(v[1]),
+                period_meas, compute_s, NAN, int(sm.state), echo,
+                lc.rx_frames, self.link.bad_frames(), self.counters.stale_frames,
+                lc.tx_frames, self._overruns(), int(sm.reason),
+            ))  # fmt: skip
+        return frame
+
+    def safe_frame(self) -> ActuatorFrame:
+        """The next actuator frame carrying the safe command (used on shutdown)."""
+        self._seq = (self._seq + 1) & 0xFFFFFFFF
+        echo = self.last_sensor.seq if self.last_sensor is not None else 0
+        u = self.config.safe_command_v
+        return ActuatorFrame(self._seq, echo, u[0], u[1], ModeFlags.NONE)
+
+    def _new_or_fresh(self) -> bool:
+        return self._periods_without_sensor == 0
+
+    def _failsafe(self, t_rel: float, reason: FailsafeReason, detail: str) -> None:
+        if self.sm.failsafe(t_rel, reason, detail):
+            self.counters.failsafes += 1
+
+    def fail_link(self, t_s: float, detail: str) -> None:
+        """The link failed (called by the runner): FAILSAFE if armed."""
+        t_rel = t_s - (self._t0 or t_s)
+        self._failsafe(t_rel, FailsafeReason.LINK_ERROR, detail)
+        self._emit_transitions()
+
+    def _emit_transitions(self) -> None:
+        tr = self.sm.transitions
+        while self._n_transitions < len(tr):
+            t, old, new, why = tr[self._n_transitions]
+            self._n_transitions += 1
+            if self.recorder is not None:
+                self.recorder.record_event(t, "state", f"{old.name} -> {new.name}: {why}")
+            for fn in self.listeners:
+                fn(t, old, new, why)

@@ -1,0 +1,358 @@
+"""The HIL service: configuration, wiring of link, loop, pacing, telemetry and ground station.
+
+:func:`run_service` runs until the scenario's duration is over, the stop event is set, or
+SIGINT/SIGTERM arrives; then it sends the safe command, disarms the rig, flushes
+telemetry, writes ``summary.json`` and returns a :class:`RunSummary`.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import signal
+import threading
+import time
+import tomllib
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+from firmware_iface.frames import (
+    ActuatorFrame,
+    ArmCommand,
+    Heartbeat,
+    ModeFlags,
+    SensorFrame,
+    StatusFlags,
+)
+from trms_hil.core.errors import ConfigError
+from trms_hil.links.base import Link
+from trms_hil.runtime.loop import ServiceLoop
+from trms_hil.runtime.pacing import LockstepPacer, RealTimePacer
+from trms_hil.runtime.state import SafetyLimits, State
+
+
+# ------------------------------------------------------------------ configuration
+@dataclass(frozen=True)
+class LoopSection:
+    """``[loop]``: rate_hz (Hz, 1..1000, default 100), pacing ("realtime" | "lockstep"),
+    lockstep_timeout_s (s, wall time to wait for the rig's answer, default 1.0)."""
+
+    rate_hz: float = 100.0
+    pacing: str = "realtime"
+    lockstep_timeout_s: float = 1.0
+
+
+@dataclass(frozen=True)
+class GcsSection:
+    """``[gcs]``: url (default udpout 127.0.0.1:14550; "" disables), attitude_rate_hz (20),
+    system_id (1)."""
+
+    url: str = "mavlink:udpout:127.0.0.1:14550"
+    attitude_rate_hz: float = 20.0
+    system_id: int = 1
+
+
+@dataclass(frozen=True)
+class LinkSection:
+    """``[link]``: signing_key (path to a 32-byte key file, "" = off), raw_log (write the
+    .tlog / candump .log into the run directory)."""
+
+    signing_key: str = ""
+    raw_log: bool = False
+
+
+@dataclass(frozen=True)
+class TelemetrySection:
+    """``[telemetry]``: rerun (save the .rrd beside the archive), viewer (none | spawn |
+    web | connect URL)."""
+
+    rerun: bool = True
+    viewer: str = "none"
+
+
+@dataclass(frozen=True)
+class ServiceConfig:
+    """The service's configuration file, parsed once at the edge.
+
+    Each constructor gets only its own section.
+    """
+
+    loop: LoopSection = field(default_factory=LoopSection)
+    safety: SafetyLimits = field(default_factory=SafetyLimits)
+    gcs: GcsSection = field(default_factory=GcsSection)
+    link: LinkSection = field(default_factory=LinkSection)
+    telemetry: TelemetrySection = field(default_factory=TelemetrySection)
+    saturation_v: float = 2.5
+
+    @property
+    def period_s(self) -> float:
+        return 1.0 / self.loop.rate_hz
+
+
+def _section(cls: type, data: Any, where: str) -> Any:
+    if data is None:
+        return cls()
+    if not isinstance(data, dict):
+        raise ConfigError(f"{where}: expected a table")
+    fields = {f.name: f for f in cls.__dataclass_fields__.values()}  # type: ignore[attr-defined]
+    kwargs = {}
+    for key, value in data.items():
+        if key not in fields:
+            raise ConfigError(f"{where}: unknown field {key!r}")
+        default = getattr(cls(), key)
+        if isinstance(default, bool):
+            ok = isinstance(value, bool)
+        elif isinstance(default, int):
+            ok = isinstance(value, int) and not isinstance(value, bool)
+        elif isinstance(default, float):
+            ok = isinstance(value, int | float) and not isinstance(value, bool)
+            if ok and not math.isfinite(value):
+                raise ConfigError(f"{where}.{key}: not a finite number ({value!r})")
+            value = float(value) if ok else value
+        else:
+            ok = isinstance(value, str)
+        if not ok:
+            raise ConfigError(f"{where}.{key}: expected {type(default).__name__}, got {value!r}")
+        kwargs[key] = value
+    return cls(**kwargs)
+
+
+def parse_service_config(data: dict[str, Any], where: str = "config") -> ServiceConfig:
+    """Validate a parsed TOML document into :class:`ServiceConfig`."""
+    known = {"loop", "safety", "gcs", "link", "telemetry", "actuators"}
+    for key in data:
+        if key not in known:
+            raise ConfigError(f"{where}: unknown table [{key}]")
+    loop = _section(LoopSection, data.get("loop"), f"{where}.loop")
+    if not 1.0 <= loop.rate_hz <= 1000.0:
+        raise ConfigError(f"{where}.loop.rate_hz: must be in [1, 1000], got {loop.rate_hz}")
+    if loop.pacing not in ("realtime", "lockstep"):
+        raise ConfigError(f"{where}.loop.pacing: must be realtime or lockstep, got {loop.pacing!r}")
+    if not loop.lockstep_timeout_s > 0:
+        raise ConfigError(f"{where}.loop.lockstep_timeout_s: must be > 0")
+    safety = _section(SafetyLimits, data.get("safety"), f"{where}.safety")
+    if safety.sensor_timeout_periods < 1:
+        raise ConfigError(f"{where}.safety.sensor_timeout_periods: must be >= 1")
+    for name in ("pitch_limit_rad", "yaw_limit_rad", "rate_limit_rad_s", "rotor_limit_rad_s"):
+        if getattr(safety, name) <= 0:
+            raise ConfigError(f"{where}.safety.{name}: must be > 0")
+    gcs = _section(GcsSection, data.get("gcs"), f"{where}.gcs")
+    if gcs.system_id in (0, 255) or not 1 <= gcs.system_id <= 254:
+        raise ConfigError(f"{where}.gcs.system_id: must be in 1..254, got {gcs.system_id}")
+    link = _section(LinkSection, data.get("link"), f"{where}.link")
+    tel = _section(TelemetrySection, data.get("telemetry"), f"{where}.telemetry")
+    act = data.get("actuators") or {}
+    if not isinstance(act, dict) or set(act) - {"saturation_v"}:
+        raise ConfigError(f"{where}.actuators: only saturation_v is allowed")
+    sat = act.get("saturation_v", 2.5)
+    if isinstance(sat, bool) or not isinstance(sat, int | float) or not (0 < sat <= 10):
+        raise ConfigError(f"{where}.actuators.saturation_v: must be in (0, 10] V, got {sat!r}")
+    return ServiceConfig(loop=loop, safety=safety, gcs=gcs, link=link, telemetry=tel,
+                         saturation_v=float(sat))  # fmt: skip
+
+
+def load_service_config(path: str | Path | None) -> ServiceConfig:
+    """Read a service TOML file (None: the defaults)."""
+    if path is None:
+        return ServiceConfig()
+    p = Path(path)
+    try:
+        data = tomllib.loads(p.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"config file not found: {p}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{p}: not valid TOML: {exc}") from None
+    return parse_service_config(data, str(p))
+
+
+# ------------------------------------------------------------------ running
+@dataclass
+class RunSummary:
+    """What a run did; also written as ``summary.json``."""
+
+    run_dir: str
+    wall_s: float
+    sim_s: float
+    cycles: int
+    final_state: str
+    failsafe_reason: str
+    transitions: list[dict[str, Any]]
+    counters: dict[str, Any]
+    exit_reason: str
+
+    def to_json(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+class _StopFlag:
+    """Set by SIGINT/SIGTERM or by the caller."""
+
+    def __init__(self) -> None:
+        self.event = threading.Event()
+        self.reason = ""
+
+    def set(self, reason: str) -> None:
+        if not self.event.is_set():
+            self.reason = reason
+            self.event.set()
+
+
+def run_service(
+    link: Link,
+    loop: ServiceLoop,
+    config: ServiceConfig,
+    *,
+    run_dir: Path,
+    recorder: Any,
+    duration_s: float | None = None,
+    arm: bool = True,
+    gcs: Any = None,
+    stop: threading.Event | None = None,
+    install_signals: bool = True,
+    on_cycle: Callable[[ServiceLoop], None] | None = None,
+) -> RunSummary:
+    """Run the loop on ``link`` until done; see the module docstring.
+
+    Parameters
+    ----------
+    duration_s : float or None
+        Stop after this much loop time (None: until stopped).
+    arm : bool
+        Request arming at start (the demo); otherwise wait for a ground-station command.
+    """
+    flag = _StopFlag()
+    if stop is not None:
+
+        def _watch(ev: threading.Event = stop) -> None:
+            ev.wait()
+            flag.set("stopped")
+
+        threading.Thread(target=_watch, daemon=True).start()
+    old_handlers: dict[Any, Any] = {}
+    if install_signals and threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            old_handlers[sig] = signal.signal(
+                sig, lambda s, f: flag.set(signal.Signals(s).name)
+            )
+    lockstep = config.loop.pacing == "lockstep"
+    period = config.period_s
+    pacer: RealTimePacer | LockstepPacer = (
+        LockstepPacer(period) if lockstep else RealTimePacer(period)
+    )
+    loop.set_overrun_source(lambda: pacer.stats.overruns)
+    if arm:
+        loop.request_arm()
+    wall0 = time.perf_counter()
+    t_sim = 0.0
+    exit_reason = "duration reached"
+    silent_since: float | None = None
+    perf = time.perf_counter
+    try:
+        t0 = pacer.start()
+        loop.start(0.0)
+        # Lockstep: the rig waits for our first frame, so open the exchange with a safe
+        # command (the rig answers every actuator frame with its next sample).
+        if lockstep:
+            link.send(ActuatorFrame(0, 0, 0.0, 0.0, ModeFlags.NONE))
+        while not flag.event.is_set():
+            if lockstep:
+                frames = _lockstep_read(link, config.loop.lockstep_timeout_s)
+                t_read = perf()
+                if frames is None:
+                    now = perf()
+                    silent_since = silent_since or now
+                    if now - silent_since > 2.0 * config.loop.lockstep_timeout_s:
+                        loop.fail_link(t_sim, "rig silent in lockstep")
+                        exit_reason = "rig silent"
+                        break
+                    frames = []
+                else:
+                    silent_since = None
+                t_sim += period
+                pacer.wait()
+                now_s = t_sim
+            else:
+                now_s = pacer.wait() - t0
+                frames = link.recv(0.0)
+                t_read = perf()
+            loop.ingest(frames)
+            loop.cycle(now_s, t_read)
+            if gcs is not None:
+                gcs.poll(now_s)
+            if on_cycle is not None:
+                on_cycle(loop)
+            t_sim = now_s
+            if duration_s is not None and now_s >= duration_s - 1e-9:
+                break
+        else:
+            exit_reason = flag.reason or "stopped"
+    finally:
+        # safe command and disarm, whatever happened
+        try:
+            link.send(loop.safe_frame())
+            link.send(ArmCommand(arm=False))
+        except Exception:  # the link may be gone; the rig cuts its motors on timeout
+            pass
+        for sig, h in old_handlers.items():
+            signal.signal(sig, h)
+    wall = time.perf_counter() - wall0
+    rec_stats = recorder.close() if recorder is not None else None
+    if gcs is not None:
+        gcs.close()
+    sm = loop.sm
+    counters: dict[str, Any] = {
+        "loop": loop.counters.to_json(),
+        "link": link.counters.to_json(),
+        "codec": link.codec_counters(),
+        "pacing": asdict(pacer.stats),
+    }
+    if rec_stats is not None:
+        counters["telemetry"] = rec_stats.to_json()
+    if gcs is not None:
+        counters["gcs"] = asdict(gcs.counters)
+    summary = RunSummary(
+        run_dir=str(run_dir),
+        wall_s=round(wall, 3),
+        sim_s=round(t_sim, 6),
+        cycles=loop.counters.cycles,
+        final_state=sm.state.name,
+        failsafe_reason=sm.reason.name,
+        transitions=[
+            {"t_s": round(t, 6), "from": a.name, "to": b.name, "why": why}
+            for t, a, b, why in sm.transitions
+        ],
+        counters=counters,
+        exit_reason=exit_reason,
+    )
+    run_dir.mkdir(parents=True, exist_ok=True)
+    (run_dir / "summary.json").write_text(json.dumps(summary.to_json(), indent=2) + "\n")
+    return summary
+
+
+def _lockstep_read(link: Link, timeout_s: float) -> list[Any] | None:
+    """Wait for the rig's answer to our last actuator frame: a sensor frame, or a rig
+    heartbeat flagged SENSOR_DROPOUT (the rig advanced but its sensor is silent).
+    Returns None on timeout."""
+    deadline = time.perf_counter() + timeout_s
+    got: list[Any] = []
+    while True:
+        remaining = deadline - time.perf_counter()
+        if remaining <= 0:
+            return got or None
+        frames = link.recv(remaining)
+        got.extend(frames)
+        for f in frames:
+            if isinstance(f, SensorFrame):
+                return got
+            if isinstance(f, Heartbeat) and f.status & StatusFlags.SENSOR_DROPOUT:
+                return got
+
+
+def summary_state_ok(summary: RunSummary) -> bool:
+    """True if the run ended without a failsafe."""
+    return summary.failsafe_reason == "NONE" and summary.final_state in (
+        State.RUNNING.name,
+        State.DISARMED.name,
+    )

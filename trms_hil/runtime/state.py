@@ -1,0 +1,138 @@
+"""The safety state machine: DISARMED -> ARMED -> RUNNING -> FAILSAFE (latched).
+
+- DISARMED: measurements are read, commands are zero.
+- ARMED: the rig confirmed arming; the controller is seeded from the current measurement
+  (bumpless) and the next cycle starts RUNNING.
+- RUNNING: the controller's command goes out.
+- FAILSAFE: latched; the safe command goes out every period until the operator disarms
+  and re-arms.
+
+:class:`SafetyMonitor` checks every measurement (age, finiteness, range, angle limits, rig
+fault bits) and returns the reason for a failsafe, or ``NONE``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from enum import IntEnum
+
+
+class State(IntEnum):
+    """Service state; the integer is what telemetry records."""
+
+    DISARMED = 0
+    ARMED = 1
+    RUNNING = 2
+    FAILSAFE = 3
+
+
+class FailsafeReason(IntEnum):
+    """Why the service went to FAILSAFE (recorded in telemetry as an int)."""
+
+    NONE = 0
+    SENSOR_TIMEOUT = 1
+    NON_FINITE = 2
+    OUT_OF_RANGE = 3
+    ANGLE_LIMIT = 4
+    RIG_FAULT = 5
+    LINK_ERROR = 6
+    MOTOR_CUT = 7
+    OPERATOR = 8
+
+
+@dataclass(frozen=True)
+class SafetyLimits:
+    """Limits checked every cycle (all SI).
+
+    Attributes
+    ----------
+    sensor_timeout_periods : int
+        FAILSAFE when no new sensor frame came for this many periods (default 3).
+    pitch_limit_rad, yaw_limit_rad : float
+        FAILSAFE beyond these angles (the TRMS beam's mechanical range is about ±1 rad in
+        pitch; yaw is limited by its cable, about ±2.8 rad).
+    rate_limit_rad_s : float
+        Rates beyond this are treated as sensor faults.
+    rotor_limit_rad_s : float
+        Rotor speeds beyond this are treated as sensor faults.
+    """
+
+    sensor_timeout_periods: int = 3
+    pitch_limit_rad: float = 1.0
+    yaw_limit_rad: float = 2.8
+    rate_limit_rad_s: float = 20.0
+    rotor_limit_rad_s: float = 1000.0
+
+
+class StateMachine:
+    """Transitions of :class:`State`; every change is returned for telemetry.
+
+    The machine holds only its current state and the latched reason; the loop calls its
+    methods with the time passed in.
+    """
+
+    def __init__(self) -> None:
+        self.state = State.DISARMED
+        self.reason = FailsafeReason.NONE
+        self.transitions: list[tuple[float, State, State, str]] = []
+
+    def _go(self, t_s: float, new: State, why: str) -> None:
+        if new != self.state:
+            self.transitions.append((t_s, self.state, new, why))
+            self.state = new
+
+    def armed_by_rig(self, t_s: float) -> bool:
+        """The rig confirmed arming; returns True if this started an ARMED phase."""
+        if self.state == State.DISARMED:
+            self._go(t_s, State.ARMED, "rig armed")
+            return True
+        return False
+
+    def start_running(self, t_s: float) -> None:
+        if self.state == State.ARMED:
+            self._go(t_s, State.RUNNING, "controller running")
+
+    def disarm(self, t_s: float, why: str = "disarmed") -> None:
+        """Operator or rig disarm; clears a latched FAILSAFE."""
+        self.reason = FailsafeReason.NONE
+        self._go(t_s, State.DISARMED, why)
+
+    def failsafe(self, t_s: float, reason: FailsafeReason, detail: str = "") -> bool:
+        """Latch FAILSAFE (from ARMED or RUNNING); returns True on the transition."""
+        if self.state in (State.ARMED, State.RUNNING):
+            self.reason = reason
+            self._go(t_s, State.FAILSAFE, f"{reason.name.lower()}{': ' + detail if detail else ''}")
+            return True
+        return False
+
+
+class SafetyMonitor:
+    """Checks one measurement against :class:`SafetyLimits`."""
+
+    def __init__(self, limits: SafetyLimits) -> None:
+        self.limits = limits
+
+    def check(
+        self,
+        pitch_rad: float,
+        yaw_rad: float,
+        pitch_rate_rad_s: float,
+        yaw_rate_rad_s: float,
+        main_rotor_rad_s: float,
+        tail_rotor_rad_s: float,
+    ) -> tuple[FailsafeReason, str]:
+        values = (pitch_rad, yaw_rad, pitch_rate_rad_s, yaw_rate_rad_s, main_rotor_rad_s,
+                  tail_rotor_rad_s)  # fmt: skip
+        if not all(math.isfinite(v) for v in values):
+            return FailsafeReason.NON_FINITE, "non-finite measurement"
+        lim = self.limits
+        if abs(pitch_rate_rad_s) > lim.rate_limit_rad_s or abs(yaw_rate_rad_s) > lim.rate_limit_rad_s:
+            return FailsafeReason.OUT_OF_RANGE, "rate out of range"
+        if abs(main_rotor_rad_s) > lim.rotor_limit_rad_s or abs(tail_rotor_rad_s) > lim.rotor_limit_rad_s:
+            return FailsafeReason.OUT_OF_RANGE, "rotor speed out of range"
+        if abs(pitch_rad) > lim.pitch_limit_rad:
+            return FailsafeReason.ANGLE_LIMIT, f"pitch {pitch_rad:.3f} rad beyond ±{lim.pitch_limit_rad}"
+        if abs(yaw_rad) > lim.yaw_limit_rad:
+            return FailsafeReason.ANGLE_LIMIT, f"yaw {yaw_rad:.3f} rad beyond ±{lim.yaw_limit_rad}"
+        return FailsafeReason.NONE, ""

@@ -1,0 +1,527 @@
+"""Byte endpoints (UDP, TCP, serial), python-can buses, and the link URL parser.
+
+Every byte endpoint has the same tiny interface::
+
+    send(data: bytes) -> None           one whole datagram / a chunk of the stream
+    recv(timeout_s: float | None) -> bytes   one datagram or what the stream had; b"" on timeout
+    fileno() -> int
+    close() -> None                     idempotent
+    is_stream: bool                     True: decode with codec.feed(), False: codec.decode()
+
+and works as a context manager. Link URLs::
+
+    mavlink:udpin:HOST:PORT     bind; answer whoever was heard last (cannot send before)
+    mavlink:udpout:HOST:PORT    connected UDP socket to HOST:PORT
+    mavlink:tcp:HOST:PORT       TCP client
+    mavlink:tcpin:HOST:PORT     TCP server accepting one peer at a time
+    mavlink:serial:DEVICE[:BAUD]   pyserial, default 921600 baud
+    can:INTERFACE:CHANNEL       python-can bus, e.g. can:virtual:trms, can:slcan:/dev/pts/3,
+                                can:socketcan:can0 (optional ``@BITRATE`` suffix on CHANNEL)
+
+IPv6 hosts go in brackets: ``mavlink:udpin:[::1]:14560``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import select
+import socket
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+from firmware_iface.errors import LinkUrlError, NoPeerError, TransportError
+
+MAVLINK_TRANSPORTS = ("udpin", "udpout", "tcp", "tcpin", "serial")
+DEFAULT_SERIAL_BAUD = 921600
+_MAX_DATAGRAM = 65535
+
+
+class Endpoint(Protocol):
+    """What the codecs' users need from a byte transport."""
+
+    is_stream: bool
+
+    def send(self, data: bytes) -> None: ...
+
+    def recv(self, timeout_s: float | None) -> bytes: ...
+
+    def fileno(self) -> int: ...
+
+    def close(self) -> None: ...
+
+
+@dataclass(frozen=True)
+class LinkUrl:
+    """A parsed link URL.
+
+    Attributes
+    ----------
+    protocol : str
+        ``"mavlink"`` or ``"can"``.
+    transport : str
+        MAVLink: udpin, udpout, tcp, tcpin, serial. CAN: the python-can interface name.
+    host : str or None
+        UDP/TCP host.
+    port : int or None
+        UDP/TCP port (0 = let the OS choose, for udpin/tcpin).
+    device : str or None
+        Serial device, or the CAN channel.
+    baudrate : int or None
+        Serial baud rate, or the CAN bitrate if given.
+    """
+
+    protocol: str
+    transport: str
+    host: str | None = None
+    port: int | None = None
+    device: str | None = None
+    baudrate: int | None = None
+
+    def __str__(self) -> str:
+        if self.protocol == "can":
+            suffix = f"@{self.baudrate}" if self.baudrate else ""
+            return f"can:{self.transport}:{self.device}{suffix}"
+        if self.transport == "serial":
+            return f"mavlink:serial:{self.device}:{self.baudrate}"
+        host = f"[{self.host}]" if self.host and ":" in self.host else self.host
+        return f"mavlink:{self.transport}:{host}:{self.port}"
+
+
+def _split_host_port(text: str, url: str) -> tuple[str, int]:
+    if text.startswith("["):
+        close = text.find("]")
+        if close < 0 or text[close + 1 : close + 2] != ":":
+            raise LinkUrlError(f"link URL {url!r}: bad IPv6 address, use [ADDR]:PORT")
+        host, port_text = text[1:close], text[close + 2 :]
+    else:
+        host, sep, port_text = text.rpartition(":")
+        if not sep or not host:
+            raise LinkUrlError(f"link URL {url!r}: expected HOST:PORT")
+    try:
+        port = int(port_text)
+    except ValueError:
+        raise LinkUrlError(f"link URL {url!r}: port {port_text!r} is not a number") from None
+    if not 0 <= port <= 65535:
+        raise LinkUrlError(f"link URL {url!r}: port {port} not in 0..65535")
+    return host, port
+
+
+def parse_link_url(url: str) -> LinkUrl:
+    """Parse a link URL (see the module docstring).
+
+    Raises
+    ------
+    LinkUrlError
+        With a one-line message naming what is wrong.
+    """
+    if not isinstance(url, str) or url.count(":") < 2:
+        raise LinkUrlError(
+            f"link URL {url!r}: expected mavlink:TRANSPORT:ADDRESS or can:INTERFACE:CHANNEL"
+        )
+    protocol, transport, rest = url.split(":", 2)
+    if not rest:
+        raise LinkUrlError(f"link URL {url!r}: missing address")
+    if protocol == "mavlink":
+        if transport not in MAVLINK_TRANSPORTS:
+            raise LinkUrlError(
+                f"link URL {url!r}: unknown MAVLink transport {transport!r} "
+                f"(one of {', '.join(MAVLINK_TRANSPORTS)})"
+            )
+        if transport == "serial":
+            device, baud = rest, DEFAULT_SERIAL_BAUD
+            head, sep, tail = rest.rpartition(":")
+            if sep and tail.isdigit():
+                device, baud = head, int(tail)
+            if not device or baud <= 0:
+                raise LinkUrlError(f"link URL {url!r}: expected serial:DEVICE[:BAUD]")
+            return LinkUrl("mavlink", "serial", device=device, baudrate=baud)
+        host, port = _split_host_port(rest, url)
+        if port == 0 and transport in ("udpout", "tcp"):
+            raise LinkUrlError(f"link URL {url!r}: port 0 only makes sense for udpin/tcpin")
+        return LinkUrl("mavlink", transport, host=host, port=port)
+    if protocol == "can":
+        if not transport.replace("_", "").isalnum():
+            raise LinkUrlError(f"link URL {url!r}: bad CAN interface name {transport!r}")
+        channel, sep, rate = rest.rpartition("@")
+        bitrate = None
+        if sep:
+            if not rate.isdigit():
+                raise LinkUrlError(f"link URL {url!r}: bitrate {rate!r} is not a number")
+            bitrate = int(rate)
+        else:
+            channel = rest
+        return LinkUrl("can", transport, device=channel, baudrate=bitrate)
+    raise LinkUrlError(f"link URL {url!r}: protocol must be 'mavlink' or 'can', not {protocol!r}")
+
+
+class _SocketEndpoint:
+    is_stream = False
+
+    def __init__(self) -> None:
+        self._sock: socket.socket | None = None
+        self._timeout: float | str | None = "unset"
+
+    def _s(self) -> socket.socket:
+        if self._sock is None:
+            raise TransportError(f"{type(self).__name__}: endpoint is closed")
+        return self._sock
+
+    def _set_timeout(self, sock: socket.socket, timeout_s: float | None) -> None:
+        if timeout_s != self._timeout:
+            sock.settimeout(timeout_s)
+            self._timeout = timeout_s
+
+    def fileno(self) -> int:
+        return self._s().fileno()
+
+    @property
+    def local_address(self) -> tuple[str, int]:
+        """The bound (host, port); useful with port 0."""
+        addr = self._s().getsockname()
+        return addr[0], addr[1]
+
+    def close(self) -> None:
+        sock, self._sock = self._sock, None
+        if sock is not None:
+            sock.close()
+
+    def __enter__(self) -> Any:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def _family(host: str) -> socket.AddressFamily:
+    return socket.AF_INET6 if ":" in host else socket.AF_INET
+
+
+class UdpInEndpoint(_SocketEndpoint):
+    """``udpin``: bind to (host, port) and answer the last peer heard.
+
+    Parameters
+    ----------
+    host, port : str, int
+        Address to bind (port 0: the OS picks one, see ``local_address``).
+    drop_without_peer : bool
+        If True, ``send`` before any peer was heard drops the data and counts it in
+        ``dropped_no_peer``; if False (default) it raises :class:`NoPeerError`.
+    """
+
+    def __init__(self, host: str, port: int, *, drop_without_peer: bool = False) -> None:
+        super().__init__()
+        sock = socket.socket(_family(host), socket.SOCK_DGRAM)
+        try:
+            sock.bind((host, port))
+        except OSError as exc:
+            sock.close()
+            raise TransportError(f"udpin {host}:{port}: cannot bind ({exc.strerror})") from None
+        self._sock = sock
+        self.peer: tuple[Any, ...] | None = None
+        self.drop_without_peer = drop_without_peer
+        self.dropped_no_peer = 0
+        self.send_errors = 0
+
+    def send(self, data: bytes) -> None:
+        """Send one datagram to the last peer heard."""
+        sock = self._s()
+        if self.peer is None:
+            if self.drop_without_peer:
+                self.dropped_no_peer += 1
+                return
+            raise NoPeerError("udpin endpoint cannot send before it has heard a peer")
+        try:
+            sock.sendto(data, self.peer)
+        except OSError:
+            self.send_errors += 1
+
+    def recv(self, timeout_s: float | None) -> bytes:
+        """Return one datagram (and remember its sender as the peer), or b"" on timeout."""
+        sock = self._s()
+        self._set_timeout(sock, timeout_s)
+        try:
+            data, addr = sock.recvfrom(_MAX_DATAGRAM)
+        except (TimeoutError, BlockingIOError, ConnectionRefusedError):
+            return b""
+        self.peer = addr
+        return data
+
+
+class UdpOutEndpoint(_SocketEndpoint):
+    """``udpout``: a UDP socket connected to (host, port).
+
+    ICMP "port unreachable" (nobody listening yet) is counted in ``send_errors`` and never
+    raised.
+    """
+
+    def __init__(self, host: str, port: int) -> None:
+        super().__init__()
+        sock = socket.socket(_family(host), socket.SOCK_DGRAM)
+        try:
+            sock.connect((host, port))
+        except OSError as exc:
+            sock.close()
+            raise TransportError(f"udpout {host}:{port}: cannot connect ({exc.strerror})") from None
+        self._sock = sock
+        self.send_errors = 0
+
+    def send(self, data: bytes) -> None:
+        """Send one datagram."""
+        try:
+            self._s().send(data)
+        except (ConnectionRefusedError, OSError):
+            self.send_errors += 1
+
+    def recv(self, timeout_s: float | None) -> bytes:
+        """Return one datagram, or b"" on timeout."""
+        sock = self._s()
+        self._set_timeout(sock, timeout_s)
+        try:
+            return sock.recv(_MAX_DATAGRAM)
+        except (TimeoutError, BlockingIOError, ConnectionRefusedError):
+            return b""
+
+
+class TcpClientEndpoint(_SocketEndpoint):
+    """``tcp``: a TCP client stream (TCP_NODELAY set)."""
+
+    is_stream = True
+
+    def __init__(self, host: str, port: int, *, connect_timeout_s: float = 5.0) -> None:
+        super().__init__()
+        try:
+            sock = socket.create_connection((host, port), timeout=connect_timeout_s)
+        except OSError as exc:
+            raise TransportError(f"tcp {host}:{port}: cannot connect ({exc})") from None
+        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        self._sock = sock
+
+    def send(self, data: bytes) -> None:
+        """Send all of ``data``; raises :class:`TransportError` if the peer is gone."""
+        try:
+            self._s().sendall(data)
+        except OSError as exc:
+            raise TransportError(f"tcp: send failed ({exc})") from None
+
+    def recv(self, timeout_s: float | None) -> bytes:
+        """Return what the stream has (b"" on timeout); raises if the peer closed."""
+        sock = self._s()
+        self._set_timeout(sock, timeout_s)
+        try:
+            data = sock.recv(_MAX_DATAGRAM)
+        except (TimeoutError, BlockingIOError):
+            return b""
+        except OSError as exc:
+            raise TransportError(f"tcp: receive failed ({exc})") from None
+        if not data:
+            raise TransportError("tcp: peer closed the connection")
+        return data
+
+
+class TcpServerEndpoint(_SocketEndpoint):
+    """``tcpin``: listen on (host, port) and serve one peer at a time.
+
+    Until a peer connects, ``recv`` waits for it (within the timeout) and ``send`` raises
+    :class:`NoPeerError`. When the peer disconnects, the next one may connect.
+    """
+
+    is_stream = True
+
+    def __init__(self, host: str, port: int) -> None:
+        super().__init__()
+        sock = socket.socket(_family(host), socket.SOCK_STREAM)
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            sock.bind((host, port))
+            sock.listen(1)
+        except OSError as exc:
+            sock.close()
+            raise TransportError(f"tcpin {host}:{port}: cannot listen ({exc.strerror})") from None
+        self._sock = sock
+        self._conn: socket.socket | None = None
+        self._conn_timeout: float | str | None = "unset"
+
+    def fileno(self) -> int:
+        """The connected peer's fd if any, else the listening socket's."""
+        return self._conn.fileno() if self._conn is not None else self._s().fileno()
+
+    @property
+    def connected(self) -> bool:
+        """Whether a peer is connected."""
+        return self._conn is not None
+
+    def accept(self, timeout_s: float | None) -> bool:
+        """Wait up to ``timeout_s`` for a peer; return whether one is connected."""
+        if self._conn is not None:
+            return True
+        sock = self._s()
+        self._set_timeout(sock, timeout_s)
+        try:
+            conn, _ = sock.accept()
+        except (TimeoutError, BlockingIOError):
+            return False
+        conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        self._conn = conn
+        self._conn_timeout = "unset"
+        return True
+
+    def _drop_peer(self) -> None:
+        conn, self._conn = self._conn, None
+        if conn is not None:
+            conn.close()
+
+    def send(self, data: bytes) -> None:
+        """Send to the connected peer (:class:`NoPeerError` if there is none)."""
+        if self._conn is None:
+            raise NoPeerError("tcpin endpoint has no connected peer")
+        try:
+            self._conn.sendall(data)
+        except OSError:
+            self._drop_peer()
+            raise NoPeerError("tcpin peer went away") from None
+
+    def recv(self, timeout_s: float | None) -> bytes:
+        """Return what the peer sent (b"" on timeout, while no peer, or when it left)."""
+        if self._conn is None and not self.accept(timeout_s):
+            return b""
+        conn = self._conn
+        assert conn is not None
+        if timeout_s != self._conn_timeout:
+            conn.settimeout(timeout_s)
+            self._conn_timeout = timeout_s
+        try:
+            data = conn.recv(_MAX_DATAGRAM)
+        except (TimeoutError, BlockingIOError):
+            return b""
+        except OSError:
+            data = b""
+        if not data:
+            self._drop_peer()
+        return data
+
+    def close(self) -> None:
+        self._drop_peer()
+        super().close()
+
+
+class SerialEndpoint:
+    """``serial``: a pyserial port (stream). Works on a pty too (tests use ``os.openpty``)."""
+
+    is_stream = True
+
+    def __init__(self, device: str, baudrate: int = DEFAULT_SERIAL_BAUD) -> None:
+        import serial
+
+        try:
+            self._ser: Any = serial.Serial(device, baudrate=baudrate, timeout=0)
+        except (serial.SerialException, OSError, ValueError) as exc:
+            raise TransportError(f"serial {device}: cannot open ({exc})") from None
+        self.device = device
+
+    def _s(self) -> Any:
+        if self._ser is None:
+            raise TransportError("serial endpoint is closed")
+        return self._ser
+
+    def send(self, data: bytes) -> None:
+        """Write all of ``data``."""
+        import serial
+
+        try:
+            self._s().write(data)
+        except serial.SerialException as exc:
+            raise TransportError(f"serial {self.device}: write failed ({exc})") from None
+
+    def recv(self, timeout_s: float | None) -> bytes:
+        """Return the bytes available (waiting up to ``timeout_s`` for the first one)."""
+        import serial
+
+        ser = self._s()
+        try:
+            n = ser.in_waiting
+            if n == 0:
+                r, _, _ = select.select([ser.fileno()], [], [], timeout_s)
+                if not r:
+                    return b""
+                n = max(1, ser.in_waiting)
+            return bytes(ser.read(n))
+        except (serial.SerialException, OSError) as exc:
+            raise TransportError(f"serial {self.device}: read failed ({exc})") from None
+
+    def fileno(self) -> int:
+        return int(self._s().fileno())
+
+    def close(self) -> None:
+        ser, self._ser = self._ser, None
+        if ser is not None:
+            with contextlib.suppress(Exception):
+                ser.close()
+
+    def __enter__(self) -> SerialEndpoint:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def open_endpoint(url: LinkUrl | str, **kw: Any) -> Any:
+    """Open the byte endpoint of a MAVLink link URL.
+
+    Returns an :class:`Endpoint` (UdpInEndpoint, UdpOutEndpoint, TcpClientEndpoint,
+    TcpServerEndpoint or SerialEndpoint). Extra keywords go to the endpoint's constructor.
+
+    Raises
+    ------
+    LinkUrlError, TransportError
+        Bad URL, or the endpoint cannot be opened.
+    """
+    u = parse_link_url(url) if isinstance(url, str) else url
+    if u.protocol != "mavlink":
+        raise LinkUrlError(f"link URL {u}: not a MAVLink URL (use open_can_bus for CAN)")
+    if u.transport == "serial":
+        assert u.device is not None and u.baudrate is not None
+        return SerialEndpoint(u.device, u.baudrate, **kw)
+    assert u.host is not None and u.port is not None
+    cls = {
+        "udpin": UdpInEndpoint,
+        "udpout": UdpOutEndpoint,
+        "tcp": TcpClientEndpoint,
+        "tcpin": TcpServerEndpoint,
+    }[u.transport]
+    return cls(u.host, u.port, **kw)
+
+
+def open_can_bus(interface: str | LinkUrl, channel: str | None = None, **kw: Any) -> Any:
+    """Open a python-can bus by interface name (virtual, slcan, udp_multicast, socketcan...).
+
+    ``interface`` may also be a ``can:`` :class:`LinkUrl` or URL string. For ``slcan`` the
+    default bitrate is 1 Mbit/s and ``sleep_after_open`` is 0 (a pty needs no settling).
+
+    Raises
+    ------
+    TransportError
+        If python-can does not know the interface or cannot open the channel.
+    """
+    import can
+
+    if isinstance(interface, LinkUrl) or (isinstance(interface, str) and interface.count(":") >= 2):
+        u = parse_link_url(interface) if isinstance(interface, str) else interface
+        if u.protocol != "can":
+            raise LinkUrlError(f"link URL {u}: not a CAN URL")
+        interface, channel = u.transport, u.device
+        if u.baudrate:
+            kw.setdefault("bitrate", u.baudrate)
+    if interface not in can.VALID_INTERFACES:
+        raise TransportError(
+            f"CAN interface {interface!r} unknown to python-can "
+            f"(e.g. virtual, slcan, udp_multicast, socketcan)"
+        )
+    if interface == "slcan":
+        kw.setdefault("bitrate", 1_000_000)
+        kw.setdefault("sleep_after_open", 0)
+    if interface == "virtual":
+        kw.setdefault("receive_own_messages", False)
+    try:
+        return can.Bus(interface=interface, channel=channel, **kw)
+    except (can.CanError, OSError, ValueError, ImportError) as exc:
+        raise TransportError(f"CAN {interface}:{channel}: cannot open ({exc})") from None

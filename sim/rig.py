@@ -1,0 +1,866 @@
+"""The virtual rig: the TRMS rig firmware's behaviour on the real wire.
+
+Two layers:
+
+- :class:`RigCore` is the firmware as a pure object: time is passed in, no sockets. It
+  samples the plant, applies actuator frames (sample-and-hold from the moment they arrive),
+  cuts the motors when no command came for ``command_timeout_s`` (MOTOR_CUT_TIMEOUT),
+  refuses non-zero commands while disarmed (COMMAND_REFUSED), arms/disarms by command and
+  withholds sensor frames during the scenario's drop-outs.
+- :class:`RigRunner` binds a core to a wire (:class:`MavlinkRigWire` or
+  :class:`CanRigWire`) and a pacing:
+
+  * ``realtime``: its own monotonic clock with absolute deadlines ``t0 + k·T`` (a late
+    sample is counted as an overrun and missed deadlines are skipped, never bunched);
+  * ``lockstep``: exactly one control period per actuator frame answering the current
+    sensor frame, as PX4 lockstep does, so a run is deterministic for a seed whatever
+    the machine's speed. The rig time is the clock: during a drop-out the rig advances by
+    itself and the next sensor frame's ``rig_time_us`` jumps. The rig resends the current
+    sensor frame if no answer came within ``resend_s`` (a lost datagram never deadlocks),
+    and exits by itself, motors cut first, when it hears nothing for ``idle_timeout_s``
+    of wall-clock time.
+
+Imports :mod:`firmware_iface` and :mod:`sim` only.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+import tomllib
+from collections.abc import Callable
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+
+from firmware_iface.errors import EncodeRangeError, NoPeerError, TransportError
+from firmware_iface.frames import (
+    ARM_DISARM_COMMAND,
+    AckResult,
+    ActuatorFrame,
+    ArmCommand,
+    CommandAck,
+    Heartbeat,
+    NodeRole,
+    NodeState,
+    SensorFrame,
+    StatusFlags,
+)
+from firmware_iface.units import (
+    ANGLE_MAX_RAD,
+    RATE_MAX_RAD_S,
+    ROTOR_MAX_RAD_S,
+)
+from sim.errors import ConfigError
+from sim.faults import ActuatorModel, WireFaults, WireFaultSpec
+from sim.model import Plant, TRMSParams
+from sim.scenario import Scenario
+from sim.sensors import SensorModel
+
+PACINGS = ("lockstep", "realtime")
+
+
+# ---------------------------------------------------------------------- configuration
+@dataclass(frozen=True)
+class RigConfig:
+    """Rig firmware settings (TOML table ``[rig]``, plus ``[faults]``).
+
+    Attributes
+    ----------
+    rate_hz : float or None
+        Sample rate; None: the scenario's rate.
+    pacing : str
+        ``"lockstep"`` or ``"realtime"``.
+    system_id, component_id : int
+        MAVLink system/component id (CAN node id = system_id).
+    host_system : int or None
+        Only this host system is listened to (None: any).
+    command_timeout_s : float
+        Motor cut when no actuator frame came for this long (rig time), default 0.1 s.
+    heartbeat_period_s : float
+        Rig heartbeat period (wall clock), default 1 s.
+    heartbeat_timeout_s : float
+        Realtime only: host heartbeat silence (after one was heard) that disarms the rig;
+        0 disables. Default 3 s.
+    idle_timeout_s : float
+        Lockstep: exit (motors cut) after this much wall-clock silence, default 2 s.
+    startup_timeout_s : float
+        Lockstep: how long to wait for the host's first frame, default 30 s.
+    resend_s : float
+        Lockstep: resend the current sensor frame after this wall-clock silence.
+    signing_key_file : str or None
+        MAVLink 2 signing key (32 bytes); relative paths are relative to the config file.
+    duration_s : float
+        Stop after this much rig time (0: run until stopped or idle).
+    start_armed : bool
+        Start armed (for tests and open-loop experiments); default False.
+    faults : WireFaultSpec
+        Injected wire faults on outgoing frames.
+    """
+
+    rate_hz: float | None = None
+    pacing: str = "lockstep"
+    system_id: int = 1
+    component_id: int = 1
+    host_system: int | None = None
+    command_timeout_s: float = 0.1
+    heartbeat_period_s: float = 1.0
+    heartbeat_timeout_s: float = 3.0
+    idle_timeout_s: float = 2.0
+    startup_timeout_s: float = 30.0
+    resend_s: float = 0.25
+    signing_key_file: str | None = None
+    duration_s: float = 0.0
+    start_armed: bool = False
+    faults: WireFaultSpec = field(default_factory=WireFaultSpec)
+
+    def __post_init__(self) -> None:
+        if self.pacing not in PACINGS:
+            raise ConfigError(f"rig.pacing: {self.pacing!r} not one of {', '.join(PACINGS)}")
+        if self.rate_hz is not None and not (0.0 < self.rate_hz <= 10_000.0):
+            raise ConfigError(f"rig.rate_hz: {self.rate_hz!r} not in (0, 10000]")
+        for name in ("system_id", "component_id"):
+            v = getattr(self, name)
+            if not 1 <= v <= 255:
+                raise ConfigError(f"rig.{name}: {v!r} not in 1..255")
+        if self.host_system is not None and not 1 <= self.host_system <= 255:
+            raise ConfigError(f"rig.host_system: {self.host_system!r} not in 1..255")
+        for name in ("command_timeout_s", "heartbeat_period_s", "idle_timeout_s",
+                     "startup_timeout_s", "resend_s"):  # fmt: skip
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0.0):
+                raise ConfigError(f"rig.{name}: {v!r} must be a positive number of seconds")
+        for name in ("heartbeat_timeout_s", "duration_s"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0.0):
+                raise ConfigError(f"rig.{name}: {v!r} must be >= 0 seconds")
+
+    def replace(self, **changes: Any) -> RigConfig:
+        """A copy with some fields changed (validated again)."""
+        d = {f.name: getattr(self, f.name) for f in fields(self)}
+        d.update(changes)
+        return RigConfig(**d)
+
+
+_FLOAT_KEYS = {
+    "rate_hz", "command_timeout_s", "heartbeat_period_s", "heartbeat_timeout_s",
+    "idle_timeout_s", "startup_timeout_s", "resend_s", "duration_s",
+}  # fmt: skip
+_INT_KEYS = {"system_id", "component_id", "host_system"}
+
+
+def parse_rig_config(
+    data: dict[str, Any], where: str = "rig config", base_dir: Path | None = None
+) -> RigConfig:
+    """Build a :class:`RigConfig` from parsed TOML (tables ``rig`` and ``faults``).
+
+    Raises
+    ------
+    ConfigError
+        Unknown key, wrong type or invalid value (one line naming the field).
+    """
+    unknown_tables = set(data) - {"rig", "faults"}
+    if unknown_tables:
+        raise ConfigError(f"{where}: unknown table(s) {', '.join(sorted(unknown_tables))}")
+    rig = data.get("rig", {})
+    if not isinstance(rig, dict):
+        raise ConfigError(f"{where}: [rig] must be a table")
+    kw: dict[str, Any] = {}
+    known = {f.name for f in fields(RigConfig)} - {"faults"}
+    for key, value in rig.items():
+        if key not in known:
+            raise ConfigError(f"{where}: rig.{key}: unknown key")
+        if key in _FLOAT_KEYS:
+            if isinstance(value, bool) or not isinstance(value, int | float):
+                raise ConfigError(f"{where}: rig.{key}: expected a number, got {value!r}")
+            value = float(value)
+        elif key in _INT_KEYS:
+            if isinstance(value, bool) or not isinstance(value, int):
+                raise ConfigError(f"{where}: rig.{key}: expected an integer, got {value!r}")
+        elif key == "start_armed":
+            if not isinstance(value, bool):
+                raise ConfigError(f"{where}: rig.{key}: expected true/false, got {value!r}")
+        elif not isinstance(value, str):
+            raise ConfigError(f"{where}: rig.{key}: expected a string, got {value!r}")
+        if key == "signing_key_file" and base_dir is not None:
+            value = str((base_dir / value).resolve()) if not Path(value).is_absolute() else value
+        kw[key] = value
+    faults = data.get("faults", {})
+    if not isinstance(faults, dict):
+        raise ConfigError(f"{where}: [faults] must be a table")
+    fkw: dict[str, Any] = {}
+    for key, value in faults.items():
+        if key not in ("drop_probability", "corrupt_probability", "seed"):
+            raise ConfigError(f"{where}: faults.{key}: unknown key")
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ConfigError(f"{where}: faults.{key}: expected a number, got {value!r}")
+        fkw[key] = int(value) if key == "seed" else float(value)
+    try:
+        return RigConfig(faults=WireFaultSpec(**fkw), **kw)
+    except ConfigError as exc:
+        raise ConfigError(f"{where}: {exc}") from None
+
+
+def load_rig_config(path: str | os.PathLike[str]) -> RigConfig:
+    """Read and validate a rig config TOML file.
+
+    Raises
+    ------
+    ConfigError
+        Unreadable file, TOML syntax error or invalid content.
+    """
+    p = Path(path)
+    try:
+        data = tomllib.loads(p.read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise ConfigError(f"{p}: cannot read ({exc.strerror})") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{p}: TOML syntax error: {exc}") from None
+    return parse_rig_config(data, str(p), p.parent)
+
+
+# ---------------------------------------------------------------------- the core
+@dataclass
+class RigStats:
+    """Counters of one rig run."""
+
+    sensor_frames: int = 0
+    withheld_frames: int = 0
+    actuator_frames: int = 0
+    stale_actuator_frames: int = 0
+    refused_commands: int = 0
+    motor_cuts: int = 0
+    saturated_samples: int = 0
+    arm_commands: int = 0
+    host_heartbeats: int = 0
+    resent_frames: int = 0
+    overruns: int = 0
+    range_faults: int = 0
+
+
+def _clamp(v: float, lim: float) -> tuple[float, bool]:
+    if v != v:
+        return 0.0, True
+    if v > lim:
+        return lim, True
+    if v < -lim:
+        return -lim, True
+    return v, False
+
+
+class RigCore:
+    """The rig firmware as a pure object; every method takes the rig time ``t_s``.
+
+    Parameters
+    ----------
+    scenario : Scenario
+        Plant variant, sensors, actuators, disturbances, drop-outs, perturbation, seed.
+    config : RigConfig
+        Timeouts, ids, rate.
+    params : TRMSParams or None
+        Nominal parameters (perturbed by the scenario's perturbation spec); default nominal.
+    lockstep : bool
+        Only sets the LOCKSTEP status bit.
+
+    Attributes
+    ----------
+    x : list of float
+        Plant state, valid at :attr:`t_plant_s`.
+    seq : int
+        Sequence number of the last sensor frame produced (-1 before the first).
+    armed : bool
+    stats : RigStats
+    """
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        config: RigConfig | None = None,
+        *,
+        params: TRMSParams | None = None,
+        lockstep: bool = True,
+    ) -> None:
+        self.scenario = scenario
+        self.config = config if config is not None else RigConfig()
+        self.period_s = 1.0 / (self.config.rate_hz or scenario.rate_hz)
+        self.params = scenario.plant_params(params)
+        self.plant = Plant(self.params, scenario.plant_variant)
+        self.sensors = SensorModel(
+            scenario.sensors, np.random.default_rng(scenario.seed), self.period_s, self.params
+        )
+        self.actuators = ActuatorModel(scenario)
+        self._h_max = self.period_s / max(1, scenario.substeps)
+        self.x = self.plant.x0()
+        self.t_plant_s = 0.0
+        self.seq = -1
+        self.armed = self.config.start_armed
+        self.lockstep = lockstep
+        self.u_cmd = (0.0, 0.0)
+        self.last_cmd_t_s = 0.0
+        self.last_actuator_seq = -1
+        self.motor_cut = False
+        self.saturated = False
+        self.refused = False
+        self.fault = False
+        self.heartbeat_lost = False
+        self._was_dropout = False
+        self.stats = RigStats()
+
+    # -- state
+    @property
+    def status(self) -> StatusFlags:
+        """Current status bits."""
+        s = StatusFlags.NONE
+        if self.armed:
+            s |= StatusFlags.ARMED
+        if self.motor_cut:
+            s |= StatusFlags.MOTOR_CUT_TIMEOUT
+        if self.fault:
+            s |= StatusFlags.FAULT
+        if self.saturated:
+            s |= StatusFlags.SATURATED
+        if self.lockstep:
+            s |= StatusFlags.LOCKSTEP
+        if self._was_dropout:
+            s |= StatusFlags.SENSOR_DROPOUT
+        if self.heartbeat_lost:
+            s |= StatusFlags.HEARTBEAT_LOST
+        if self.refused:
+            s |= StatusFlags.COMMAND_REFUSED
+        return s
+
+    @property
+    def applied_u_v(self) -> tuple[float, float]:
+        """The command held on the motors now (0 when disarmed, cut or faulted)."""
+        if not self.armed or self.motor_cut or self.fault:
+            return (0.0, 0.0)
+        return self.u_cmd
+
+    # -- physics
+    def advance_to(self, t_s: float) -> None:
+        """Integrate the plant from :attr:`t_plant_s` to ``t_s`` with the held input."""
+        dt = t_s - self.t_plant_s
+        if dt <= 0.0:
+            return
+        u = self.applied_u_v
+        pin = self.actuators.plant_input(u[0], u[1], self.t_plant_s)
+        self.saturated = pin.saturated
+        if pin.saturated:
+            self.stats.saturated_samples += 1
+        substeps = max(1, math.ceil(dt / self._h_max - 1e-9))
+        x = self.plant.step(self.x, pin.u_v, dt, substeps, pin.torque_nm)
+        if not all(math.isfinite(v) for v in x):
+            self._set_fault()
+            x = self.plant.x0()
+        self.x = x
+        self.t_plant_s = t_s
+
+    def _set_fault(self) -> None:
+        if not self.fault:
+            self.stats.range_faults += 1
+        self.fault = True
+        self.armed = False
+
+    def _check_timeout(self, t_s: float) -> None:
+        if (
+            self.armed
+            and not self.motor_cut
+            and t_s - self.last_cmd_t_s > self.config.command_timeout_s + 1e-9
+        ):
+            self.motor_cut = True
+            self.stats.motor_cuts += 1
+
+    def sample(self, t_s: float) -> SensorFrame | None:
+        """Advance to ``t_s``, apply the command timeout, measure.
+
+        Returns the sensor frame, or None when the scenario's drop-out withholds it (the
+        sensor still samples, so the noise sequence does not depend on drop-outs).
+        """
+        self.advance_to(t_s)
+        self._check_timeout(t_s)
+        m = self.sensors.measure(self.x)
+        if self.scenario.in_dropout(t_s):
+            self._was_dropout = True
+            self.stats.withheld_frames += 1
+            return None
+        values = []
+        bad = False
+        for v, lim in (
+            (m.pitch_rad, ANGLE_MAX_RAD),
+            (m.yaw_rad, ANGLE_MAX_RAD),
+            (m.pitch_rate_rad_s, RATE_MAX_RAD_S),
+            (m.yaw_rate_rad_s, RATE_MAX_RAD_S),
+            (m.main_rotor_rad_s, ROTOR_MAX_RAD_S),
+            (m.tail_rotor_rad_s, ROTOR_MAX_RAD_S),
+        ):
+            c, out = _clamp(v, lim)
+            values.append(c)
+            bad = bad or out
+        if bad:  # beyond what the wire (and the rig's sensors) can report: latched fault
+            self._set_fault()
+        self.seq = (self.seq + 1) & 0xFFFFFFFF
+        frame = SensorFrame(
+            self.seq,
+            max(0, round(t_s * 1e6)),
+            values[0],
+            values[1],
+            values[2],
+            values[3],
+            values[4],
+            values[5],
+            self.status,
+        )
+        self._was_dropout = False
+        self.stats.sensor_frames += 1
+        return frame
+
+    # -- commands
+    def on_actuator(self, f: ActuatorFrame, t_s: float) -> bool:
+        """Apply an actuator frame arriving at ``t_s``; return whether it was applied.
+
+        The plant is first advanced to ``t_s`` with the old command. Frames older than the
+        last applied one (by ``seq``, modulo 2**32) are stale and ignored. While disarmed
+        (or faulted) a non-zero command is refused: u stays 0 and COMMAND_REFUSED is set.
+        """
+        if (
+            self.last_actuator_seq >= 0
+            and ((f.seq - self.last_actuator_seq) & 0xFFFFFFFF) > 0x7FFFFFFF
+        ):
+            self.stats.stale_actuator_frames += 1
+            return False
+        self.advance_to(t_s)
+        self.last_actuator_seq = f.seq
+        self.stats.actuator_frames += 1
+        if not (self.armed and not self.fault):
+            nonzero = f.u1_v != 0.0 or f.u2_v != 0.0
+            self.refused = nonzero
+            if nonzero:
+                self.stats.refused_commands += 1
+            self.u_cmd = (0.0, 0.0)
+            return False
+        self.refused = False
+        self.u_cmd = (f.u1_v, f.u2_v)
+        self.last_cmd_t_s = t_s
+        self.motor_cut = False
+        return True
+
+    def on_arm(self, cmd: ArmCommand, t_s: float) -> CommandAck:
+        """Arm or disarm; returns the acknowledgement to send.
+
+        Arming is denied while a fault is latched and the measured angles are still out
+        of range; otherwise arming clears the fault and restarts the command timeout.
+        """
+        self.stats.arm_commands += 1
+        self.advance_to(t_s)
+        target = self.config.host_system or 0
+        if cmd.arm:
+            if self.fault and (abs(self.x[0]) > ANGLE_MAX_RAD or abs(self.x[2]) > ANGLE_MAX_RAD):
+                return CommandAck(ARM_DISARM_COMMAND, AckResult.DENIED, target, 0)
+            self.fault = False
+            self.armed = True
+            self.motor_cut = False
+            self.heartbeat_lost = False
+            self.last_cmd_t_s = t_s
+            self.u_cmd = (0.0, 0.0)
+        else:
+            self.armed = False
+            self.u_cmd = (0.0, 0.0)
+        return CommandAck(ARM_DISARM_COMMAND, AckResult.ACCEPTED, target, 0)
+
+    def cut_motors(self, t_s: float) -> None:
+        """Disarm and hold u = 0 from ``t_s`` (used before the rig exits)."""
+        self.advance_to(t_s)
+        self.armed = False
+        self.u_cmd = (0.0, 0.0)
+
+    def lose_heartbeat(self, t_s: float) -> None:
+        """The host went silent: disarm and set HEARTBEAT_LOST."""
+        self.cut_motors(t_s)
+        self.heartbeat_lost = True
+
+    def heartbeat(self) -> Heartbeat:
+        """The rig's heartbeat frame."""
+        if self.fault or self.heartbeat_lost:
+            state = NodeState.CRITICAL
+        elif self.armed:
+            state = NodeState.ACTIVE
+        else:
+            state = NodeState.STANDBY
+        return Heartbeat(
+            self.config.system_id,
+            self.config.component_id,
+            NodeRole.RIG,
+            state,
+            self.armed,
+            self.status,
+        )
+
+
+# ---------------------------------------------------------------------- wires
+class RigWire(Protocol):
+    """What the runner needs from a wire."""
+
+    def send(self, frame: SensorFrame | Heartbeat | CommandAck) -> None: ...
+
+    def poll(self, timeout_s: float) -> list[Any]: ...
+
+    def counters(self) -> dict[str, int]: ...
+
+    def close(self) -> None: ...
+
+
+class MavlinkRigWire:
+    """The rig's MAVLink side: a :class:`MavlinkCodec` on a byte endpoint.
+
+    A ``udpin`` endpoint cannot send before the host was heard: such frames are dropped
+    and counted (``no_peer_drops``).
+    """
+
+    def __init__(self, endpoint: Any, codec: Any, faults: WireFaults | None = None) -> None:
+        self.endpoint = endpoint
+        self.codec = codec
+        self.faults = faults
+        self.no_peer_drops = 0
+        self.send_errors = 0
+
+    def send(self, frame: SensorFrame | Heartbeat | CommandAck) -> None:
+        data: bytes | None = self.codec.encode(frame)
+        if self.faults is not None:
+            data = self.faults.apply(data)  # type: ignore[arg-type]
+            if data is None:
+                return
+        try:
+            self.endpoint.send(data)
+        except NoPeerError:
+            self.no_peer_drops += 1
+        except TransportError:
+            self.send_errors += 1
+
+    def poll(self, timeout_s: float) -> list[Any]:
+        try:
+            data = self.endpoint.recv(max(0.0, timeout_s))
+        except TransportError:
+            return []
+        if not data:
+            return []
+        if self.endpoint.is_stream:
+            return self.codec.feed(data)
+        return self.codec.decode(data)
+
+    def counters(self) -> dict[str, int]:
+        d = self.codec.counters.as_dict()
+        d["no_peer_drops"] = self.no_peer_drops
+        d["send_errors"] = self.send_errors
+        return d
+
+    def close(self) -> None:
+        self.endpoint.close()
+
+
+class CanRigWire:
+    """The rig's CAN side: a :class:`CanCodec` on a python-can bus."""
+
+    def __init__(self, bus: Any, codec: Any, faults: WireFaults | None = None) -> None:
+        self.bus = bus
+        self.codec = codec
+        self.faults = faults
+        self.send_errors = 0
+
+    def send(self, frame: SensorFrame | Heartbeat | CommandAck) -> None:
+        import can
+
+        for msg in self.codec.encode(frame):
+            if self.faults is not None:
+                data = self.faults.apply(bytes(msg.data))
+                if data is None:
+                    continue
+                msg.data = bytearray(data)
+            try:
+                self.bus.send(msg)
+            except (can.CanError, OSError):
+                self.send_errors += 1
+
+    def poll(self, timeout_s: float) -> list[Any]:
+        import can
+
+        out = []
+        try:
+            msg = self.bus.recv(max(0.0, timeout_s))
+            while msg is not None:
+                f = self.codec.decode(msg)
+                if f is not None:
+                    out.append(f)
+                msg = self.bus.recv(0.0)
+        except (can.CanError, OSError):
+            self.send_errors += 1
+        return out
+
+    def counters(self) -> dict[str, int]:
+        d = self.codec.counters.as_dict()
+        d["send_errors"] = self.send_errors
+        return d
+
+    def close(self) -> None:
+        self.bus.shutdown()
+
+
+# ---------------------------------------------------------------------- the runner
+@dataclass(frozen=True)
+class RigSummary:
+    """Outcome of :meth:`RigRunner.run`.
+
+    Attributes
+    ----------
+    exit_reason : str
+        ``"idle"``, ``"startup_timeout"``, ``"duration"``, ``"stopped"`` or
+        ``"parent_exited"``.
+    rig_time_s : float
+        Rig time reached.
+    stats : dict
+        :class:`RigStats` fields.
+    wire : dict
+        Codec counters and transport drops.
+    final_state : list of float
+        Plant state at exit.
+    """
+
+    exit_reason: str
+    rig_time_s: float
+    stats: dict[str, int]
+    wire: dict[str, int]
+    final_state: list[float]
+
+    def as_dict(self) -> dict[str, Any]:
+        """JSON-ready dict."""
+        return {
+            "exit_reason": self.exit_reason,
+            "rig_time_s": self.rig_time_s,
+            "stats": self.stats,
+            "wire": self.wire,
+            "final_state": self.final_state,
+        }
+
+
+class RigRunner:
+    """Runs a :class:`RigCore` on a :class:`RigWire` with lockstep or real-time pacing.
+
+    Parameters
+    ----------
+    core : RigCore
+    wire : RigWire
+    pacing : str
+        ``"lockstep"`` or ``"realtime"`` (default: the core's config).
+    clock : callable
+        Monotonic wall clock in s (injected for tests).
+    parent_alive : callable or None
+        Checked about once per second; when it returns False the rig cuts its motors and
+        exits (``--exit-with-parent``).
+    """
+
+    def __init__(
+        self,
+        core: RigCore,
+        wire: RigWire,
+        *,
+        pacing: str | None = None,
+        clock: Callable[[], float] = time.monotonic,
+        parent_alive: Callable[[], bool] | None = None,
+    ) -> None:
+        self.core = core
+        self.wire = wire
+        self.pacing = pacing or core.config.pacing
+        if self.pacing not in PACINGS:
+            raise ConfigError(f"pacing {self.pacing!r} not one of {', '.join(PACINGS)}")
+        core.lockstep = self.pacing == "lockstep"
+        self.clock = clock
+        self.parent_alive = parent_alive
+        self._stop = False
+        self._next_hb = 0.0
+        self._next_parent_check = 0.0
+
+    def stop(self) -> None:
+        """Ask :meth:`run` to return (safe from a signal handler)."""
+        self._stop = True
+
+    def _housekeeping(self, wall: float) -> str | None:
+        if wall >= self._next_hb:
+            self.wire.send(self.core.heartbeat())
+            self._next_hb = wall + self.core.config.heartbeat_period_s
+        if self.parent_alive is not None and wall >= self._next_parent_check:
+            self._next_parent_check = wall + 1.0
+            if not self.parent_alive():
+                return "parent_exited"
+        return None
+
+    def _handle_common(self, f: Any, t_s: float, wall: float) -> None:
+        core = self.core
+        if isinstance(f, ArmCommand):
+            self.wire.send(core.on_arm(f, t_s))
+        elif isinstance(f, Heartbeat) and f.role is NodeRole.HOST:
+            core.stats.host_heartbeats += 1
+            self._last_host_hb = wall
+
+    def _finish(self, reason: str, t_s: float) -> RigSummary:
+        core = self.core
+        core.cut_motors(t_s)
+        self.wire.send(core.heartbeat())
+        return RigSummary(
+            reason,
+            core.t_plant_s,
+            dict(core.stats.__dict__),
+            self.wire.counters(),
+            list(core.x),
+        )
+
+    def run(self) -> RigSummary:
+        """Run until stopped, idle, past ``duration_s`` or the parent exits."""
+        if self.pacing == "lockstep":
+            return self._run_lockstep()
+        return self._run_realtime()
+
+    def _run_lockstep(self) -> RigSummary:
+        core = self.core
+        cfg = core.config
+        period = core.period_s
+        duration = cfg.duration_s
+        wall = self.clock()
+        self._next_hb = wall
+        self._last_host_hb = wall
+        t_s = 0.0
+        frame = core.sample(t_s)
+        last_heard: float | None = None
+        started = wall
+        last_sent = wall
+        if frame is not None:
+            self.wire.send(frame)
+        while not self._stop:
+            wall = self.clock()
+            reason = self._housekeeping(wall)
+            if reason:
+                return self._finish(reason, t_s)
+            if last_heard is None:
+                if wall - started > cfg.startup_timeout_s:
+                    return self._finish("startup_timeout", t_s)
+            elif wall - last_heard > cfg.idle_timeout_s:
+                return self._finish("idle", t_s)
+            if frame is not None and wall - last_sent > cfg.resend_s:
+                self.wire.send(frame)
+                core.stats.resent_frames += 1
+                last_sent = wall
+            frames = self.wire.poll(min(cfg.resend_s, cfg.heartbeat_period_s))
+            if not frames:
+                continue
+            wall = self.clock()
+            last_heard = wall
+            for f in frames:
+                if isinstance(f, ActuatorFrame):
+                    if frame is None or f.sensor_seq_echo != frame.seq:
+                        core.stats.stale_actuator_frames += 1
+                        continue
+                    core.on_actuator(f, t_s)
+                    frame = None
+                    while frame is None:
+                        t_s = (round(t_s / period) + 1) * period
+                        if duration and t_s > duration + 1e-9:
+                            return self._finish("duration", t_s - period)
+                        frame = core.sample(t_s)
+                    self.wire.send(frame)
+                    last_sent = wall
+                else:
+                    self._handle_common(f, t_s, wall)
+        return self._finish("stopped", t_s)
+
+    def _run_realtime(self) -> RigSummary:
+        core = self.core
+        cfg = core.config
+        period = core.period_s
+        t0 = self.clock()
+        self._next_hb = t0
+        self._last_host_hb = t0
+        k = 0
+        next_deadline = t0
+        while not self._stop:
+            wall = self.clock()
+            if wall >= next_deadline:
+                t_s = k * period
+                if cfg.duration_s and t_s > cfg.duration_s + 1e-9:
+                    return self._finish("duration", t_s)
+                frame = core.sample(t_s)
+                if frame is not None:
+                    self.wire.send(frame)
+                k += 1
+                behind = int((wall - t0) / period) + 1
+                if behind > k:
+                    core.stats.overruns += behind - k
+                    k = behind
+                next_deadline = t0 + k * period
+            reason = self._housekeeping(wall)
+            if reason:
+                return self._finish(reason, wall - t0)
+            if (
+                cfg.heartbeat_timeout_s
+                and core.stats.host_heartbeats
+                and not core.heartbeat_lost
+                and wall - self._last_host_hb > cfg.heartbeat_timeout_s
+            ):
+                core.lose_heartbeat(wall - t0)
+            timeout = max(0.0, next_deadline - self.clock())
+            for f in self.wire.poll(timeout):
+                wall = self.clock()
+                t_s = max(core.t_plant_s, wall - t0)
+                if isinstance(f, ActuatorFrame):
+                    core.on_actuator(f, t_s)
+                else:
+                    self._handle_common(f, t_s, wall)
+        return self._finish("stopped", self.clock() - t0)
+
+
+# ---------------------------------------------------------------------- assembly
+def open_rig_wire(link: str, config: RigConfig) -> RigWire:
+    """Open the rig's side of ``link`` (a MAVLink or CAN link URL) for ``config``.
+
+    Raises
+    ------
+    firmware_iface.errors.WireError
+        Bad URL, key file or transport.
+    """
+    from firmware_iface.transport import open_can_bus, open_endpoint, parse_link_url
+
+    url = parse_link_url(link)
+    faults = WireFaults(config.faults) if config.faults.active else None
+    if url.protocol == "can":
+        from firmware_iface.can.codec import CanCodec
+
+        bus = open_can_bus(url)
+        return CanRigWire(bus, CanCodec(config.system_id, peer_node=config.host_system), faults)
+    from firmware_iface.mavlink.codec import MavlinkCodec
+    from firmware_iface.mavlink.signing import SigningConfig
+
+    signing = SigningConfig.from_file(config.signing_key_file) if config.signing_key_file else None
+    codec = MavlinkCodec(
+        config.system_id,
+        config.component_id,
+        peer_system=config.host_system,
+        signing=signing,
+    )
+    kw = {"drop_without_peer": True} if url.transport == "udpin" else {}
+    endpoint = open_endpoint(url, **kw)
+    return MavlinkRigWire(endpoint, codec, faults)
+
+
+__all__ = [
+    "CanRigWire",
+    "EncodeRangeError",
+    "MavlinkRigWire",
+    "RigConfig",
+    "RigCore",
+    "RigRunner",
+    "RigStats",
+    "RigSummary",
+    "load_rig_config",
+    "open_rig_wire",
+    "parse_rig_config",
+]

@@ -1,80 +1,169 @@
 """``trms-hil demo``: the main job on the simulated rig.
 
-Until the HIL service lands this runs the most complete real thing there is: the
-nonlinear plant of the default scenario driven open loop by the trim (feed-forward)
-voltages of each reference, through the scenario's sensor model, and prints what the
-sensors measured per step.
+Starts the virtual rig (by default as its own process over MAVLink UDP loopback), arms it,
+runs the scenario in lockstep with the shipped MOI controller through the HIL service,
+writes the run directory (archive, .rrd, summary.json) and prints Table 5 measured from
+the archive.
+
+    --link mavlink   rig process, MAVLink 2 over UDP on 127.0.0.1 (default)
+    --link can       rig thread on a python-can virtual bus (CAN frames via cantools)
+    --link inproc    rig core called directly (no wire; fastest)
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
+import subprocess
+import sys
+import threading
 import time
+from pathlib import Path
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--scenario", default="default", help="scenario name or TOML file")
+    parser.add_argument("--link", choices=("mavlink", "can", "inproc"), default="mavlink")
+    parser.add_argument("--scenario", default="default", metavar="NAME|FILE")
+    parser.add_argument("--controller", metavar="FILE", help="artifact (default: shipped MOI)")
+    parser.add_argument("--config", metavar="FILE", help="service config TOML")
+    parser.add_argument("--realtime", action="store_true", help="run at wall-clock speed")
+    parser.add_argument("--viewer", metavar="MODE", help="spawn | web | connect URL (live Rerun)")
+    parser.add_argument("--no-rerun", action="store_true", help="do not write the .rrd")
+    parser.add_argument("--gcs", metavar="URL", default="",
+                        help="also serve a ground station, e.g. mavlink:udpout:127.0.0.1:14550")
+    parser.add_argument("--out", metavar="DIR", help="run directory (default runs/demo-TIME)")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
 
 
+def _rig_cmd(link: str, scenario: str, realtime: bool) -> list[str]:
+    return [sys.executable, "-m", "trms_hil", "sim", "--link", link, "--scenario", scenario,
+            "--realtime" if realtime else "--lockstep", "--exit-with-parent", str(os.getpid()),
+            "--json"]  # fmt: skip
+
+
 def run(args: argparse.Namespace) -> int:
-    import numpy as np
+    import dataclasses
 
-    from sim.model import Plant, trim
     from sim.scenario import load_scenario
-    from sim.sensors import SensorModel
+    from trms_hil.core.errors import TrmsError
+    from trms_hil.links.base import open_link
+    from trms_hil.metrics import compute_metrics
+    from trms_hil.runtime.service import LoopSection, load_service_config
+    from trms_hil.runtime.session import DEFAULT_CONTROLLER, run_session
+    from trms_hil.telemetry.archive import read_run
 
-    t0 = time.perf_counter()
-    sc = load_scenario(args.scenario)
-    params = sc.plant_params()
-    plant = Plant(params, sc.plant_variant)
-    sensors = SensorModel(sc.sensors, np.random.default_rng(sc.seed), sc.period_s, params)
-    lim = sc.actuators.saturation_v
-    x = plant.x0()
-    rows = []
-    for k in range(sc.n_steps):
-        t = k * sc.period_s
-        r_pitch, r_yaw = sc.reference_at(t)
-        u0 = trim(params, r_pitch, r_yaw, 6).u0
-        d = sc.disturbance_at(t)
-        u = (
-            min(lim, max(-lim, float(u0[0]))) + d.voltage_v[0],
-            min(lim, max(-lim, float(u0[1]))) + d.voltage_v[1],
+    wall0 = time.perf_counter()
+    scenario = load_scenario(args.scenario)
+    cfg = load_service_config(args.config)
+    pacing = "realtime" if args.realtime else "lockstep"
+    cfg = dataclasses.replace(
+        cfg,
+        loop=LoopSection(rate_hz=scenario.rate_hz, pacing=pacing,
+                         lockstep_timeout_s=cfg.loop.lockstep_timeout_s),
+        telemetry=dataclasses.replace(cfg.telemetry, rerun=not args.no_rerun),
+        saturation_v=scenario.actuators.saturation_v,
+    )  # fmt: skip
+    viewer = None
+    if args.viewer:
+        from trms_hil.telemetry.rerun_sink import parse_viewer
+
+        viewer = parse_viewer(args.viewer)
+    controller = Path(args.controller) if args.controller else DEFAULT_CONTROLLER
+    run_dir = Path(args.out) if args.out else Path("runs") / time.strftime("demo-%Y%m%d-%H%M%S")
+    rig_proc: subprocess.Popen[str] | None = None
+    rig_thread: threading.Thread | None = None
+    rig_runner = None
+    if args.link == "inproc":
+        if args.realtime:
+            raise TrmsError("--link inproc runs in lockstep only")
+        link = open_link("inproc", scenario=scenario)
+    elif args.link == "mavlink":
+        link = open_link("mavlink:udpin:127.0.0.1:0")
+        port = link.endpoint.local_address[1]  # type: ignore[attr-defined]
+        rig_proc = subprocess.Popen(
+            _rig_cmd(f"mavlink:udpout:127.0.0.1:{port}", args.scenario, args.realtime),
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        )  # fmt: skip
+    else:
+        from sim.rig import RigConfig, RigCore, RigRunner, open_rig_wire
+
+        channel = f"trms-demo-{os.getpid()}"
+        link = open_link(f"can:virtual:{channel}")
+        rcfg = RigConfig(pacing=pacing)
+        wire = open_rig_wire(f"can:virtual:{channel}", rcfg)
+        rig_runner = RigRunner(RigCore(scenario, rcfg, lockstep=not args.realtime), wire)
+        rig_thread = threading.Thread(target=rig_runner.run, name="virtual-rig", daemon=True)
+        rig_thread.start()
+    try:
+        summary = run_session(
+            link,
+            controller_path=controller,
+            scenario=scenario,
+            config=cfg,
+            run_dir=run_dir,
+            duration_s=scenario.duration_s,
+            viewer=viewer,
+            gcs_url=args.gcs,
+            metadata_extra={"demo_link": args.link},
         )
-        m = sensors.measure(x)
-        rows.append((t, r_pitch, m.pitch_rad, r_yaw, m.yaw_rad))
-        x = plant.step(x, u, sc.period_s, sc.substeps, d.torque_nm)
-    data = np.array(rows)
-    steps = []
-    for ts in sc.reference.step_times_s:
-        seg = data[(data[:, 0] >= ts) & (data[:, 0] < ts + 10.0)]
-        steps.append(
-            {
-                "t_s": ts,
-                "pitch_ref_rad": float(seg[0, 1]),
-                "pitch_min_rad": float(seg[:, 2].min()),
-                "pitch_max_rad": float(seg[:, 2].max()),
-                "yaw_ref_rad": float(seg[0, 3]),
-                "yaw_end_rad": float(seg[-1, 4]),
-            }
-        )
-    out = {
-        "mode": "open loop, trim feed-forward (no controller)",
-        "scenario": sc.name,
-        "steps": steps,
-        "wall_s": round(time.perf_counter() - t0, 3),
-    }
+    finally:
+        link.close()
+        if rig_runner is not None:
+            rig_runner.stop()
+            if rig_thread is not None:
+                rig_thread.join(timeout=5)
+            rig_runner.wire.close()
+    rig_summary = None
+    if rig_proc is not None:
+        try:
+            out, err = rig_proc.communicate(timeout=10)
+        except subprocess.TimeoutExpired:
+            rig_proc.kill()
+            out, err = rig_proc.communicate()
+        try:
+            rig_summary = json.loads(out.strip().splitlines()[-1]) if out.strip() else None
+        except json.JSONDecodeError:
+            rig_summary = None
+    run = read_run(run_dir)
+    metrics = compute_metrics(
+        run["t_s"], run["ref_pitch_rad"], run["pitch_rad"], run["ref_yaw_rad"],
+        run["yaw_rad"], run["u1_v"], run["u2_v"],
+    )  # fmt: skip
+    mjson = metrics.to_json()
+    (run_dir / "metrics.json").write_text(json.dumps(mjson, indent=2) + "\n")
+    wall = time.perf_counter() - wall0
+    counters = dict(summary.counters)
+    if rig_summary is not None:
+        counters["rig"] = rig_summary
+    result = {"run_dir": str(run_dir), "metrics": mjson, "counters": counters,
+              "wall_s": round(wall, 3)}  # fmt: skip
     if args.json:
-        print(json.dumps(out))
-        return 0
-    print(f"open-loop plant, scenario {sc.name!r}, trim feed-forward u0(r); no feedback:")
-    print(f"{'t [s]':>6} {'r_pitch':>8} {'pitch min..max [rad]':>22} {'r_yaw':>7} {'yaw@+10s':>9}")
-    for s in steps:
-        print(
-            f"{s['t_s']:6.1f} {s['pitch_ref_rad']:8.3f} "
-            f"{s['pitch_min_rad']:10.3f}..{s['pitch_max_rad']:<10.3f} "
-            f"{s['yaw_ref_rad']:7.3f} {s['yaw_end_rad']:9.3f}"
-        )
-    print(f"wall time {out['wall_s']} s")
-    return 0
+        print(json.dumps(result))
+    else:
+        _print_table(scenario.name, args.link, controller, summary, mjson, wall)
+    return 0 if summary.failsafe_reason == "NONE" else 1
+
+
+def _print_table(scenario: str, link: str, controller: Path, summary, m: dict, wall: float) -> None:
+    print(f"trms-hil demo: scenario {scenario!r}, link {link}, controller {controller.name}")
+    print(f"  run directory  {summary.run_dir}")
+    print(f"  {summary.cycles} cycles, {summary.sim_s:.2f} s simulated in {wall:.2f} s wall "
+          f"({summary.sim_s / max(wall, 1e-9):.0f}x real time), final state {summary.final_state}")  # fmt: skip
+    print()
+    print("Table 5 (measured from the archive; mean over the steps, worst in brackets)")
+    print(f"  {'axis':6} {'settling [s]':>18} {'rise [s]':>16} {'overshoot [%]':>18}")
+    for axis in ("pitch", "yaw"):
+        a = m[axis]
+        w = a.get("worst", {})
+        print(f"  {axis:6} {_f(a['settling_time_s']):>8} ({_f(w.get('settling_time_s'))}) "
+              f"{_f(a['rise_time_s']):>8} ({_f(w.get('rise_time_s'))}) "
+              f"{_f(a['overshoot_pct']):>8} ({_f(w.get('overshoot_pct'))})")  # fmt: skip
+    print("  paper, experiment (Table 5): settling 13.16/12.43 s, rise 4.17/3.23 s, overshoot 2.10/2.59 %")
+    print("  paper, simulation (Table 4): settling 2.0/2.5 s, zero overshoot")
+    if summary.failsafe_reason != "NONE":
+        print(f"  FAILSAFE: {summary.failsafe_reason}")
+
+
+def _f(v) -> str:
+    return "n/a" if v is None else f"{v:.2f}"

@@ -18,8 +18,8 @@ from firmware_iface.transport import open_can_bus, parse_link_url
 from trms_hil.core.errors import ConfigError, LinkError
 from trms_hil.links.base import Link
 
-DEFAULT_NODE_ID = 1
-DEFAULT_RIG_NODE_ID = 2
+DEFAULT_NODE_ID = 200
+DEFAULT_RIG_NODE_ID = 1
 
 
 class CanLink(Link):

@@ -18,9 +18,9 @@ from firmware_iface.transport import open_endpoint, parse_link_url
 from trms_hil.core.errors import ConfigError, LinkError
 from trms_hil.links.base import Link
 
-#: The service's MAVLink identity on the rig link (the rig is system 2 by default).
-DEFAULT_SYSTEM_ID = 1
-DEFAULT_RIG_SYSTEM_ID = 2
+#: The service's MAVLink identity on the rig link (host 200; the rig is system 1 by default).
+DEFAULT_SYSTEM_ID = 200
+DEFAULT_RIG_SYSTEM_ID = 1
 
 
 class MavlinkLink(Link):

@@ -127,6 +127,7 @@ class ServiceLoop:
         self.ctrl_state: Any = None
         self.last_sensor: SensorFrame | None = None
         self._new_sensor = False
+        self._gap_periods = 0
         self._periods_without_sensor = 0
         self._seq = 0
         self._t0: float | None = None
@@ -170,6 +171,10 @@ class ServiceLoop:
                 if last is not None and f.seq <= last.seq:
                     self.counters.stale_frames += 1
                     continue
+                if last is not None:
+                    # samples the rig did not send (a drop-out), from its own clock
+                    gap = (f.rig_time_us - last.rig_time_us) * 1e-6 / self.config.period_s
+                    self._gap_periods = max(0, round(gap) - 1)
                 self.last_sensor = f
                 self._new_sensor = True
                 self.counters.sensor_frames += 1
@@ -206,7 +211,9 @@ class ServiceLoop:
         # ---- read: age of the newest sensor frame
         meas = self.last_sensor
         if self._new_sensor:
-            self._periods_without_sensor = 0
+            # a rig-time jump counts as the periods it skipped (lockstep drop-outs)
+            self._periods_without_sensor = self._gap_periods
+            self._gap_periods = 0
         else:
             self._periods_without_sensor += 1
             self.counters.missed_periods += 1
@@ -295,7 +302,7 @@ class ServiceLoop:
         return ActuatorFrame(self._seq, echo, u[0], u[1], ModeFlags.NONE)
 
     def _new_or_fresh(self) -> bool:
-        return self._periods_without_sensor == 0
+        return self._periods_without_sensor < self.config.limits.sensor_timeout_periods
 
     def _failsafe(self, t_rel: float, reason: FailsafeReason, detail: str) -> None:
         if self.sm.failsafe(t_rel, reason, detail):

@@ -18,14 +18,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-from firmware_iface.frames import (
-    ActuatorFrame,
-    ArmCommand,
-    Heartbeat,
-    ModeFlags,
-    SensorFrame,
-    StatusFlags,
-)
+from firmware_iface.frames import ArmCommand, Heartbeat, SensorFrame, StatusFlags
 from trms_hil.core.errors import ConfigError
 from trms_hil.links.base import Link
 from trms_hil.runtime.loop import ServiceLoop
@@ -252,10 +245,8 @@ def run_service(
     try:
         t0 = pacer.start()
         loop.start(0.0)
-        # Lockstep: the rig waits for our first frame, so open the exchange with a safe
-        # command (the rig answers every actuator frame with its next sample).
-        if lockstep:
-            link.send(ActuatorFrame(0, 0, 0.0, 0.0, ModeFlags.NONE))
+        # Lockstep: the rig sends its first sample unprompted and answers every actuator
+        # frame that echoes it with the next one; the rig's clock is the loop's clock.
         while not flag.event.is_set():
             if lockstep:
                 frames = _lockstep_read(link, config.loop.lockstep_timeout_s)
@@ -270,9 +261,9 @@ def run_service(
                     frames = []
                 else:
                     silent_since = None
-                t_sim += period
                 pacer.wait()
-                now_s = t_sim
+                sensors = [f for f in frames if isinstance(f, SensorFrame)]
+                now_s = sensors[-1].rig_time_us * 1e-6 if sensors else t_sim + period
             else:
                 now_s = pacer.wait() - t0
                 frames = link.recv(0.0)

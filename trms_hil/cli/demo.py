@@ -121,6 +121,9 @@ def run(args: argparse.Namespace) -> int:
         except subprocess.TimeoutExpired:
             rig_proc.kill()
             out, err = rig_proc.communicate()
+        if rig_proc.returncode not in (0, None) and not out.strip():
+            print(f"trms-hil: warning: virtual rig exited {rig_proc.returncode}: "
+                  f"{err.strip().splitlines()[-1] if err.strip() else ''}", file=sys.stderr)
         try:
             rig_summary = json.loads(out.strip().splitlines()[-1]) if out.strip() else None
         except json.JSONDecodeError:

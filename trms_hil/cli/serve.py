@@ -1,0 +1,78 @@
+"""``trms-hil serve``: the HIL service against a rig (or a virtual rig started by hand).
+
+    trms-hil serve --link mavlink:serial:/dev/ttyUSB0:921600 --controller moi.json
+    trms-hil serve --link can:socketcan:can0 --controller moi.json --config service.toml
+
+The rig stays disarmed until a ground station arms it (COMMAND_LONG
+MAV_CMD_COMPONENT_ARM_DISARM on the ``[gcs]`` URL), or ``--arm`` is given. SIGINT/SIGTERM:
+the safe command goes out, the rig is disarmed, telemetry is flushed, exit 0.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--link", required=True, help="link URL, e.g. mavlink:udpin:0.0.0.0:14560")
+    parser.add_argument("--controller", required=True, metavar="FILE", help="controller artifact")
+    parser.add_argument("--config", metavar="FILE", help="service config TOML")
+    parser.add_argument("--scenario", default="default", metavar="NAME|FILE",
+                        help="reference steps to run (default: the default scenario)")
+    parser.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
+    parser.add_argument("--arm", action="store_true", help="arm at start (no ground station)")
+    parser.add_argument("--lockstep", action="store_true", help="lockstep with a virtual rig")
+    parser.add_argument("--gcs", metavar="URL", help="ground-station URL ('' to disable)")
+    parser.add_argument("--viewer", metavar="MODE", help="spawn | web | connect URL")
+    parser.add_argument("--out", metavar="DIR", help="run directory (default runs/serve-TIME)")
+    parser.add_argument("--json", action="store_true", help="print the summary as JSON")
+
+
+def run(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    from sim.scenario import load_scenario
+    from trms_hil.links.base import open_link
+    from trms_hil.runtime.service import load_service_config
+    from trms_hil.runtime.session import run_session
+
+    cfg = load_service_config(args.config)
+    if args.lockstep:
+        cfg = dataclasses.replace(cfg, loop=dataclasses.replace(cfg.loop, pacing="lockstep"))
+    scenario = load_scenario(args.scenario)
+    viewer = None
+    if args.viewer:
+        from trms_hil.telemetry.rerun_sink import parse_viewer
+
+        viewer = parse_viewer(args.viewer)
+    run_dir = Path(args.out) if args.out else Path("runs") / time.strftime("serve-%Y%m%d-%H%M%S")
+    options = {}
+    if args.link.startswith("mavlink:") and cfg.link.signing_key:
+        options["signing_key"] = cfg.link.signing_key
+    if cfg.link.raw_log:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        if args.link.startswith("mavlink:"):
+            options["tlog"] = str(run_dir / "traffic.tlog")
+        elif args.link.startswith("can:"):
+            options["candump"] = str(run_dir / "traffic.log")
+    with open_link(args.link, **options) as link:
+        summary = run_session(
+            link,
+            controller_path=args.controller,
+            scenario=scenario,
+            config=cfg,
+            run_dir=run_dir,
+            duration_s=args.duration,
+            arm=args.arm,
+            viewer=viewer,
+            gcs_url=args.gcs,
+        )
+    if args.json:
+        print(json.dumps(summary.to_json()))
+    else:
+        print(f"trms-hil serve: {summary.cycles} cycles, {summary.sim_s:.2f} s, final state "
+              f"{summary.final_state}, exit: {summary.exit_reason}; run directory {summary.run_dir}")  # fmt: skip
+    return 0

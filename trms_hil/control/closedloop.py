@@ -21,13 +21,13 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from sim.errors import ConfigError
 from sim.model import BatchPlant, Plant, TRMSParams, trim
 from sim.scenario import Scenario
 from sim.sensors import Measurement, SensorModel
 from trms_hil.control.artifact import ControllerArtifact, closed_loop_matrices
 from trms_hil.control.controller import Controller
 from trms_hil.control.statespace import antiwindup_gain
+from trms_hil.core.errors import ConfigError
 
 __all__ = [
     "BatchResult",

@@ -36,9 +36,10 @@ inversion bounded as the tracking divisor approaches zero): every division by a 
 which is odd, C¹ at ``|d| = ε``, passes through zero at ``d = 0`` (no command through a
 channel that has lost authority) and is bounded by ``1.09/ε``. The equivalent scaling
 factor ``σ = d·inv(d)`` is 1 away from the singularity (so the inversion is exact there)
-and falls smoothly to 0. ``ε = guard_fraction·b`` (default 0.25): on the TRMS ``M1' >= b1``,
-so the guard engages only when ``|g| < 0.25``, i.e. ``kgy·cos θ·φ̇ > 0.75`` (φ̇ > 15 rad/s),
-or when a thrust-map slope is near zero (``b`` ≈ 0 in a perturbed or identified model).
+and falls smoothly to 0. ``ε = guard_fraction·(b + a)`` (default 0.25; ``b + a`` is the
+thrust-map slope at ``|τ| = 0.5``): on the nominal TRMS ``M1' >= b1``, so the guard engages
+only when ``|g| < 0.29``, i.e. ``kgy·cos θ·φ̇ > 0.71`` (φ̇ > 14 rad/s), or when a thrust-map
+slope is near zero (``b`` ≈ 0, the paper's ``τ²`` map, at τ ≈ 0).
 
 The saturated voltages map back to the virtual input the plant actually received with the
 forward map :meth:`NDI.realized_v` (no division), which the anti-windup uses.
@@ -176,7 +177,7 @@ class NDI:
     params : TRMSParams
         Nominal parameters (the model the controller was designed with).
     guard_fraction : float
-        Guard threshold as a fraction of the linear thrust slope ``b`` (> 0).
+        Guard threshold as a fraction of the thrust-map slope ``b + a`` (> 0).
     """
 
     def __init__(self, params: TRMSParams | None = None, guard_fraction: float = 0.25) -> None:
@@ -185,8 +186,8 @@ class NDI:
         p = params if params is not None else TRMSParams()
         self.params = p
         self.guard_fraction = guard_fraction
-        self.eps1 = guard_fraction * p.b1
-        self.eps2 = guard_fraction * p.b2
+        self.eps1 = guard_fraction * (p.b1 + p.a1)  # slope of the thrust map at |tau| = 0.5
+        self.eps2 = guard_fraction * (p.b2 + p.a2)
         self.kR = p.kc * p.reaction_gain
         self._lag1 = math.exp(-p.T10 / p.T11)  # per second; raised to Ts in predict_rotors
         self._lag2 = math.exp(-p.T20 / p.T21)
@@ -243,9 +244,11 @@ class NDI:
         tau2_dot = (eta2_dot + self.kR * dm1 * tau1_dot) * i2
         u1 = (p.T11 * tau1_dot + p.T10 * t1) / p.k1
         u2 = (p.T21 * tau2_dot + p.T20 * t2) / p.k2
-        s1 = d1 * i1
-        s2 = dm2 * i2
-        return NDIOutput(u1, u2, s1, s2, s1 != 1.0 or s2 != 1.0)
+        g1 = not (d1 >= self.eps1 or d1 <= -self.eps1)
+        g2 = not (dm2 >= self.eps2 or dm2 <= -self.eps2)
+        s1 = d1 * i1 if g1 else 1.0
+        s2 = dm2 * i2 if g2 else 1.0
+        return NDIOutput(u1, u2, s1, s2, g1 or g2)
 
     def realized_v(
         self, th: float, thd: float, phd: float, t1: float, t2: float, u1: float, u2: float

@@ -163,3 +163,48 @@ def test_recorder_parameter_validation():
         Recorder(LOOP_SCHEMA, [], flush_period_s=0.5, start=False)
     with pytest.raises(ValueError):
         Recorder(LOOP_SCHEMA, [], capacity=0, start=False)
+
+
+def test_out_of_range_integers_are_bad_rows_not_a_dead_writer():
+    sink = ListSink()
+    rec = Recorder(LOOP_SCHEMA, [sink], start=False)
+    rec.record(LOOP_SCHEMA.make_row(t_s=0.0, state=300))  # int8 overflow
+    rec.record(LOOP_SCHEMA.make_row(t_s=1.0, sensor_seq=2**70))  # int64 overflow
+    rec.record(LOOP_SCHEMA.make_row(t_s=2.0, rx_bad=float("nan")))  # NaN in an int column
+    rec.record(LOOP_SCHEMA.make_row(t_s=3.0, state=1))
+    stats = rec.close()
+    assert stats.rows_bad == 3 and stats.rows_written == 1
+    np.testing.assert_array_equal(sink.column("t_s"), [3.0])
+
+
+def test_open_recorder_writes_archive_rrd_and_summary(tmp_path):
+    from trms_hil.telemetry.archive import SUMMARY_FILE, read_run, run_metadata
+    from trms_hil.telemetry.session import open_recorder
+
+    rec = open_recorder(tmp_path, metadata=run_metadata(seed=9), rerun=True, start=False)
+    for i in range(30):
+        rec.record(LOOP_SCHEMA.make_row(t_s=i * 0.01, sensor_seq=i))
+    rec.record((0.0,))  # a bad row shows up in the summary
+    stats = rec.close()
+    assert (tmp_path / "telemetry.rrd").stat().st_size > 0
+    assert (tmp_path / SUMMARY_FILE).exists()
+    run = read_run(tmp_path)
+    assert run.n_rows == 30 and run.metadata["seed"] == 9
+    assert run.recorder_stats is not None
+    assert run.recorder_stats["rows_written"] == stats.rows_written == 30
+    assert run.recorder_stats["rows_bad"] == 1
+
+
+def test_add_viewer_argument_parses_to_viewer_spec():
+    import argparse
+
+    from trms_hil.telemetry.rerun_sink import parse_viewer
+    from trms_hil.telemetry.session import add_viewer_argument
+
+    p = argparse.ArgumentParser()
+    add_viewer_argument(p)
+    assert parse_viewer(p.parse_args([]).viewer) is None
+    spec = parse_viewer(
+        p.parse_args(["--viewer", "connect", "rerun+http://127.0.0.1:1/proxy"]).viewer
+    )
+    assert spec is not None and spec.mode == "connect" and spec.url.endswith(":1/proxy")

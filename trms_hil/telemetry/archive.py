@@ -7,6 +7,8 @@ A run directory holds
                        versions, seed) as JSON in the schema metadata ``trms_hil.run``,
                        the column specs (units, descriptions) in ``trms_hil.schema``.
     events.arrows      Arrow IPC stream of the events (t_s, kind, text).
+    recorder.json      the recorder's final counters (rows written/dropped/bad, sink
+                       errors), written on a clean close only.
 
 Every batch is written and the file object flushed to the kernel at once, so a process
 killed by SIGKILL leaves every batch it handed over (the writer hands one over at least
@@ -37,6 +39,7 @@ from trms_hil.telemetry.schema import LOOP_SCHEMA, TelemetrySchema
 
 __all__ = [
     "EVENTS_FILE",
+    "SUMMARY_FILE",
     "TELEMETRY_FILE",
     "ArchiveError",
     "ArchiveSink",
@@ -47,6 +50,7 @@ __all__ = [
 
 TELEMETRY_FILE = "telemetry.arrows"
 EVENTS_FILE = "events.arrows"
+SUMMARY_FILE = "recorder.json"
 
 _IPC_CONTINUATION = b"\xff\xff\xff\xff"
 
@@ -221,6 +225,11 @@ class ArchiveSink:
         )
         self._events.write(batch)
 
+    def write_summary(self, stats: Any) -> None:
+        """Write the recorder's final counters to ``recorder.json`` (called by the recorder)."""
+        data = stats.to_json() if hasattr(stats, "to_json") else dict(stats)
+        (self.run_dir / SUMMARY_FILE).write_text(json.dumps(data, indent=1) + "\n")
+
     def close(self) -> None:
         """Write the end-of-stream markers and close both files (idempotent)."""
         try:
@@ -256,6 +265,10 @@ class Run:
     truncated : bool
         True if the file ended without an end-of-stream marker or inside a batch
         (a killed writer); the data are the complete batches before the cut.
+    notes : tuple of str
+        What the reader noticed (header cut short, unreadable events ...).
+    recorder_stats : dict or None
+        ``recorder.json`` (the recorder's final counters) if the run closed cleanly.
     """
 
     columns: dict[str, np.ndarray]
@@ -266,6 +279,7 @@ class Run:
     n_batches: int
     truncated: bool
     notes: tuple[str, ...] = field(default=())
+    recorder_stats: dict[str, Any] | None = None
 
     @property
     def n_rows(self) -> int:
@@ -399,6 +413,14 @@ def read_run(path: str | os.PathLike[str]) -> Run:
             columns = {name: table.column(name).to_numpy() for name in stream.schema.names}
         else:
             columns = {f.name: np.empty(0, dtype=f.type.to_pandas_dtype()) for f in stream.schema}
+    recorder_stats = None
+    summary = tel_path.with_name(SUMMARY_FILE)
+    if summary.exists():
+        try:
+            value = json.loads(summary.read_text())
+            recorder_stats = value if isinstance(value, dict) else None
+        except (ValueError, OSError, UnicodeDecodeError):
+            notes.append(f"{SUMMARY_FILE} unreadable")
     events: tuple[Event, ...] = ()
     if ev_path is not None and ev_path.exists():
         try:
@@ -423,6 +445,7 @@ def read_run(path: str | os.PathLike[str]) -> Run:
         n_batches=len(stream.batches),
         truncated=stream.truncated,
         notes=tuple(notes),
+        recorder_stats=recorder_stats,
     )
 
 

@@ -13,6 +13,7 @@ the queue, converts the batch to typed numpy columns and hands it to every sink:
 
     sink.write_batch(columns: dict[str, np.ndarray]) -> None
     sink.write_events(events: list[Event]) -> None
+    sink.write_summary(stats: RecorderStats) -> None     (optional, once, before close)
     sink.close() -> None
 
 A failing sink is counted (``sink_errors``) and the others keep receiving data; a sink
@@ -35,6 +36,7 @@ __all__ = ["Event", "Recorder", "RecorderStats", "Sink"]
 
 #: consecutive failures after which a sink is detached
 MAX_SINK_FAILURES = 5
+_CONVERSION_ERRORS = (ValueError, TypeError, OverflowError)
 
 
 @dataclass(frozen=True)
@@ -197,8 +199,10 @@ class Recorder:
     # ---------------------------------------------------------------- consumer side
     def _run(self) -> None:
         while not self._stop.wait(self._flush_period_s):
-            self.flush()
-        self.flush()
+            try:
+                self.flush()
+            except Exception as exc:  # the writer thread must survive anything
+                self._note_error("flush", exc)
 
     def flush(self) -> int:
         """Drain the queues now and hand everything to the sinks (not from the loop thread).
@@ -219,7 +223,7 @@ class Recorder:
             if batch:
                 try:
                     cols = self.schema.rows_to_columns(batch)
-                except (ValueError, TypeError):
+                except _CONVERSION_ERRORS:
                     cols = self._convert_row_by_row(batch)
                 k = len(next(iter(cols.values())))
                 if k:
@@ -236,7 +240,7 @@ class Recorder:
         for r in batch:
             try:
                 self.schema.rows_to_columns([r])
-            except (ValueError, TypeError):
+            except _CONVERSION_ERRORS:
                 self._bad += 1
             else:
                 good.append(r)
@@ -250,10 +254,13 @@ class Recorder:
                 getattr(sink, method)(payload)
             except Exception as exc:  # a broken sink must not stop the others
                 self._failures[i] += 1
-                self._sink_errors += 1
-                self._last_error = f"{type(sink).__name__}.{method}: " + " ".join(str(exc).split())
+                self._note_error(f"{type(sink).__name__}.{method}", exc)
             else:
                 self._failures[i] = 0
+
+    def _note_error(self, where: str, exc: BaseException) -> None:
+        self._sink_errors += 1
+        self._last_error = f"{where}: " + " ".join(str(exc).split())
 
     # ---------------------------------------------------------------- lifecycle
     def close(self) -> RecorderStats:
@@ -270,14 +277,20 @@ class Recorder:
         self._stop.set()
         if self._thread is not None:
             self._thread.join()
-        self.flush()
+        try:
+            self.flush()
+        except Exception as exc:
+            self._note_error("flush", exc)
         with self._drain_lock:
+            final = self.stats()
             for sink in self._sinks:
+                summary = getattr(sink, "write_summary", None)
                 try:
+                    if summary is not None:
+                        summary(final)
                     sink.close()
                 except Exception as exc:
-                    self._sink_errors += 1
-                    self._last_error = f"{type(sink).__name__}.close: " + " ".join(str(exc).split())
+                    self._note_error(f"{type(sink).__name__}.close", exc)
         return self.stats()
 
     def stats(self) -> RecorderStats:

@@ -14,7 +14,6 @@ the effect of NDI (:func:`coupling_peaks`, :func:`compare_ndi_coupling`).
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -481,7 +480,3 @@ def compare_ndi_coupling(
         diverged_with=out["ndi"][1],
         diverged_without=out["linear"][1],
     )
-
-
-def _finite(x: Sequence[float]) -> bool:
-    return all(math.isfinite(v) for v in x)

@@ -1,0 +1,126 @@
+"""Benchmark of the runtime control pieces: ``python tools/bench_control.py`` (JSON).
+
+Group "control" for ``tools/bench.py`` (``run() -> dict``). Measures (median of repeats,
+single BLAS thread):
+
+- ``ss_step_numpy_us`` / ``ss_step_plain_float_us``: one 14-state, 4-input, 2-output
+  state-space update, stacked-matrix numpy dot vs flattened plain-float loops;
+- ``controller_step_us``: a full :meth:`Controller.step` (8-state LQI servo + NDI +
+  saturation + anti-windup) and ``controller_step_14_us`` with a 14-state controller;
+- ``closed_loop_80s_s``: :func:`simulate` of the default scenario (8000 cycles, RK4 x4);
+- ``batch_16_plants_80s_s``: :func:`simulate_batch` over 16 perturbed plants;
+- the NDI coupling comparison on the default scenario (same LQI matrices with and
+  without NDI, and an LQI designed on the plain linearization without NDI) [rad].
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import statistics
+import sys
+import time
+from pathlib import Path
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+
+def _median_us(fn, number: int, repeat: int = 5) -> float:
+    times = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        for _ in range(number):
+            fn()
+        times.append((time.perf_counter() - t0) / number)
+    return statistics.median(times) * 1e6
+
+
+def run() -> dict:
+    """Run the benchmarks and return a flat dict of figures."""
+    import numpy as np
+
+    from sim.model import TRMSParams, trim
+    from sim.scenario import load_scenario
+    from sim.sensors import Measurement
+    from trms_hil.control.closedloop import compare_ndi_coupling, simulate, simulate_batch
+    from trms_hil.control.controller import Controller
+    from trms_hil.control.lqi import lqi_artifact
+    from trms_hil.control.ndi import linear_design_model, ndi_design_model
+    from trms_hil.control.statespace import DiscreteStateSpace, spectral_radius
+
+    out: dict = {}
+    rng = np.random.default_rng(0)
+    n = 14
+    A = rng.standard_normal((n, n))
+    A *= 0.9 / spectral_radius(A)
+    B = rng.standard_normal((n, 4))
+    C = rng.standard_normal((2, n))
+    D = rng.standard_normal((2, 4))
+    ss = DiscreteStateSpace(A, B, C, D)
+    x = np.zeros(n)
+    e = np.ones(4)
+    out["ss_step_numpy_us"] = round(_median_us(lambda: ss.step(x, e), 20000), 3)
+    M = np.block([[A, B], [C, D]]).tolist()
+    xl = [0.0] * n
+    el = [1.0] * 4
+
+    def plain() -> list[float]:
+        z = xl + el
+        res = []
+        for row in M:
+            s = 0.0
+            for a, b in zip(row, z):
+                s += a * b
+            res.append(s)
+        return res
+
+    out["ss_step_plain_float_us"] = round(_median_us(plain, 5000), 3)
+
+    p = TRMSParams()
+    art = lqi_artifact(ndi_design_model(p), 0.01)
+    ctl = Controller(art, p)
+    tr = trim(p, 0.1)
+    xs = tr.x0
+    meas = Measurement(float(xs[0]), 0.0, 0.01, 0.02, float(xs[4]) * p.omega1_per_tau, 0.0)
+    state = ctl.initial_state(meas, (0.1, 0.0))
+    ref = (0.15, 0.1)
+    out["controller_step_us"] = round(_median_us(lambda: ctl.step(state, meas, ref), 20000), 3)
+    art14 = art.replace(A=A * 0.5, B=B * 0.01, C=C * 0.01, D=D * 0.0, design_plant=art.design_plant)
+    ctl14 = Controller(art14, p)
+    s14 = ctl14.initial_state(meas, (0.1, 0.0))
+    out["controller_step_14_us"] = round(_median_us(lambda: ctl14.step(s14, meas, ref), 20000), 3)
+
+    sc = load_scenario("default")
+    t0 = time.perf_counter()
+    simulate(Controller(art, p), sc)
+    out["closed_loop_80s_s"] = round(time.perf_counter() - t0, 3)
+    plants = [p.perturbed(np.random.default_rng(i), 0.1) for i in range(16)]
+    t0 = time.perf_counter()
+    simulate_batch(art, sc, plants)
+    out["batch_16_plants_80s_s"] = round(time.perf_counter() - t0, 3)
+
+    cmp = compare_ndi_coupling(art, sc, p)
+    out["coupling_ndi_pitch_during_yaw_rad"] = round(cmp.with_ndi.pitch_during_yaw_rad, 5)
+    out["coupling_ndi_yaw_during_pitch_rad"] = round(cmp.with_ndi.yaw_during_pitch_rad, 5)
+    out["coupling_same_K_no_ndi_pitch_during_yaw_rad"] = round(
+        cmp.without_ndi.pitch_during_yaw_rad, 5
+    )
+    out["coupling_same_K_no_ndi_yaw_during_pitch_rad"] = round(
+        cmp.without_ndi.yaw_during_pitch_rad, 5
+    )
+    lin_art = lqi_artifact(linear_design_model(p), 0.01, structure="linear")
+    from trms_hil.control.closedloop import coupling_peaks
+
+    res = simulate(Controller(lin_art, p), sc)
+    cl = coupling_peaks(res.t_s, res.ref, res.y_true)
+    out["coupling_linear_design_no_ndi_pitch_during_yaw_rad"] = round(cl.pitch_during_yaw_rad, 5)
+    out["coupling_linear_design_no_ndi_yaw_during_pitch_rad"] = round(cl.yaw_during_pitch_rad, 5)
+    return out
+
+
+if __name__ == "__main__":
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(1):
+        print(json.dumps({"group": "control", **run()}))

@@ -47,7 +47,12 @@ class InprocLink(Link):
         if isinstance(frame, ActuatorFrame):
             cur = self._current
             if cur is None or frame.sensor_seq_echo != cur.seq:
+                # the host missed the current sample: send it again (the rig process
+                # does the same after its resend timeout)
                 core.stats.stale_actuator_frames += 1
+                if cur is not None:
+                    core.stats.resent_frames += 1
+                    self._queue.append(cur)
                 return
             core.on_actuator(frame, self.t_s)
             nxt = None

@@ -144,6 +144,7 @@ class ServiceLoop:
     def request_arm(self) -> None:
         """Ask the rig to arm; the loop re-sends until the rig confirms."""
         self._arm_requested = True
+        self._arm_sent_at = -math.inf
         self._disarm_requested = False
 
     def request_disarm(self) -> None:

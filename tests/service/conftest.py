@@ -1,0 +1,47 @@
+"""Fixtures of the service tests: a controller artifact and short scenarios."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from trms_hil.control.artifact import save_artifact
+from trms_hil.control.lqi import lqi_artifact
+from trms_hil.control.ndi import ndi_design_model
+
+SHIPPED_MOI = Path(__file__).resolve().parents[2] / "trms_hil" / "controllers" / "moi.json"
+
+
+@pytest.fixture(scope="session")
+def servo_artifact(tmp_path_factory) -> Path:
+    """A stabilizing servo for the loop tests (the reference LQI servo of
+    trms_hil.control.lqi on the NDI design model, discretized at 10 ms): the loop tests
+    check the service's behaviour, not the MOI design."""
+    path = tmp_path_factory.mktemp("ctrl") / "servo.json"
+    save_artifact(lqi_artifact(ndi_design_model(), 0.01), path)
+    return path
+
+
+@pytest.fixture(scope="session")
+def short_scenario(tmp_path_factory) -> Path:
+    """8 s: a pitch step at 1 s and a yaw step at 4 s (lockstep runs take ~0.5 s)."""
+    path = tmp_path_factory.mktemp("sc") / "short.toml"
+    path.write_text(
+        """
+[scenario]
+name = "short"
+duration_s = 8.0
+rate_hz = 100.0
+seed = 5
+[reference.pitch]
+times_s = [1.0]
+values_rad = [0.2]
+[reference.yaw]
+times_s = [4.0]
+values_rad = [0.4]
+[sensors]
+noise_std_rad = [0.0003, 0.0003]
+"""
+    )
+    return path

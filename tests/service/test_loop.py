@@ -1,0 +1,182 @@
+"""The service loop and its state machine, driven cycle by cycle with time passed in
+(the in-process rig core answers every actuator frame; no sockets, no sleeps)."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import pytest
+
+from firmware_iface.frames import SensorFrame, StatusFlags
+from sim.scenario import load_scenario
+from trms_hil.links.inproc import InprocLink
+from trms_hil.runtime.loop import LoopConfig, ServiceLoop
+from trms_hil.runtime.session import build_controller
+from trms_hil.runtime.service import ServiceConfig
+from trms_hil.runtime.state import FailsafeReason, State
+
+
+class ListRecorder:
+    """A real in-memory recorder (rows and events kept in lists)."""
+
+    def __init__(self):
+        self.rows = []
+        self.events = []
+
+    def record(self, row):
+        self.rows.append(row)
+        return True
+
+    def record_event(self, t_s, kind, text=""):
+        self.events.append((t_s, kind, text))
+        return True
+
+
+def make_loop(servo_artifact, scenario="default"):
+    sc = load_scenario(scenario)
+    link = InprocLink(sc)
+    ctrl, _ = build_controller(servo_artifact, ServiceConfig())
+    rec = ListRecorder()
+    loop = ServiceLoop(link, ctrl, sc.reference_at, LoopConfig(period_s=0.01), rec)
+    return loop, link, rec
+
+
+def step(loop, link, t, frames=None):
+    loop.ingest(link.recv(0.0) if frames is None else frames)
+    return loop.cycle(t)
+
+
+def test_disarmed_commands_are_zero_and_arming_needs_the_rig(servo_artifact):
+    loop, link, _ = make_loop(servo_artifact)
+    f = step(loop, link, 0.0)
+    assert loop.state == State.DISARMED
+    assert (f.u1_v, f.u2_v) == (0.0, 0.0)
+    loop.request_arm()
+    step(loop, link, 0.01)  # sends the arm command; the rig acks, its next frame says ARMED
+    assert loop.state == State.DISARMED
+    step(loop, link, 0.02)
+    assert loop.state == State.RUNNING
+    assert [(a.name, b.name) for _, a, b, _ in loop.sm.transitions] == [
+        ("DISARMED", "ARMED"),
+        ("ARMED", "RUNNING"),
+    ]
+
+
+def test_runs_the_scenario_and_tracks(servo_artifact):
+    loop, link, rec = make_loop(servo_artifact)
+    loop.request_arm()
+    for k in range(1000):  # 10 s: the pitch step at 2 s
+        step(loop, link, k * 0.01)
+    assert loop.state == State.RUNNING
+    row = rec.rows[-1]
+    assert row[1] == 0.2 and abs(row[3] - 0.2) < 0.02  # ref_pitch, pitch
+    assert loop.counters.stale_frames == 0
+
+
+def test_bumpless_start_at_rest(servo_artifact):
+    loop, link, rec = make_loop(servo_artifact)
+    loop.request_arm()
+    for k in range(4):
+        step(loop, link, k * 0.01)
+    first_running = next(r for r in rec.rows if r[18] == State.RUNNING)
+    assert abs(first_running[11]) < 0.05 and abs(first_running[12]) < 0.05  # u1, u2 near 0
+
+
+def run_until_running(loop, link):
+    loop.request_arm()
+    for k in range(3):
+        step(loop, link, k * 0.01)
+    assert loop.state == State.RUNNING
+    return 0.03
+
+
+def test_sensor_timeout_latches_failsafe_and_safe_command_every_period(servo_artifact):
+    loop, link, rec = make_loop(servo_artifact)
+    t = run_until_running(loop, link)
+    for _ in range(30):  # the pitch step gives non-zero commands
+        f = step(loop, link, t)
+        t += 0.01
+    link.recv(0.0)  # the rig's answer is lost from now on
+    outs = []
+    for k in range(5):
+        outs.append((loop.state, step(loop, link, t, frames=[])))
+        t += 0.01
+    # periods 1, 2 without a frame: still running; the 3rd (default timeout) trips
+    assert [s for s, _ in outs[:3]] == [State.RUNNING] * 3
+    assert loop.state == State.FAILSAFE
+    assert loop.sm.reason == FailsafeReason.SENSOR_TIMEOUT
+    assert all((f.u1_v, f.u2_v) == (0.0, 0.0) for _, f in outs[2:])
+    # frames resume: FAILSAFE stays latched, the safe command keeps going out
+    for _ in range(10):
+        f = step(loop, link, t)
+        t += 0.01
+        assert (f.u1_v, f.u2_v) == (0.0, 0.0)
+    assert loop.state == State.FAILSAFE
+    assert rec.events[-1][1] == "state" and "FAILSAFE" in rec.events[-1][2]
+    # re-arm needs a disarm first
+    loop.request_arm()
+    step(loop, link, t)
+    assert loop.state == State.FAILSAFE
+    loop.request_disarm()
+    step(loop, link, t + 0.01)
+    assert loop.state == State.DISARMED
+    loop.request_arm()
+    for k in range(3):
+        step(loop, link, t + 0.02 + k * 0.01)
+    assert loop.state == State.RUNNING
+
+
+def _frame(seq, **kw):
+    base = dict(seq=seq, rig_time_us=seq * 10_000, pitch_rad=0.0, yaw_rad=0.0,
+                pitch_rate_rad_s=0.0, yaw_rate_rad_s=0.0, main_rotor_rad_s=0.0,
+                tail_rotor_rad_s=0.0, status=StatusFlags.ARMED)  # fmt: skip
+    base.update(kw)
+    return SensorFrame(**base)
+
+
+@pytest.mark.parametrize(
+    ("kw", "reason"),
+    [
+        ({"pitch_rad": math.nan}, FailsafeReason.NON_FINITE),
+        ({"pitch_rad": 1.2}, FailsafeReason.ANGLE_LIMIT),
+        ({"yaw_rate_rad_s": 30.0}, FailsafeReason.OUT_OF_RANGE),
+        ({"status": StatusFlags.ARMED | StatusFlags.FAULT}, FailsafeReason.RIG_FAULT),
+        ({"status": StatusFlags.ARMED | StatusFlags.MOTOR_CUT_TIMEOUT}, FailsafeReason.MOTOR_CUT),
+        ({"status": StatusFlags.NONE}, FailsafeReason.RIG_FAULT),
+    ],
+)
+def test_bad_measurements_trip_failsafe(servo_artifact, kw, reason):
+    loop, link, _ = make_loop(servo_artifact)
+    run_until_running(loop, link)
+    seq = loop.last_sensor.seq + 1
+    f = step(loop, link, 0.04, frames=[_frame(seq, **kw)])
+    assert loop.state == State.FAILSAFE
+    assert loop.sm.reason == reason
+    assert (f.u1_v, f.u2_v) == (0.0, 0.0)
+
+
+def test_stale_and_duplicate_frames_are_counted_and_dropped(servo_artifact):
+    loop, link, _ = make_loop(servo_artifact)
+    run_until_running(loop, link)
+    last = loop.last_sensor
+    step(loop, link, 0.04, frames=[last, dataclasses.replace(last, seq=last.seq - 1)])
+    assert loop.counters.stale_frames == 2
+    assert loop.last_sensor is last
+
+
+def test_lockstep_rig_time_jump_counts_as_missed_periods(servo_artifact):
+    loop, link, _ = make_loop(servo_artifact)
+    run_until_running(loop, link)
+    last = loop.last_sensor
+    jump = dataclasses.replace(last, seq=last.seq + 1, rig_time_us=last.rig_time_us + 50_000)
+    step(loop, link, 0.09, frames=[jump])  # 4 samples missing > 3-period timeout
+    assert loop.sm.reason == FailsafeReason.SENSOR_TIMEOUT
+
+
+def test_controller_never_sees_more_than_the_saturation(servo_artifact):
+    loop, link, rec = make_loop(servo_artifact)
+    loop.request_arm()
+    for k in range(400):
+        step(loop, link, k * 0.01)
+    assert max(max(abs(r[11]), abs(r[12])) for r in rec.rows) <= 2.5

@@ -1,0 +1,83 @@
+"""``trms-hil design --spec FILE --out FILE [--workers N] [--json]``: MOI design from a spec.
+
+Runs the spec's search (or, with ``--no-search``, designs at the spec's ``[optimum]`` /
+start values), prints every inequality with its bound, the achieved value and whether it
+binds (stderr, rich), and writes the controller artifact.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--spec", required=True, help="MOI spec (TOML)")
+    parser.add_argument("--out", required=True, help="controller artifact to write (JSON)")
+    parser.add_argument(
+        "--workers", type=int, default=None, help="parallel processes (default: the spec's)"
+    )
+    parser.add_argument(
+        "--max-evaluations", type=int, default=None, help="override the search budget"
+    )
+    parser.add_argument(
+        "--no-search", action="store_true", help="design at the spec's optimum/start point"
+    )
+    parser.add_argument("--json", action="store_true", help="print one JSON summary on stdout")
+    parser.add_argument("--quiet", action="store_true", help="no progress display")
+
+
+def run(args: argparse.Namespace) -> int:
+    from dataclasses import replace
+
+    from trms_hil.control.artifact import save_artifact
+    from trms_hil.core.errors import ConfigError
+    from trms_hil.design.moi import load_spec, print_report, run_moi
+
+    if args.workers is not None and args.workers < 1:
+        raise ConfigError("--workers must be >= 1")
+    spec = load_spec(args.spec)
+    if args.no_search:
+        spec = replace(spec, search=replace(spec.search, method="none"))
+    progress = None
+    prog_ctx = None
+    if not args.quiet and sys.stderr.isatty():
+        from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+        prog_ctx = Progress(
+            TextColumn("MOI"),
+            BarColumn(),
+            TextColumn("{task.completed}/{task.total} evaluations"),
+            TextColumn("best worst-ratio {task.fields[best]}"),
+            TimeElapsedColumn(),
+            transient=True,
+        )
+        task = prog_ctx.add_task("moi", total=spec.search.max_evaluations, best="-")
+
+        def progress(done: int, total: int, best: float) -> None:
+            prog_ctx.update(task, completed=done, total=total, best=f"{best:.3f}")
+
+        prog_ctx.start()
+    elif not args.quiet:
+
+        def progress(done: int, total: int, best: float) -> None:
+            print(f"MOI: {done}/{total} evaluations, best worst-ratio {best:.3f}", file=sys.stderr)
+
+    try:
+        res = run_moi(
+            spec, workers=args.workers, progress=progress, max_evaluations=args.max_evaluations
+        )
+    finally:
+        if prog_ctx is not None:
+            prog_ctx.stop()
+    save_artifact(res.artifact, args.out)
+    if not args.quiet:
+        print_report(res)
+    if args.json:
+        out = res.summary()
+        out["out"] = str(args.out)
+        out["gamma"] = res.artifact.gamma
+        out["kind"] = res.artifact.kind
+        print(json.dumps(out, allow_nan=False))
+    return 0

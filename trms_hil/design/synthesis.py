@@ -1,0 +1,467 @@
+"""Continuous H∞ output-feedback synthesis: own γ iteration, slycot controller formulas,
+independent verification.
+
+γ feasibility is decided by the Glover-Doyle (1988) conditions, evaluated here with numpy
+(two Hamiltonian Riccati equations by ordered Schur form and the coupling condition
+ρ(XY) < γ²); the bisection runs on log γ between bounds to a relative tolerance. The
+controller at the final γ comes from slycot's ``sb10fd`` (which itself does not check the
+coupling condition: it returns a destabilizing controller below γ_opt, so it is no
+feasibility test on its own). Every controller is then verified independently: the
+closed-loop poles must be stable and the closed-loop H∞ norm, recomputed by slycot's
+``ab13dd`` (Bruinsma-Steinbuch), must lie between the infeasible and the feasible end of
+the bracket. BLAS is limited to one thread (OpenBLAS threading makes a 14-state synthesis
+~100x slower on small matrices).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.linalg as sla
+from scipy.linalg import lapack
+from threadpoolctl import threadpool_limits
+
+from trms_hil.core.errors import TrmsError
+from trms_hil.design.lti import StateSpace, feedback_lft
+
+__all__ = [
+    "HinfResult",
+    "SynthesisError",
+    "Verification",
+    "gamma_feasible",
+    "hinf_synthesize",
+    "verify_controller",
+]
+
+# slycot sb10fd / sb10ad info codes -> what went wrong, in the designer's terms
+_SB10_INFO = {
+    1: "P12 = [A-jwI, B2; C1, D12] loses column rank on the imaginary axis "
+    "(an error weight or plant zero on the jw axis: check Wp/Wu)",
+    2: "P21 = [A-jwI, B1; C2, D21] loses row rank on the imaginary axis "
+    "(a noise/disturbance weight or plant zero on the jw axis: check Wn/Gd)",
+    3: "D12 is not of full column rank (Wu must be bi-proper: nonzero high-frequency gain)",
+    4: "D21 is not of full row rank (Wn must have a nonzero high-frequency gain)",
+    5: "the SVD of a D12/D21 or P12/P21 block did not converge",
+    6: "the X-Riccati equation has no stabilizing solution (gamma too small)",
+    7: "the Y-Riccati equation has no stabilizing solution (gamma too small)",
+    8: "the controller cannot be formed: Im2 + Tu*D11HAT*Ty*D22 is singular",
+}
+
+
+class SynthesisError(TrmsError):
+    """H∞ synthesis failed; the message says why in terms of the weights."""
+
+
+@dataclass(frozen=True)
+class Verification:
+    """Independent check of a synthesized controller.
+
+    Attributes
+    ----------
+    stable : bool
+        All closed-loop poles strictly in the left half plane.
+    max_pole_real : float
+        Largest real part of the closed-loop poles.
+    norm : float
+        Closed-loop H∞ norm recomputed from Fl(P, K).
+    peak_w_rad_s : float
+        Frequency of that peak.
+    gamma : float
+        The γ the synthesis reported.
+    ok : bool
+        stable and ``gamma_lower·(1-rtol) <= norm <= gamma·(1+rtol)``.
+    """
+
+    stable: bool
+    max_pole_real: float
+    norm: float
+    peak_w_rad_s: float
+    gamma: float
+    ok: bool
+
+
+@dataclass(frozen=True)
+class HinfResult:
+    """Outcome of :func:`hinf_synthesize`.
+
+    Attributes
+    ----------
+    K : StateSpace
+        Controller from the measurements y to u (positive feedback, u = K y).
+    gamma : float
+        Feasible γ at which K was computed.
+    gamma_lower : float
+        Largest γ found infeasible (0 if none was tested).
+    iterations : int
+        Feasibility tests performed.
+    closed_loop : StateSpace
+        Fl(P, K) from w to z.
+    verification : Verification
+    rcond : tuple of float
+        slycot's reciprocal condition estimates at the final γ.
+    """
+
+    K: StateSpace
+    gamma: float
+    gamma_lower: float
+    iterations: int
+    closed_loop: StateSpace
+    verification: Verification
+    rcond: tuple[float, ...] = field(default=())
+
+
+def _ric(H: np.ndarray) -> np.ndarray | None:
+    """Stabilizing solution X of the Riccati equation of Hamiltonian H, or None.
+
+    None when H has eigenvalues on (or numerically at) the imaginary axis, when the
+    stable invariant subspace is not a graph (U11 singular) or the result is not finite.
+    """
+    n = H.shape[0] // 2
+    try:
+        T, wr, _wi, U, info = _gees(H)
+    except (np.linalg.LinAlgError, ValueError):
+        return None
+    if info != 0:
+        return None
+    scale = max(1.0, float(np.max(np.abs(H))))
+    if np.min(np.abs(wr)) < 1e-10 * scale:
+        return None
+    sel = wr < 0
+    if int(np.count_nonzero(sel)) != n:
+        return None
+    T, U, info = _trsen(sel, T, U)
+    if info != 0:
+        return None
+    U11, U21 = U[:n, :n], U[n:, :n]
+    try:
+        lu = sla.lu_factor(U11, check_finite=False)
+    except (np.linalg.LinAlgError, ValueError):
+        return None
+    if np.min(np.abs(np.diag(lu[0]))) < 1e-12 * max(1.0, float(np.max(np.abs(lu[0])))):
+        return None
+    X = sla.lu_solve(lu, U21.T, trans=1, check_finite=False).T  # U21 U11^-1
+    X = 0.5 * (X + X.T)
+    if not np.all(np.isfinite(X)):
+        return None
+    return X
+
+
+def _gees(H: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, int]:
+    """Real Schur form T = U' H U with eigenvalues (LAPACK dgees, unsorted)."""
+    res = lapack.dgees(_no_sort, H, compute_v=1, sort_t=0, overwrite_a=0)
+    T, _sdim, wr, wi, U = res[0], res[1], res[2], res[3], res[4]
+    return T, wr, wi, U, int(res[-1])
+
+
+def _no_sort(_re: float, _im: float) -> int:  # pragma: no cover - never called (sort_t=0)
+    return 0
+
+
+def _trsen(sel: np.ndarray, T: np.ndarray, U: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
+    """Reorder the Schur form so the selected eigenvalues lead (LAPACK dtrsen)."""
+    res = lapack.dtrsen(sel.astype(np.int32), T, U, job="N")
+    return res[0], res[1], int(res[-1])
+
+
+def _psd(X: np.ndarray) -> bool:
+    ev = np.linalg.eigvalsh(X)
+    return bool(ev[0] >= -1e-9 * max(1.0, float(np.max(np.abs(ev)))))
+
+
+@dataclass(frozen=True)
+class _Parts:
+    A: np.ndarray
+    B: np.ndarray
+    C: np.ndarray
+    B1: np.ndarray
+    C1: np.ndarray
+    D1dot: np.ndarray  # [D11 D12]
+    Ddot1: np.ndarray  # [D11; D21]
+    m1: int
+    p1: int
+
+
+def _parts(P: StateSpace, ny: int, nu: int) -> _Parts:
+    nw, nz = P.ninputs - nu, P.noutputs - ny
+    return _Parts(
+        A=P.A,
+        B=P.B,
+        C=P.C,
+        B1=P.B[:, :nw],
+        C1=P.C[:nz],
+        D1dot=P.D[:nz, :],
+        Ddot1=P.D[:, :nw],
+        m1=nw,
+        p1=nz,
+    )
+
+
+def gamma_feasible(P: StateSpace, ny: int, nu: int, gamma: float) -> bool:
+    """Glover-Doyle existence test of a γ-suboptimal controller (requires D11 = 0).
+
+    Conditions: the Hamiltonians H∞ and J∞ (built with R = D1•'D1• − diag(γ²I, 0) and
+    R̃ = D•1 D•1' − diag(γ²I, 0)) have stabilizing Riccati solutions X, Y >= 0 and
+    ρ(XY) < γ².
+    """
+    f = _coupling(P, ny, nu, gamma, None)
+    return f is not None and f < 0.0
+
+
+def _coupling(P: StateSpace, ny: int, nu: int, gamma: float, _p: _Parts | None) -> float | None:
+    """log(ρ(XY)/γ²) if X, Y >= 0 exist at γ, else None (feasible iff the value < 0)."""
+    p = _p if _p is not None else _parts(P, ny, nu)
+    A, B, C, B1, C1 = p.A, p.B, p.C, p.B1, p.C1
+    g2 = gamma * gamma
+    n = A.shape[0]
+    # X: H = [A 0; -C1'C1 -A'] - [B; -C1'D1.] R^-1 [D1.'C1  B']
+    R = p.D1dot.T @ p.D1dot
+    R[: p.m1, : p.m1] -= g2 * np.eye(p.m1)
+    try:
+        Ri = np.linalg.inv(R)
+    except np.linalg.LinAlgError:
+        return None
+    L = np.vstack([B, -C1.T @ p.D1dot])
+    Rr = np.hstack([p.D1dot.T @ C1, B.T])
+    H = np.block([[A, np.zeros((n, n))], [-C1.T @ C1, -A.T]]) - L @ Ri @ Rr
+    X = _ric(H)
+    if X is None or not _psd(X):
+        return None
+    Rt = p.Ddot1 @ p.Ddot1.T
+    Rt[: p.p1, : p.p1] -= g2 * np.eye(p.p1)
+    try:
+        Rti = np.linalg.inv(Rt)
+    except np.linalg.LinAlgError:
+        return None
+    Lt = np.vstack([C.T, -B1 @ p.Ddot1.T])
+    Rrt = np.hstack([p.Ddot1 @ B1.T, C])
+    J = np.block([[A.T, np.zeros((n, n))], [-B1 @ B1.T, -A]]) - Lt @ Rti @ Rrt
+    Y = _ric(J)
+    if Y is None or not _psd(Y):
+        return None
+    rho = float(np.max(np.abs(np.linalg.eigvals(X @ Y))))
+    return math.log(max(rho, 1e-300) / g2)
+
+
+def _sb10fd(P: StateSpace, ny: int, nu: int, gamma: float):
+    import slycot
+    from slycot.exceptions import SlycotError
+
+    n, m, p = P.nstates, P.ninputs, P.noutputs
+    try:
+        Ak, Bk, Ck, Dk, rcond = slycot.sb10fd(n, m, p, nu, ny, gamma, P.A, P.B, P.C, P.D)
+    except SlycotError as exc:
+        info = int(getattr(exc, "info", -1))
+        msg = _SB10_INFO.get(
+            info, f"slycot sb10fd failed (info={info}): {str(exc).splitlines()[0]}"
+        )
+        raise SynthesisError(f"H-infinity synthesis at gamma={gamma:.4g}: {msg}") from None
+    return StateSpace.make(Ak, Bk, Ck, Dk), tuple(float(x) for x in rcond)
+
+
+def _check_ranks(P: StateSpace, ny: int, nu: int) -> None:
+    nw, nz = P.ninputs - nu, P.noutputs - ny
+    D12 = P.D[:nz, nw:]
+    D21 = P.D[nz:, :nw]
+    if np.linalg.matrix_rank(D12) < nu:
+        raise SynthesisError(f"H-infinity synthesis: {_SB10_INFO[3]}")
+    if np.linalg.matrix_rank(D21) < ny:
+        raise SynthesisError(f"H-infinity synthesis: {_SB10_INFO[4]}")
+    for name, M in (("A", P.A), ("B", P.B), ("C", P.C), ("D", P.D)):
+        if not np.all(np.isfinite(M)):
+            raise SynthesisError(
+                f"H-infinity synthesis: generalized plant matrix {name} is not finite"
+            )
+
+
+def _balance(P: StateSpace) -> StateSpace:
+    """Diagonal similarity that balances A (I/O behaviour unchanged)."""
+    if P.nstates == 0:
+        return P
+    _, (scale, _perm) = sla.matrix_balance(P.A, permute=False, separate=True)
+    s = scale.astype(float)
+    return StateSpace(
+        P.A * (1.0 / s)[:, None] * s[None, :], P.B / s[:, None], P.C * s[None, :], P.D
+    )
+
+
+def verify_controller(
+    P: StateSpace,
+    K: StateSpace,
+    ny: int,
+    nu: int,
+    gamma: float,
+    gamma_lower: float = 0.0,
+    rtol: float = 1e-3,
+) -> tuple[Verification, StateSpace]:
+    """Close the loop and check stability and the H∞ norm against γ.
+
+    The norm is recomputed by slycot ``ab13dd`` (a separate routine from the synthesis);
+    ``trms_hil.design.lti.hinf_norm`` (numpy) is its cross-check in the tests.
+
+    Returns
+    -------
+    (Verification, StateSpace)
+        The check and the closed loop Fl(P, K).
+    """
+    import slycot
+
+    cl = feedback_lft(P, K, ny, nu)
+    poles = np.linalg.eigvals(cl.A)
+    mpr = float(np.max(poles.real))
+    stable = mpr < 0.0
+    if stable:
+        try:
+            norm, fpeak = slycot.ab13dd(
+                "C",
+                "I",
+                "N",
+                "D",
+                cl.nstates,
+                cl.ninputs,
+                cl.noutputs,
+                cl.A,
+                np.eye(cl.nstates),
+                cl.B,
+                cl.C,
+                cl.D,
+                tol=1e-6,
+            )
+            norm, fpeak = float(norm), float(fpeak)
+        except Exception:  # pragma: no cover - fall back to the numpy Hamiltonian iteration
+            from trms_hil.design.lti import hinf_norm
+
+            h = hinf_norm(cl)
+            norm, fpeak = h.norm, h.peak_w_rad_s
+    else:
+        norm, fpeak = math.inf, 0.0
+    ok = stable and norm <= gamma * (1.0 + rtol) and norm >= gamma_lower * (1.0 - rtol)
+    return Verification(stable, mpr, norm, fpeak, float(gamma), bool(ok)), cl
+
+
+def hinf_synthesize(
+    P: StateSpace,
+    ny: int,
+    nu: int,
+    gamma_min: float = 0.01,
+    gamma_max: float = 100.0,
+    rtol: float = 1e-3,
+    backoff: float = 0.0,
+    verify: bool = True,
+) -> HinfResult:
+    """γ-optimal (to ``rtol``) continuous H∞ controller for the partitioned plant ``P``.
+
+    Parameters
+    ----------
+    P : StateSpace
+        Generalized plant, inputs [w; u], outputs [z; y].
+    ny, nu : int
+        Number of measurements (last outputs) and controls (last inputs).
+    gamma_min, gamma_max : float
+        Bisection bounds; ``gamma_max`` must be feasible.
+    rtol : float
+        Relative tolerance of the bisection (``gamma_hi / gamma_lo - 1 <= rtol``).
+    backoff : float
+        Compute the controller at ``gamma·(1+backoff)`` (a central controller exactly at
+        γ_opt is ill-conditioned, with very fast poles); 0 for none.
+    verify : bool
+        Verify the controller (raise SynthesisError if the check fails).
+
+    Returns
+    -------
+    HinfResult
+
+    Raises
+    ------
+    SynthesisError
+        Rank conditions violated, ``gamma_max`` infeasible, slycot failure or failed
+        verification; the message names the cause.
+    """
+    if not (0 < gamma_min < gamma_max) or not math.isfinite(gamma_max):
+        raise SynthesisError(
+            f"H-infinity synthesis: need 0 < gamma_min < gamma_max (got {gamma_min}, {gamma_max})"
+        )
+    with threadpool_limits(1):
+        _check_ranks(P, ny, nu)
+        Pb = P
+        nw, nz = P.ninputs - nu, P.noutputs - ny
+        d11_zero = not np.any(P.D[:nz, :nw])
+        parts = _parts(Pb, ny, nu)
+        its = 0
+
+        def test(g: float) -> float | None:
+            """Coupling value (< 0 feasible) or None when X or Y does not exist."""
+            nonlocal its
+            its += 1
+            if d11_zero:
+                return _coupling(Pb, ny, nu, g, parts)
+            # D11 != 0 (e.g. mixed sensitivity): slycot's formulas plus closed-loop check.
+            try:
+                K, _ = _sb10fd(Pb, ny, nu, g)
+            except SynthesisError:
+                return None
+            v, _ = verify_controller(Pb, K, ny, nu, g, 0.0, rtol=1e-6)
+            return -1.0 if v.ok else None
+
+        f_hi = test(gamma_max)
+        if f_hi is None or f_hi >= 0.0:
+            raise SynthesisError(
+                f"H-infinity synthesis: no stabilizing controller achieves gamma <= {gamma_max:g} "
+                "(the weights ask for more than the plant can do: lower Wp bandwidth, raise A, "
+                "or lower Wu/Wn)"
+            )
+        lo, hi = gamma_min, gamma_max
+        lo_tested = 0.0
+        f_lo = test(gamma_min)
+        if f_lo is not None and f_lo < 0.0:
+            hi = gamma_min
+        else:
+            lo_tested = gamma_min
+            # Bisection on log γ; where the coupling value is defined at both ends, an
+            # Illinois (regula falsi) step on log ρ(XY)/γ² instead: same bracket
+            # guarantee, superlinear convergence.
+            side = 0
+            while hi / lo - 1.0 > rtol:
+                llo, lhi = math.log(lo), math.log(hi)
+                if f_lo is not None and f_hi is not None and d11_zero:
+                    lg = (llo * f_hi - lhi * f_lo) / (f_hi - f_lo)
+                    eps = 0.3 * math.log1p(rtol)
+                    lg = min(max(lg, llo + eps), lhi - eps)
+                else:
+                    lg = 0.5 * (llo + lhi)
+                g = math.exp(lg)
+                f = test(g)
+                if f is not None and f < 0.0:
+                    hi, f_hi = g, f
+                    if side == 1 and f_lo is not None:
+                        f_lo *= 0.5
+                    side = 1
+                else:
+                    lo = lo_tested = g
+                    f_lo = f
+                    if side == -1 and f_hi is not None:
+                        f_hi *= 0.5
+                    side = -1
+        g_use = hi * (1.0 + backoff)
+        K, rcond = _sb10fd(Pb, ny, nu, g_use)
+        if verify:
+            v, cl = verify_controller(P, K, ny, nu, g_use, lo_tested, rtol=max(rtol, 1e-6))
+            if not v.ok:
+                raise SynthesisError(
+                    "H-infinity synthesis: verification failed "
+                    f"(stable={v.stable}, max pole real={v.max_pole_real:.3g}, "
+                    f"closed-loop norm {v.norm:.6g} vs gamma in [{lo_tested:.6g}, {g_use:.6g}])"
+                )
+        else:
+            cl = feedback_lft(P, K, ny, nu)
+            v = Verification(True, float("nan"), float("nan"), float("nan"), g_use, True)
+    return HinfResult(
+        K=K,
+        gamma=g_use,
+        gamma_lower=lo_tested,
+        iterations=its,
+        closed_loop=cl,
+        verification=v,
+        rcond=rcond,
+    )

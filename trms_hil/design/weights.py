@@ -1,0 +1,281 @@
+"""Weighting functions of the 2-DOF H∞ model-matching design (the paper's Eqs. 29-38).
+
+Every weight is a frozen dataclass with documented parameters and a ``to_ss()`` returning a
+:class:`~trms_hil.design.lti.StateSpace`; a :class:`WeightSet` holds one per axis (pitch,
+yaw) and the configurable disturbance model Gd. Validation raises ConfigError with the
+offending field named.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+
+from trms_hil.core.errors import ConfigError
+from trms_hil.design.lti import StateSpace
+
+__all__ = [
+    "ControlWeight",
+    "DisturbanceModel",
+    "NoiseWeight",
+    "PerformanceWeight",
+    "ReferenceModel",
+    "WeightSet",
+    "diag_ss",
+]
+
+
+def _pos(name: str, value: float, *, allow_zero: bool = False) -> None:
+    if not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise ConfigError(f"weight field '{name}': not a finite number ({value!r})")
+    if value < 0 or (value == 0 and not allow_zero):
+        raise ConfigError(
+            f"weight field '{name}': must be {'>= 0' if allow_zero else '> 0'} (got {value})"
+        )
+
+
+@dataclass(frozen=True)
+class PerformanceWeight:
+    """Tracking-error weight ``Wp(s) = ((s/Ms^(1/k) + wb) / (s + wb·A^(1/k)))^k``.
+
+    Parameters
+    ----------
+    Ms : float
+        High-frequency gain bound is 1/Ms: the peak of the weighted error allowed above
+        the bandwidth (typ. 1.5-2).
+    wb_rad_s : float
+        Desired closed-loop bandwidth (rad/s).
+    A : float
+        Allowed steady-state error (Wp(0) = 1/A; typ. 1e-3 .. 1e-2).
+    order : int
+        k >= 1; higher orders give a steeper slope around ``wb``.
+    """
+
+    Ms: float = 2.0
+    wb_rad_s: float = 1.0
+    A: float = 1e-3
+    order: int = 1
+
+    def __post_init__(self) -> None:
+        _pos("Ms", self.Ms)
+        _pos("wb_rad_s", self.wb_rad_s)
+        _pos("A", self.A)
+        if not isinstance(self.order, int) or not 1 <= self.order <= 4:
+            raise ConfigError(f"weight field 'order': must be an integer 1..4 (got {self.order!r})")
+        if self.A * self.Ms >= 1.0:
+            raise ConfigError("weight fields 'A', 'Ms': need A·Ms < 1 (a low-pass weight)")
+
+    def to_ss(self) -> StateSpace:
+        k = self.order
+        ms, a = self.Ms ** (1.0 / k), self.A ** (1.0 / k)
+        # one section: (s/ms + wb)/(s + wb a) = 1/ms + (wb - wb a/ms)/(s + wb a)
+        p = self.wb_rad_s * a
+        sec = StateSpace.make([[-p]], [[1.0]], [[self.wb_rad_s - p / ms]], [[1.0 / ms]])
+        out = sec
+        for _ in range(k - 1):
+            out = out.series(sec)
+        return out
+
+    def dc_gain(self) -> float:
+        return 1.0 / self.A
+
+
+@dataclass(frozen=True)
+class ControlWeight:
+    """Control-effort weight, bi-proper: constant or high-pass.
+
+    ``Wu(s) = (hf·s + lf·wc) / (s + wc)``: ``lf`` at DC, ``hf`` above ``wc``. With
+    ``wc_rad_s = 0`` (or ``lf == hf``) the weight is the constant ``hf``.
+
+    Parameters
+    ----------
+    hf : float
+        High-frequency gain (> 0: keeps D12 full rank).
+    lf : float
+        Low-frequency gain (>= 0).
+    wc_rad_s : float
+        Corner frequency (rad/s); 0 for a constant weight.
+    """
+
+    hf: float = 0.1
+    lf: float = 0.1
+    wc_rad_s: float = 0.0
+
+    def __post_init__(self) -> None:
+        _pos("hf", self.hf)
+        _pos("lf", self.lf, allow_zero=True)
+        _pos("wc_rad_s", self.wc_rad_s, allow_zero=True)
+
+    def to_ss(self) -> StateSpace:
+        if self.wc_rad_s == 0.0 or self.lf == self.hf:
+            return StateSpace.gain([[self.hf]])
+        wc = self.wc_rad_s
+        return StateSpace.make([[-wc]], [[1.0]], [[(self.lf - self.hf) * wc]], [[self.hf]])
+
+
+@dataclass(frozen=True)
+class NoiseWeight:
+    """Sensor-noise shaping filter ``Wn(s) = (hf·s + lf·wc) / (s + wc)`` (high-pass).
+
+    A constant Wn caps γ at Wp(0)·Wn(0) (integral action passes DC noise fully), so the
+    DC gain ``lf`` must stay below the performance weight's A for γ < 1.
+
+    Parameters
+    ----------
+    hf : float
+        High-frequency noise level (rad; > 0 keeps D21 full rank).
+    lf : float
+        DC noise level (rad).
+    wc_rad_s : float
+        Corner frequency (rad/s).
+    """
+
+    hf: float = 0.01
+    lf: float = 1e-5
+    wc_rad_s: float = 10.0
+
+    def __post_init__(self) -> None:
+        _pos("hf", self.hf)
+        _pos("lf", self.lf, allow_zero=True)
+        _pos("wc_rad_s", self.wc_rad_s, allow_zero=True)
+
+    def to_ss(self) -> StateSpace:
+        if self.wc_rad_s == 0.0 or self.lf == self.hf:
+            return StateSpace.gain([[self.hf]])
+        wc = self.wc_rad_s
+        return StateSpace.make([[-wc]], [[1.0]], [[(self.lf - self.hf) * wc]], [[self.hf]])
+
+
+@dataclass(frozen=True)
+class ReferenceModel:
+    """Desired closed-loop response M of one axis, unit DC gain.
+
+    ``order = 1``: ``1/(T s + 1)``; ``order = 2``: ``wn²/(s² + 2ζ wn s + wn²)`` with
+    ``wn = 1/T``. A critically damped second order (ζ = 1) settles (2 %) in about 5.8 T.
+
+    Parameters
+    ----------
+    T_s : float
+        Time constant (s).
+    order : int
+        1 or 2.
+    zeta : float
+        Damping ratio of the second-order model.
+    """
+
+    T_s: float = 0.4
+    order: int = 2
+    zeta: float = 1.0
+
+    def __post_init__(self) -> None:
+        _pos("T_s", self.T_s)
+        _pos("zeta", self.zeta)
+        if self.order not in (1, 2):
+            raise ConfigError(
+                f"weight field 'order': reference model order must be 1 or 2 (got {self.order!r})"
+            )
+
+    def to_ss(self) -> StateSpace:
+        if self.order == 1:
+            a = 1.0 / self.T_s
+            return StateSpace.make([[-a]], [[a]], [[1.0]], [[0.0]])
+        wn = 1.0 / self.T_s
+        return StateSpace.make(
+            [[0.0, 1.0], [-wn * wn, -2.0 * self.zeta * wn]],
+            [[0.0], [wn * wn]],
+            [[1.0, 0.0]],
+            [[0.0]],
+        )
+
+
+@dataclass(frozen=True)
+class DisturbanceModel:
+    """How the exogenous disturbance d enters: ``input`` (y = G(u + g·d)) or ``output``
+    (y = G u + g·d), with one gain per axis.
+
+    Parameters
+    ----------
+    kind : str
+        ``"input"`` or ``"output"``.
+    gain : tuple of float
+        Per-axis scaling of d (pitch, yaw).
+    """
+
+    kind: str = "input"
+    gain: tuple[float, float] = (1.0, 1.0)
+
+    def __post_init__(self) -> None:
+        if self.kind not in ("input", "output"):
+            raise ConfigError(
+                f"weight field 'Gd.kind': must be 'input' or 'output' (got {self.kind!r})"
+            )
+        if len(self.gain) != 2:
+            raise ConfigError("weight field 'Gd.gain': needs two values (pitch, yaw)")
+        for g in self.gain:
+            _pos("Gd.gain", float(g), allow_zero=True)
+
+
+def diag_ss(parts: list[StateSpace]) -> StateSpace:
+    """Block-diagonal combination of SISO (or MIMO) systems."""
+    out = parts[0]
+    for p in parts[1:]:
+        out = out.append(p)
+    return out
+
+
+@dataclass(frozen=True)
+class WeightSet:
+    """One weight of each kind per axis (index 0 pitch, 1 yaw) and the disturbance model."""
+
+    Wp: tuple[PerformanceWeight, PerformanceWeight] = (PerformanceWeight(), PerformanceWeight())
+    Wu: tuple[ControlWeight, ControlWeight] = (ControlWeight(), ControlWeight())
+    Wn: tuple[NoiseWeight, NoiseWeight] = (NoiseWeight(), NoiseWeight())
+    M: tuple[ReferenceModel, ReferenceModel] = (ReferenceModel(), ReferenceModel())
+    Gd: DisturbanceModel = field(default_factory=DisturbanceModel)
+
+    def ss(self) -> dict[str, StateSpace]:
+        """The diagonal 2x2 systems Wp, Wu, Wn and M."""
+        return {
+            "Wp": diag_ss([w.to_ss() for w in self.Wp]),
+            "Wu": diag_ss([w.to_ss() for w in self.Wu]),
+            "Wn": diag_ss([w.to_ss() for w in self.Wn]),
+            "M": diag_ss([w.to_ss() for w in self.M]),
+        }
+
+    def as_dict(self) -> dict[str, Any]:
+        """JSON-ready description (goes into the artifact)."""
+        return asdict(self)
+
+    @staticmethod
+    def from_dict(d: dict[str, Any]) -> WeightSet:
+        """Inverse of :meth:`as_dict` (also accepts a TOML table)."""
+        try:
+
+            def pair(key: str, cls: type) -> tuple[Any, Any]:
+                v = d.get(key)
+                if v is None:
+                    return (cls(), cls())
+                if isinstance(v, dict):
+                    v = [v, v]
+                if len(v) != 2:
+                    raise ConfigError(f"weights.{key}: need one table per axis (pitch, yaw)")
+                return (cls(**v[0]), cls(**v[1]))
+
+            gd = d.get("Gd", {})
+            return WeightSet(
+                Wp=pair("Wp", PerformanceWeight),
+                Wu=pair("Wu", ControlWeight),
+                Wn=pair("Wn", NoiseWeight),
+                M=pair("M", ReferenceModel),
+                Gd=DisturbanceModel(
+                    kind=gd.get("kind", "input"), gain=tuple(gd.get("gain", (1.0, 1.0)))
+                ),
+            )
+        except TypeError as exc:
+            raise ConfigError(f"weights: {exc}") from None
+
+    def gd_matrix(self) -> np.ndarray:
+        return np.diag(np.asarray(self.Gd.gain, dtype=float))

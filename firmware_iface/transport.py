@@ -250,8 +250,8 @@ class UdpInEndpoint(_SocketEndpoint):
 class UdpOutEndpoint(_SocketEndpoint):
     """``udpout``: a UDP socket connected to (host, port).
 
-    ICMP "port unreachable" (nobody listening yet) is counted in ``send_errors`` and never
-    raised.
+    ICMP "port unreachable" (nobody listening yet) is counted in ``peer_unreachable`` and
+    never raised.
     """
 
     def __init__(self, host: str, port: int) -> None:
@@ -264,12 +264,15 @@ class UdpOutEndpoint(_SocketEndpoint):
             raise TransportError(f"udpout {host}:{port}: cannot connect ({exc.strerror})") from None
         self._sock = sock
         self.send_errors = 0
+        self.peer_unreachable = 0
 
     def send(self, data: bytes) -> None:
         """Send one datagram."""
         try:
             self._s().send(data)
-        except (ConnectionRefusedError, OSError):
+        except ConnectionRefusedError:
+            self.peer_unreachable += 1
+        except OSError:
             self.send_errors += 1
 
     def recv(self, timeout_s: float | None) -> bytes:
@@ -278,7 +281,10 @@ class UdpOutEndpoint(_SocketEndpoint):
         self._set_timeout(sock, timeout_s)
         try:
             return sock.recv(_MAX_DATAGRAM)
-        except (TimeoutError, BlockingIOError, ConnectionRefusedError):
+        except (TimeoutError, BlockingIOError):
+            return b""
+        except ConnectionRefusedError:
+            self.peer_unreachable += 1
             return b""
 
 

@@ -62,6 +62,8 @@ _ROTOR_MAX = round(ROTOR_MAX_RAD_S * 2)
 _VOLT_MAX = round(VOLTAGE_MAX_V * 1e3)
 #: Incomplete sensor samples kept for reassembly before the oldest is dropped.
 MAX_PENDING = 4
+#: A pending sample this many sequence numbers older than a completed one is dropped.
+REORDER_WINDOW = 2
 
 
 def load_database() -> Any:
@@ -300,6 +302,10 @@ class CanCodec:
         if len(entry) < 3:
             return None
         del self._pending[key]
+        # parts of samples more than REORDER_WINDOW older than this one will never complete
+        for old in [k for k in self._pending if REORDER_WINDOW < ((key - k) & 0xFF) < 128]:
+            del self._pending[old]
+            c.incomplete += 1
         a = entry[ID_SENSOR_A]
         b = entry[ID_SENSOR_B]
         cc = entry[ID_SENSOR_C]

@@ -9,7 +9,15 @@ import time
 
 import pytest
 
-from firmware_iface.frames import AckResult, ActuatorFrame, ArmCommand, CommandAck, ModeFlags, SensorFrame, StatusFlags
+from firmware_iface.frames import (
+    AckResult,
+    ActuatorFrame,
+    ArmCommand,
+    CommandAck,
+    ModeFlags,
+    SensorFrame,
+    StatusFlags,
+)
 from sim.rig import RigConfig, RigCore, RigRunner, open_rig_wire
 from sim.scenario import load_scenario
 from trms_hil.core.errors import ConfigError, LinkError

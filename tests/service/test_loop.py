@@ -12,8 +12,8 @@ from firmware_iface.frames import SensorFrame, StatusFlags
 from sim.scenario import load_scenario
 from trms_hil.links.inproc import InprocLink
 from trms_hil.runtime.loop import LoopConfig, ServiceLoop
-from trms_hil.runtime.session import build_controller
 from trms_hil.runtime.service import ServiceConfig
+from trms_hil.runtime.session import build_controller
 from trms_hil.runtime.state import FailsafeReason, State
 
 

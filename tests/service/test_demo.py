@@ -1,0 +1,150 @@
+"""The demo end to end: virtual rig + service over each link, Table 5 from the archive;
+a ground-station client in another process; the rig cuts its motors when the service dies."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from trms_hil.telemetry.archive import read_run
+
+CLI = [sys.executable, "-m", "trms_hil"]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("link", ["mavlink", "can", "inproc"])
+def test_demo_over_each_link(tmp_path, link, servo_artifact, short_scenario):
+    out = tmp_path / "run"
+    proc = subprocess.run(
+        [*CLI, "demo", "--link", link, "--controller", str(servo_artifact), "--scenario",
+         str(short_scenario), "--out", str(out), "--json"],
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    res = json.loads(proc.stdout)
+    assert set(res) == {"run_dir", "metrics", "counters", "wall_s"}
+    assert set(res["metrics"]["pitch"]) >= {"rise_time_s", "settling_time_s", "overshoot_pct", "worst", "steps"}
+    for f in ("telemetry.arrows", "telemetry.rrd", "summary.json"):
+        assert (out / f).exists(), f
+    run = read_run(out)
+    assert run.n_rows == 801  # 8 s at 100 Hz, both ends included
+    assert np.all(np.diff(run["t_s"]) > 0)
+    # the servo tracks: pitch near 0.2 rad at the end, yaw near 0.4 rad
+    assert abs(run["pitch_rad"][-1] - 0.2) < 0.02
+    assert abs(run["yaw_rad"][-1] - 0.4) < 0.05
+    assert np.max(np.abs(run["u1_v"])) <= 2.5
+    assert res["counters"]["link"]["send_errors"] == 0
+    assert res["counters"]["telemetry"]["rows_dropped"] == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["failsafe_reason"] == "NONE"
+    if link == "mavlink":
+        assert res["counters"]["rig"]["exit_reason"] in ("idle", "stopped", "parent_exited")
+
+
+def _free_udp_port():
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+GCS_CLIENT = r"""
+import os, sys, time
+os.environ["MAVLINK20"] = "1"
+from pymavlink import mavutil
+port = int(sys.argv[1])
+m = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=255)
+hb = m.wait_heartbeat(timeout=10)
+assert hb is not None, "no heartbeat"
+print("HB", m.target_system, m.target_component, hb.type, flush=True)
+def cmd(arm):
+    m.mav.command_long_send(m.target_system, m.target_component, 400, 0, 1.0 if arm else 0.0, 0, 0, 0, 0, 0, 0)
+    ack = m.recv_match(type="COMMAND_ACK", blocking=True, timeout=5)
+    print("ACK", ack.command, ack.result, flush=True)
+def wait_armed(want, timeout=5):
+    t0 = time.time()
+    while time.time() - t0 < timeout:
+        h = m.recv_match(type="HEARTBEAT", blocking=True, timeout=1)
+        if h is not None and bool(h.base_mode & 128) == want:
+            return True
+    return False
+cmd(True)
+print("ARMED", wait_armed(True), flush=True)
+m.mav.param_set_send(m.target_system, m.target_component, b"LIM_PITCH_RAD", 0.8, 9)
+pv = m.recv_match(type="PARAM_VALUE", blocking=True, timeout=5)
+print("PARAM", pv.param_id, round(pv.param_value, 3), flush=True)
+m.mav.param_request_list_send(m.target_system, m.target_component)
+names = set()
+t0 = time.time()
+while time.time() - t0 < 5 and len(names) < 5:
+    p = m.recv_match(type="PARAM_VALUE", blocking=True, timeout=1)
+    if p is not None:
+        names.add(p.param_id)
+print("PARAMS", len(names), flush=True)
+att = m.recv_match(type="ATTITUDE", blocking=True, timeout=5)
+print("ATT", att is not None, flush=True)
+cmd(False)
+print("DISARMED", wait_armed(False), flush=True)
+"""
+
+
+@pytest.mark.slow
+def test_ground_station_client_arms_sets_param_and_disarms(tmp_path, servo_artifact):
+    gcs_port = _free_udp_port()
+    client = subprocess.Popen([sys.executable, "-c", GCS_CLIENT, str(gcs_port)],
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)  # fmt: skip
+    time.sleep(0.5)  # the client binds its udpin port (a real process start-up, not a test clock)
+    service = subprocess.Popen(
+        [*CLI, "demo", "--link", "mavlink", "--realtime", "--controller", str(servo_artifact),
+         "--gcs", f"mavlink:udpout:127.0.0.1:{gcs_port}", "--no-rerun", "--scenario",
+         "dropout", "--out", str(tmp_path / "run"), "--json"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    try:
+        out, err = client.communicate(timeout=40)
+    finally:
+        service.send_signal(signal.SIGINT)
+        service.communicate(timeout=30)
+    lines = dict(line.split(" ", 1) for line in out.strip().splitlines())
+    assert client.returncode == 0, err[-2000:]
+    assert lines["HB"].split()[0] == "1"  # system id 1 as a vehicle
+    assert lines["ARMED"] == "True"
+    assert lines["PARAM"] == "LIM_PITCH_RAD 0.8"
+    assert int(lines["PARAMS"]) == 5
+    assert lines["ATT"] == "True"
+    assert lines["DISARMED"] == "True"
+
+
+@pytest.mark.slow
+def test_rig_cuts_motors_and_exits_when_the_service_is_killed(tmp_path, servo_artifact):
+    port = _free_udp_port()
+    service = subprocess.Popen(
+        [*CLI, "serve", "--link", f"mavlink:udpin:127.0.0.1:{port}", "--controller",
+         str(servo_artifact), "--lockstep", "--arm", "--gcs", "", "--out", str(tmp_path / "run")],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    rig = subprocess.Popen(
+        [*CLI, "sim", "--link", f"mavlink:udpout:127.0.0.1:{port}", "--lockstep",
+         "--idle-timeout", "1.0", "--json"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    time.sleep(2.0)  # let the service arm the rig and run (a process, not a test clock)
+    assert service.poll() is None and rig.poll() is None
+    os.kill(service.pid, signal.SIGKILL)
+    service.wait(timeout=10)
+    out, err = rig.communicate(timeout=20)
+    assert rig.returncode == 0, err
+    summary = json.loads(out.strip().splitlines()[-1])
+    # "idle": no frame for the idle timeout -> the rig cut its motors (RigRunner._finish)
+    # and exited by itself, after having been armed and commanded by the service
+    assert summary["exit_reason"] == "idle"
+    assert summary["stats"]["arm_commands"] >= 1
+    assert summary["stats"]["actuator_frames"] > 50

@@ -99,7 +99,7 @@ def test_sensor_timeout_latches_failsafe_and_safe_command_every_period(servo_art
         t += 0.01
     link.recv(0.0)  # the rig's answer is lost from now on
     outs = []
-    for k in range(5):
+    for _ in range(5):
         outs.append((loop.state, step(loop, link, t, frames=[])))
         t += 0.01
     # periods 1, 2 without a frame: still running; the 3rd (default timeout) trips

@@ -242,6 +242,7 @@ class RigStats:
 
 
 def _clamp(v: float, lim: float) -> tuple[float, bool]:
+    v = float(v)  # plain floats on the wire side (the sensor model may hand numpy scalars)
     if v != v:
         return 0.0, True
     if v > lim:

@@ -130,3 +130,54 @@ def test_ndi_reduces_coupling_on_the_nonlinear_plant(
     assert cmp.with_ndi.yaw_during_pitch_rad < 0.1 * cmp.without_ndi.yaw_during_pitch_rad
     assert cmp.with_ndi.pitch_during_yaw_rad < 0.01  # rad
     assert cmp.with_ndi.yaw_during_pitch_rad < 0.01
+
+
+@pytest.fixture(scope="module")
+def fast_servo(params: TRMSParams) -> ControllerArtifact:
+    """An aggressive LQ servo with reference feedforward: it saturates on large steps."""
+    from trms_hil.control.lqi import lqi_artifact
+    from trms_hil.control.ndi import ndi_design_model
+
+    return lqi_artifact(
+        ndi_design_model(params),
+        0.01,
+        q_angle=(300.0, 300.0),
+        q_integral=(300.0, 300.0),
+        feedforward=True,
+    )
+
+
+def test_pitch_saturation_does_not_leak_into_yaw(
+    params: TRMSParams, fast_servo: ControllerArtifact
+) -> None:
+    sc = _scenario(6.0, pitch=[(0.5, 0.8)], sensors=QUIET)
+    res = simulate(Controller(fast_servo, params), sc)
+    assert res.saturated[:, 0].any()  # the pitch motor does saturate
+    assert np.max(np.abs(res.y_true[:, 1])) < 1e-3
+
+
+def test_antiwindup_on_the_nonlinear_plant(
+    params: TRMSParams, fast_servo: ControllerArtifact
+) -> None:
+    """Large simultaneous steps (0.8 rad pitch, 1.6 rad yaw) that saturate both motors:
+    observer anti-windup overshoots less than the plain update on both axes."""
+    from trms_hil.control.artifact import AntiWindupSpec
+
+    sc = _scenario(30.0, pitch=[(1.0, 0.8)], yaw=[(1.0, 1.6)], sensors=QUIET)
+    with_aw = simulate(Controller(fast_servo, params), sc)
+    without = simulate(
+        Controller(fast_servo.replace(antiwindup=AntiWindupSpec(method="none")), params), sc
+    )
+    assert with_aw.saturated.any(axis=0).all()
+    over_aw = with_aw.y_true.max(axis=0) - [0.8, 1.6]
+    over_no = without.y_true.max(axis=0) - [0.8, 1.6]
+    assert np.all(over_aw < over_no)
+    assert over_no[1] > 0.5 and over_aw[1] < 0.1  # yaw: 75 % vs ~0 % measured
+    assert np.abs(with_aw.y_true[-1] - [0.8, 1.6]).max() < 0.02
+
+
+def test_variant7_truth_plant_runs(params: TRMSParams, lqi_ndi: ControllerArtifact) -> None:
+    sc = _scenario(20.0, pitch=[(0.5, 0.2)], yaw=[(10.0, 0.4)])
+    res = simulate(Controller(lqi_ndi, params), sc, variant=7)
+    assert res.x.shape[1] == 7 and not res.diverged
+    assert abs(res.y_true[-1, 0] - 0.2) < 0.02

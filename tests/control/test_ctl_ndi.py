@@ -175,3 +175,27 @@ def test_predict_rotors_matches_plant_motor_lag() -> None:
     xn = Plant(p, 6).step(x, (1.0, -0.5), 0.01, substeps=10)
     t1, t2 = ndi.predict_rotors(0.3, -0.2, 1.0, -0.5, 0.01)
     assert (t1, t2) == pytest.approx((xn[4], xn[5]), rel=1e-9)
+
+
+def test_saturation_aware_decoupling_keeps_yaw_exact_when_pitch_saturates() -> None:
+    """u1 clipped to the limit: the yaw design coordinate still follows v2 exactly."""
+    p = TRMSParams()
+    ndi = NDI(p)
+    x = np.array([0.1, 0.2, 0.0, 0.3, 0.4, -0.1])
+    v = np.array([6.0, 0.7])  # v1 far beyond what 2.5 V can deliver
+    o = ndi.voltages(x[0], x[1], x[3], x[4], x[5], v[0], v[1], limit=2.5)
+    assert o.u1 > 2.5
+    u = [2.5, o.u2]
+    xd = np.array(Plant(p, 6).deriv(x.tolist(), u))
+    h = 1e-7
+    zd = (design_coordinates(p, x + h * xd) - design_coordinates(p, x - h * xd)) / (2 * h)
+    dm = ndi_design_model(p)
+    z = design_coordinates(p, x)
+    assert zd[5] == pytest.approx((dm.A @ z + dm.B @ v)[5], abs=1e-6)  # yaw: exact
+    # and the realized v2 is v2 (anti-windup leaves the yaw controller alone)
+    vr = ndi.realized_v(x[0], x[1], x[3], x[4], x[5], *u)
+    assert vr[1] == pytest.approx(v[1], abs=1e-9) and vr[0] < v[0] - 1.0
+    # without the limit the yaw compensation assumes the unsaturated u1: wrong
+    o_naive = ndi.voltages(x[0], x[1], x[3], x[4], x[5], v[0], v[1])
+    vr_naive = ndi.realized_v(x[0], x[1], x[3], x[4], x[5], 2.5, o_naive.u2)
+    assert abs(vr_naive[1] - v[1]) > 0.1

@@ -348,7 +348,7 @@ def simulate_batch(
         t1 = X[:, 4] * w1
         t2 = X[:, 5] * w2
         if ndi is not None:
-            uc1, uc2 = ndi.voltages_batch(X[:, 0], X[:, 1], X[:, 3], t1, t2, V[:, 0], V[:, 1])
+            uc1, uc2 = ndi.voltages_batch(X[:, 0], X[:, 1], X[:, 3], t1, t2, V[:, 0], V[:, 1], sat)
             Uc = np.stack([uc1, uc2], axis=1)
         else:
             Uc = V + u0

@@ -284,7 +284,7 @@ class Controller:
         guarded = False
         ndi = self.ndi
         if ndi is not None:
-            o = ndi.voltages(th, thd, phd, t1, t2, v1, v2)
+            o = ndi.voltages(th, thd, phd, t1, t2, v1, v2, self.saturation_v)
             u1c, u2c = o.u1, o.u2
             guarded = o.guarded
         else:

@@ -46,6 +46,7 @@ def lqi_artifact(
     measurement_noise: float = 1e-6,
     leak: float = 1e-4,
     structure: str = "ndi",
+    feedforward: bool = False,
 ) -> ControllerArtifact:
     """Design the reference servo on ``model`` and package it as an artifact.
 
@@ -63,6 +64,10 @@ def lqi_artifact(
         Per-sample leak of the integrators (keeps the controller strictly stable).
     structure : {"ndi", "linear"}
         Written into the artifact (``u0`` is taken from ``model``).
+    feedforward : bool
+        Two-degree-of-freedom LQ servo: ``u = -Kx (x̂ - Nx r) + Nu r - Kq q`` with the
+        plant's steady state ``(Nx, Nu)`` at ``y = r`` (faster steps; without it the
+        reference acts only through the leaky integrators, slow and ~2 % short).
 
     Returns
     -------
@@ -100,6 +105,14 @@ def lqi_artifact(
     Bk[n:, 2:] = -Ts * np.eye(2)
     Ck = -np.hstack([Kx, Kq])
     Dk = np.zeros((2, 4))
+    if feedforward:
+        # 2-DOF LQ servo: u = -Kx (x̂ - Nx r) + Nu r - Kq q with (Nx, Nu) the steady state
+        # of the design plant at y = r: [[Ad - I, Bd], [C, 0]] [Nx; Nu] = [0; I]
+        S = np.block([[Ad - np.eye(n), Bd], [C, np.zeros((2, 2))]])
+        N = np.linalg.lstsq(S, np.vstack([np.zeros((n, 2)), np.eye(2)]), rcond=None)[0]
+        Nr = Kx @ N[:n] + N[n:]
+        Bk[:n, :2] += Bd @ Nr
+        Dk[:, :2] = Nr
     return ControllerArtifact(
         kind="lqi",
         Ts=Ts,
@@ -118,6 +131,7 @@ def lqi_artifact(
             "process_noise": process_noise,
             "measurement_noise": measurement_noise,
             "leak": leak,
+            "feedforward": feedforward,
         },
         versions={"numpy": np.__version__, "scipy": scipy.__version__},
         created_utc=datetime.now(UTC).isoformat(timespec="seconds"),

@@ -41,8 +41,10 @@ thrust-map slope at ``|τ| = 0.5``): on the nominal TRMS ``M1' >= b1``, so the g
 only when ``|g| < 0.29``, i.e. ``kgy·cos θ·φ̇ > 0.71`` (φ̇ > 14 rad/s), or when a thrust-map
 slope is near zero (``b`` ≈ 0, the paper's ``τ²`` map, at τ ≈ 0).
 
-The saturated voltages map back to the virtual input the plant actually received with the
-forward map :meth:`NDI.realized_v` (no division), which the anti-windup uses.
+Saturation-aware decoupling: ``u2`` compensates the reaction torque of the *saturated*
+``u1`` (``limit`` argument), so pitch saturation does not leak into yaw. The saturated
+voltages map back to the virtual input the plant actually received with the forward map
+:meth:`NDI.realized_v` (no division), which the anti-windup uses.
 """
 
 from __future__ import annotations
@@ -219,9 +221,23 @@ class NDI:
 
     # ------------------------------------------------------------ inversion
     def voltages(
-        self, th: float, thd: float, phd: float, t1: float, t2: float, v1: float, v2: float
+        self,
+        th: float,
+        thd: float,
+        phd: float,
+        t1: float,
+        t2: float,
+        v1: float,
+        v2: float,
+        limit: float = math.inf,
     ) -> NDIOutput:
         """Motor voltages that make the nominal plant follow the design model.
+
+        Saturation-aware decoupling: the tail-rotor voltage compensates the reaction
+        torque of the main rotor as it will really be driven, i.e. with ``u1`` clipped to
+        ``±limit``. Without this, a saturated pitch command would be over-compensated on
+        yaw and the yaw channel would see a disturbance at every large pitch step
+        (measured 0.033 rad with the shipped H∞ controller on a 0.2 rad pitch step).
 
         Parameters
         ----------
@@ -233,6 +249,13 @@ class NDI:
             Rotor states (measured ``ω/omega_per_tau`` or estimated).
         v1, v2 : float
             Virtual inputs [V] (controller output).
+        limit : float
+            Main-rotor voltage limit [V] the actuator will apply (default: none).
+
+        Returns
+        -------
+        NDIOutput
+            ``u1`` before saturation, ``u2`` for the saturated ``u1``.
         """
         p = self.params
         eta1, eta2, d1, f1, dm1, dm2, _g = self._terms(th, thd, phd, t1, t2)
@@ -240,9 +263,12 @@ class NDI:
         eta2_dot = (p.b2 * p.k2 * v2 - p.T20 * eta2) / p.T21
         i1 = guarded_inverse(d1, self.eps1)
         tau1_dot = (eta1_dot - f1) * i1
+        u1 = (p.T11 * tau1_dot + p.T10 * t1) / p.k1
+        if not (-limit <= u1 <= limit):
+            u1s = limit if u1 > 0 else (-limit if u1 < 0 else 0.0)
+            tau1_dot = (p.k1 * u1s - p.T10 * t1) / p.T11
         i2 = guarded_inverse(dm2, self.eps2)
         tau2_dot = (eta2_dot + self.kR * dm1 * tau1_dot) * i2
-        u1 = (p.T11 * tau1_dot + p.T10 * t1) / p.k1
         u2 = (p.T21 * tau2_dot + p.T20 * t2) / p.k2
         g1 = not (d1 >= self.eps1 or d1 <= -self.eps1)
         g2 = not (dm2 >= self.eps2 or dm2 <= -self.eps2)
@@ -301,6 +327,7 @@ class NDI:
         t2: FloatArray,
         v1: FloatArray,
         v2: FloatArray,
+        limit: float = math.inf,
     ) -> tuple[FloatArray, FloatArray]:
         """:meth:`voltages` on arrays (same equations, numpy), returns ``(u1, u2)``."""
         p = self.params
@@ -322,8 +349,10 @@ class NDI:
         eta1_dot = (p.b1 * p.k1 * v1 - p.T10 * eta1) / p.T11
         eta2_dot = (p.b2 * p.k2 * v2 - p.T20 * eta2) / p.T21
         tau1_dot = (eta1_dot - f1) * _guarded_inverse_array(dm1 * g, self.eps1)
+        u1 = (p.T11 * tau1_dot + p.T10 * t1) / p.k1
+        tau1_dot = (p.k1 * np.clip(u1, -limit, limit) - p.T10 * t1) / p.T11
         tau2_dot = (eta2_dot + self.kR * dm1 * tau1_dot) * _guarded_inverse_array(dm2, self.eps2)
-        return (p.T11 * tau1_dot + p.T10 * t1) / p.k1, (p.T21 * tau2_dot + p.T20 * t2) / p.k2
+        return u1, (p.T21 * tau2_dot + p.T20 * t2) / p.k2
 
     def realized_v_batch(
         self,

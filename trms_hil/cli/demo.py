@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import signal
 import subprocess
 import sys
 import threading
@@ -116,6 +117,10 @@ def run(args: argparse.Namespace) -> int:
             rig_runner.wire.close()
     rig_summary = None
     if rig_proc is not None:
+        # The service has sent the safe command and disarmed the rig; stop the rig now
+        # rather than waiting for its idle timeout (it cuts its motors on SIGTERM too).
+        if rig_proc.poll() is None:
+            rig_proc.send_signal(signal.SIGTERM)
         try:
             out, err = rig_proc.communicate(timeout=10)
         except subprocess.TimeoutExpired:

@@ -10,7 +10,12 @@ single BLAS thread):
 - ``closed_loop_80s_s``: :func:`simulate` of the default scenario (8000 cycles, RK4 x4);
 - ``batch_16_plants_80s_s``: :func:`simulate_batch` over 16 perturbed plants;
 - the NDI coupling comparison on the default scenario (same LQI matrices with and
-  without NDI, and an LQI designed on the plain linearization without NDI) [rad].
+  without NDI, and an LQI designed on the plain linearization without NDI) [rad]; the
+  same for the shipped ``trms_hil/controllers/moi.json`` when it loads. Note: the LQI
+  designed on the NDI model is barely stable on the plain plant (closed-loop spectral
+  radius 0.99998 with the origin linearization), so its "no NDI" figures show a nearly
+  oscillating loop; the MOI H∞ controller (robust, radius 0.990 there) is the fairer
+  comparison.
 """
 
 from __future__ import annotations
@@ -116,6 +121,24 @@ def run() -> dict:
     cl = coupling_peaks(res.t_s, res.ref, res.y_true)
     out["coupling_linear_design_no_ndi_pitch_during_yaw_rad"] = round(cl.pitch_during_yaw_rad, 5)
     out["coupling_linear_design_no_ndi_yaw_during_pitch_rad"] = round(cl.yaw_during_pitch_rad, 5)
+    # the shipped H∞ MOI controller (design helper's artifact), if present and loadable
+    moi_path = Path(__file__).resolve().parent.parent / "trms_hil" / "controllers" / "moi.json"
+    try:
+        from trms_hil.control.artifact import load_artifact
+
+        moi = load_artifact(moi_path, expected_Ts=sc.period_s)
+    except Exception as exc:  # report, do not fail the benchmark
+        out["moi_coupling"] = f"unavailable: {exc}"
+    else:
+        cm = compare_ndi_coupling(moi, sc, p)
+        out["moi_coupling_ndi_pitch_during_yaw_rad"] = round(cm.with_ndi.pitch_during_yaw_rad, 5)
+        out["moi_coupling_ndi_yaw_during_pitch_rad"] = round(cm.with_ndi.yaw_during_pitch_rad, 5)
+        out["moi_coupling_no_ndi_pitch_during_yaw_rad"] = round(
+            cm.without_ndi.pitch_during_yaw_rad, 5
+        )
+        out["moi_coupling_no_ndi_yaw_during_pitch_rad"] = round(
+            cm.without_ndi.yaw_during_pitch_rad, 5
+        )
     return out
 
 

@@ -8,7 +8,6 @@ from trms_hil.control.saturation import saturate, saturate_pair
 
 
 def test_saturate_inside_and_outside() -> None:
-    assert saturate(1.0, 2.5) == saturate(1.0, 2.5)
     s = saturate(1.0, 2.5)
     assert (s.value, s.saturated, s.excess) == (1.0, False, 0.0)
     s = saturate(3.0, 2.5)

@@ -26,6 +26,7 @@ from __future__ import annotations
 import contextlib
 import select
 import socket
+import struct
 from dataclasses import dataclass
 from typing import Any, Protocol
 
@@ -154,6 +155,31 @@ def parse_link_url(url: str) -> LinkUrl:
     raise LinkUrlError(f"link URL {url!r}: protocol must be 'mavlink' or 'can', not {protocol!r}")
 
 
+_DONTWAIT = getattr(socket, "MSG_DONTWAIT", 0)
+
+
+def _set_rcvtimeo(sock: socket.socket, timeout_s: float | None) -> None:
+    """Receive timeout in the kernel (SO_RCVTIMEO) on a blocking socket.
+
+    One ``recv`` system call per datagram instead of Python's poll + recv for sockets with
+    a timeout: about twice the lockstep round-trip rate on loopback. A timeout raises
+    BlockingIOError (EAGAIN). Falls back to ``settimeout`` where SO_RCVTIMEO is missing.
+    """
+    if timeout_s is None:
+        sec, usec = 0, 0  # 0 = block forever
+    else:
+        sec = int(timeout_s)
+        usec = int(round((timeout_s - sec) * 1e6))
+        if usec >= 1_000_000:
+            sec, usec = sec + 1, usec - 1_000_000
+        if sec == 0 and usec == 0:
+            usec = 1
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVTIMEO, struct.pack("@ll", sec, usec))
+    except (OSError, AttributeError):  # pragma: no cover - non-Linux fallback
+        sock.settimeout(timeout_s)
+
+
 class _SocketEndpoint:
     is_stream = False
 
@@ -167,9 +193,19 @@ class _SocketEndpoint:
         return self._sock
 
     def _set_timeout(self, sock: socket.socket, timeout_s: float | None) -> None:
+        # used for accept() only; data sockets use _recv_flags
         if timeout_s != self._timeout:
             sock.settimeout(timeout_s)
             self._timeout = timeout_s
+
+    def _recv_flags(self, sock: socket.socket, timeout_s: float | None) -> int:
+        """Prepare a blocking ``recv`` with a timeout; return the flags to pass to it."""
+        if timeout_s is not None and timeout_s <= 0.0:
+            return _DONTWAIT
+        if timeout_s != self._timeout:
+            _set_rcvtimeo(sock, timeout_s)
+            self._timeout = timeout_s
+        return 0
 
     def fileno(self) -> int:
         return self._s().fileno()
@@ -238,9 +274,9 @@ class UdpInEndpoint(_SocketEndpoint):
     def recv(self, timeout_s: float | None) -> bytes:
         """Return one datagram (and remember its sender as the peer), or b"" on timeout."""
         sock = self._s()
-        self._set_timeout(sock, timeout_s)
+        flags = self._recv_flags(sock, timeout_s)
         try:
-            data, addr = sock.recvfrom(_MAX_DATAGRAM)
+            data, addr = sock.recvfrom(_MAX_DATAGRAM, flags)
         except (TimeoutError, BlockingIOError, ConnectionRefusedError):
             return b""
         self.peer = addr
@@ -278,9 +314,9 @@ class UdpOutEndpoint(_SocketEndpoint):
     def recv(self, timeout_s: float | None) -> bytes:
         """Return one datagram, or b"" on timeout."""
         sock = self._s()
-        self._set_timeout(sock, timeout_s)
+        flags = self._recv_flags(sock, timeout_s)
         try:
-            return sock.recv(_MAX_DATAGRAM)
+            return sock.recv(_MAX_DATAGRAM, flags)
         except (TimeoutError, BlockingIOError):
             return b""
         except ConnectionRefusedError:
@@ -300,6 +336,7 @@ class TcpClientEndpoint(_SocketEndpoint):
         except OSError as exc:
             raise TransportError(f"tcp {host}:{port}: cannot connect ({exc})") from None
         sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        sock.settimeout(None)
         self._sock = sock
 
     def send(self, data: bytes) -> None:
@@ -312,9 +349,9 @@ class TcpClientEndpoint(_SocketEndpoint):
     def recv(self, timeout_s: float | None) -> bytes:
         """Return what the stream has (b"" on timeout); raises if the peer closed."""
         sock = self._s()
-        self._set_timeout(sock, timeout_s)
+        flags = self._recv_flags(sock, timeout_s)
         try:
-            data = sock.recv(_MAX_DATAGRAM)
+            data = sock.recv(_MAX_DATAGRAM, flags)
         except (TimeoutError, BlockingIOError):
             return b""
         except OSError as exc:
@@ -367,6 +404,7 @@ class TcpServerEndpoint(_SocketEndpoint):
         except (TimeoutError, BlockingIOError):
             return False
         conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        conn.settimeout(None)
         self._conn = conn
         self._conn_timeout = "unset"
         return True
@@ -392,11 +430,14 @@ class TcpServerEndpoint(_SocketEndpoint):
             return b""
         conn = self._conn
         assert conn is not None
-        if timeout_s != self._conn_timeout:
-            conn.settimeout(timeout_s)
+        flags = 0
+        if timeout_s is not None and timeout_s <= 0.0:
+            flags = _DONTWAIT
+        elif timeout_s != self._conn_timeout:
+            _set_rcvtimeo(conn, timeout_s)
             self._conn_timeout = timeout_s
         try:
-            data = conn.recv(_MAX_DATAGRAM)
+            data = conn.recv(_MAX_DATAGRAM, flags)
         except (TimeoutError, BlockingIOError):
             return b""
         except OSError:

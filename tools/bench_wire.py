@@ -1,0 +1,183 @@
+"""Wire benchmarks (``tools/bench.py wire --json``).
+
+Keys (medians per frame unless stated):
+
+- ``mavlink_encode_us`` / ``mavlink_decode_us``: :class:`MavlinkCodec` on a TRMS_SENSOR.
+- ``pymavlink_parse_buffer_us``: the generated module's own ``parse_buffer`` on the same
+  bytes, for comparison (the codec's direct struct path replaced it).
+- ``can_encode_us`` / ``can_decode_us``: :class:`CanCodec`, one whole sensor sample
+  (three CAN frames) per operation.
+- ``udp_lockstep_roundtrips_per_s``: two processes over UDP loopback, the "rig" sends a
+  sensor frame and waits for the actuator frame the "host" sends back (codecs on both
+  sides, :mod:`firmware_iface.transport` endpoints).
+- ``rig_lockstep_steps_per_s``: the same against the real virtual rig process
+  (``trms-hil sim --lockstep``: plant RK4, sensor model, codec), the host answering.
+"""
+
+from __future__ import annotations
+
+import statistics
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from typing import Any
+
+HOST_SCRIPT = r"""
+import sys
+from firmware_iface.frames import ActuatorFrame, ModeFlags, SensorFrame
+from firmware_iface.mavlink.codec import MavlinkCodec
+from firmware_iface.transport import UdpInEndpoint
+ep = UdpInEndpoint("127.0.0.1", 0)
+print(ep.local_address[1], flush=True)
+codec = MavlinkCodec(255, 190, peer_system=1, target_system=1)
+seq = 0
+while True:
+    data = ep.recv(2.0)
+    if not data:
+        break
+    for f in codec.decode(data):
+        if type(f) is SensorFrame:
+            ep.send(codec.encode_actuator(ActuatorFrame(seq, f.seq, 1.0, -1.0, ModeFlags.ARMED)))
+            seq += 1
+"""
+
+
+def _median_us(fn: Callable[[], Any], n: int = 20_000, repeats: int = 7) -> float:
+    """Median over ``repeats`` batches of the per-call time of ``fn`` in µs."""
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for _ in range(n):
+            fn()
+        times.append((time.perf_counter() - t0) / n * 1e6)
+    return round(statistics.median(times), 3)
+
+
+def _codec_figures() -> dict[str, float]:
+    from firmware_iface.can.codec import CanCodec
+    from firmware_iface.frames import SensorFrame, StatusFlags
+    from firmware_iface.mavlink.codec import MAV, MavlinkCodec
+
+    f = SensorFrame(
+        123, 1_230_000, 0.123, -0.456, 0.789, -1.234, 210.5, -80.0,
+        StatusFlags.ARMED | StatusFlags.LOCKSTEP,
+    )  # fmt: skip
+    rig, host = MavlinkCodec(1, 1), MavlinkCodec(255, 190, peer_system=1)
+    data = rig.encode_sensor(f)
+    mav = MAV.MAVLink(None, 255, 190)
+    can_tx, can_rx = CanCodec(1), CanCodec(2)
+    msgs = can_tx.encode_sensor(f)
+
+    def can_decode() -> None:
+        for m in msgs:
+            can_rx.decode(m)
+
+    return {
+        "mavlink_encode_us": _median_us(lambda: rig.encode_sensor(f)),
+        "mavlink_decode_us": _median_us(lambda: host.decode(data)),
+        "pymavlink_parse_buffer_us": _median_us(lambda: mav.parse_buffer(data), n=5_000),
+        "can_encode_us": _median_us(lambda: can_tx.encode_sensor(f), n=5_000),
+        "can_decode_us": _median_us(can_decode, n=5_000),
+    }
+
+
+def _udp_roundtrips(n: int = 20_000) -> float:
+    from firmware_iface.frames import ActuatorFrame, SensorFrame, StatusFlags
+    from firmware_iface.mavlink.codec import MavlinkCodec
+    from firmware_iface.transport import UdpOutEndpoint
+
+    proc = subprocess.Popen([sys.executable, "-c", HOST_SCRIPT], stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout is not None
+        port = int(proc.stdout.readline())
+        ep = UdpOutEndpoint("127.0.0.1", port)
+        codec = MavlinkCodec(1, 1, peer_system=255)
+        f = SensorFrame(0, 0, 0.1, 0.2, 0.3, 0.4, 5.0, 6.0, StatusFlags.LOCKSTEP)
+
+        def one(seq: int) -> None:
+            ep.send(codec.encode_sensor(SensorFrame(seq, seq * 10_000, *_tail(f))))
+            while True:
+                data = ep.recv(2.0)
+                if not data:
+                    raise RuntimeError("host process went silent")
+                for g in codec.decode(data):
+                    if type(g) is ActuatorFrame and g.sensor_seq_echo == seq:
+                        return
+
+        for k in range(500):  # warm up
+            one(k)
+        t0 = time.perf_counter()
+        for k in range(500, 500 + n):
+            one(k)
+        rate = n / (time.perf_counter() - t0)
+        ep.close()
+        return round(rate, 1)
+    finally:
+        proc.wait(timeout=10)
+
+
+def _tail(f: Any) -> tuple[Any, ...]:
+    return (
+        f.pitch_rad,
+        f.yaw_rad,
+        f.pitch_rate_rad_s,
+        f.yaw_rate_rad_s,
+        f.main_rotor_rad_s,
+        f.tail_rotor_rad_s,
+        f.status,
+    )
+
+
+def _rig_steps(n: int = 5_000) -> float:
+    from firmware_iface.frames import ActuatorFrame, ModeFlags, SensorFrame
+    from firmware_iface.mavlink.codec import MavlinkCodec
+    from firmware_iface.transport import UdpInEndpoint
+
+    ep = UdpInEndpoint("127.0.0.1", 0)
+    port = ep.local_address[1]
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "trms_hil", "sim", "--link", f"mavlink:udpout:127.0.0.1:{port}",
+         "--lockstep", "--armed", "--idle-timeout", "0.5", "--json"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    codec = MavlinkCodec(255, 190, peer_system=1, target_system=1)
+    try:
+        steps = 0
+        seq = 0
+        t0 = 0.0
+        while steps < n + 200:
+            data = ep.recv(10.0)
+            if not data:
+                raise RuntimeError("rig went silent")
+            for g in codec.decode(data):
+                if type(g) is SensorFrame:
+                    if steps == 200:
+                        t0 = time.perf_counter()
+                    ep.send(
+                        codec.encode_actuator(ActuatorFrame(seq, g.seq, 1.0, 0.0, ModeFlags.ARMED))
+                    )
+                    seq += 1
+                    steps += 1
+        rate = n / (time.perf_counter() - t0)
+    finally:
+        ep.close()
+        proc.communicate(timeout=20)
+    return round(rate, 1)
+
+
+def run() -> dict[str, float]:
+    """Run every wire benchmark; return the figures (see the module docstring)."""
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(1):
+        out: dict[str, float] = _codec_figures()
+        out["udp_lockstep_roundtrips_per_s"] = _udp_roundtrips()
+        out["rig_lockstep_steps_per_s"] = _rig_steps()
+    return out
+
+
+if __name__ == "__main__":
+    import json
+
+    print(json.dumps(run()))

@@ -393,3 +393,117 @@ def test_time_is_not_needed_by_the_core() -> None:
 
     src = inspect.getsource(rig.RigCore)
     assert "time." not in src and "monotonic" not in src
+
+
+def test_realtime_runner_disarms_when_host_heartbeat_stops() -> None:
+    """Realtime pacing with an injected clock on the virtual bus: one host heartbeat, then
+    silence; after heartbeat_timeout_s the rig disarms and reports HEARTBEAT_LOST."""
+    from firmware_iface.frames import NodeRole, NodeState
+
+    channel = f"trms-hb-{os.getpid()}"
+    now = [0.0]
+
+    def clock() -> float:
+        now[0] += 0.02
+        return now[0]
+
+    cfg = RigConfig(pacing="realtime", start_armed=True, heartbeat_timeout_s=1.0, duration_s=2.0)
+    host_bus = open_can_bus("virtual", channel)
+    runner = RigRunner(
+        RigCore(load_scenario("default"), cfg, lockstep=False),
+        CanRigWire(open_can_bus("virtual", channel), CanCodec(1)),
+        clock=clock,
+    )
+    host = CanCodec(HOST_SYS)
+    host_bus.send(
+        host.encode_heartbeat(Heartbeat(HOST_SYS, 190, NodeRole.HOST, NodeState.ACTIVE, True))
+    )
+    try:
+        summary = runner.run()
+        frames = []
+        while (m := host_bus.recv(0.0)) is not None:
+            f = host.decode(m)
+            if f is not None:
+                frames.append(f)
+    finally:
+        host_bus.shutdown()
+        runner.wire.close()
+    assert summary.exit_reason == "duration"
+    assert summary.stats["host_heartbeats"] == 1
+    sensors = [f for f in frames if isinstance(f, SensorFrame)]
+    assert StatusFlags.ARMED in sensors[0].status
+    lost = [f for f in sensors if StatusFlags.HEARTBEAT_LOST in f.status]
+    assert lost and all(StatusFlags.ARMED not in f.status for f in lost)
+    assert lost[0].rig_time_us >= 1_000_000  # not before the timeout (rig time)
+    beats = [f for f in frames if isinstance(f, Heartbeat)]
+    assert beats[-1].state is NodeState.CRITICAL and not beats[-1].armed
+
+
+def _stream_lockstep(send: Any, recv: Any, steps: int) -> list[SensorFrame]:
+    """Host side over a byte stream: arm on the first sensor frame, answer ``steps``."""
+    codec = MavlinkCodec(HOST_SYS, 190, peer_system=1, target_system=1)
+    frames: list[SensorFrame] = []
+    seq = 0
+    while len(frames) <= steps:
+        chunk = recv()
+        assert chunk, "the rig went silent"
+        for f in codec.feed(chunk):
+            if isinstance(f, SensorFrame):
+                if not frames:
+                    send(codec.encode_arm(ArmCommand(True, 1, 1)))
+                frames.append(f)
+                if len(frames) <= steps:
+                    send(
+                        codec.encode_actuator(ActuatorFrame(seq, f.seq, 1.0, 0.0, ModeFlags.ARMED))
+                    )
+                    seq += 1
+    return frames
+
+
+def test_mavlink_over_tcp_across_processes() -> None:
+    from firmware_iface.transport import TcpServerEndpoint
+
+    with TcpServerEndpoint("127.0.0.1", 0) as server:
+        port = server.local_address[1]
+        proc = subprocess.Popen(
+            rig_cmd(f"mavlink:tcp:127.0.0.1:{port}", "--lockstep", "--idle-timeout", "0.3"),
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        )  # fmt: skip
+        try:
+            assert server.accept(10.0)
+            frames = _stream_lockstep(server.send, lambda: server.recv(10.0), 50)
+            summary = finish(proc)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    assert [f.seq for f in frames] == list(range(51))
+    assert StatusFlags.ARMED in frames[-1].status
+    assert summary["stats"]["actuator_frames"] == 50
+
+
+def test_mavlink_over_serial_pty_across_processes() -> None:
+    master, slave = os.openpty()
+    tty.setraw(master)
+    tty.setraw(slave)
+    path = os.ttyname(slave)
+
+    def recv() -> bytes:
+        r, _, _ = select.select([master], [], [], 10.0)
+        return os.read(master, 4096) if r else b""
+
+    proc = subprocess.Popen(
+        rig_cmd(f"mavlink:serial:{path}:921600", "--lockstep", "--idle-timeout", "0.3"),
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    try:
+        frames = _stream_lockstep(lambda b: os.write(master, b), recv, 30)
+        summary = finish(proc)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        os.close(master)
+        os.close(slave)
+    assert [f.seq for f in frames] == list(range(31))
+    assert summary["stats"]["actuator_frames"] == 30

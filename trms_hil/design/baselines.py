@@ -166,9 +166,24 @@ def lsc_design(G: StateSpace, w: LoopShapingWeights) -> LSCResult:
     return LSCResult(K=K, gamma_min=gmin, gamma=v.norm, epsilon=1.0 / v.norm, b_max=1.0 / gmin)
 
 
-def _one_dof(K: StateSpace) -> StateSpace:
-    """[r; y] -> u for a feedback controller u = K·(y − r) (positive-feedback K)."""
-    return StateSpace(K.A, np.hstack([-K.B, K.B]), K.C, np.hstack([-K.D, K.D]), K.dt)
+def _one_dof(K: StateSpace, prefilter_T_s: float = 0.0) -> StateSpace:
+    """[r; y] -> u for a feedback controller u = K·(y − F·r) (positive-feedback K).
+
+    ``F = 1/(T s + 1)²`` per axis smooths the reference (``prefilter_T_s = 0``: F = I,
+    the plain one-degree-of-freedom loop).
+    """
+    if prefilter_T_s <= 0:
+        return StateSpace(K.A, np.hstack([-K.B, K.B]), K.C, np.hstack([-K.D, K.D]), K.dt)
+    from trms_hil.design.weights import ReferenceModel
+
+    F = diag_ss([ReferenceModel(prefilter_T_s, 2, 1.0).to_ss()] * 2)
+    nf, nk = F.nstates, K.nstates
+    # states [xf; xk]: xf' = Af xf + Bf r ; e = y - (Cf xf + Df r) ; xk' = Ak xk + Bk e
+    A = np.block([[F.A, np.zeros((nf, nk))], [-K.B @ F.C, K.A]])
+    B = np.block([[F.B, np.zeros((nf, 2))], [-K.B @ F.D, K.B]])
+    C = np.hstack([-K.D @ F.C, K.C])
+    D = np.hstack([-K.D @ F.D, K.D])
+    return StateSpace(A, B, C, D, K.dt)
 
 
 # ------------------------------------------------------------------ mixed sensitivity
@@ -279,7 +294,12 @@ def design_from_spec(spec: Any, point: dict[str, float]) -> tuple[Any, float | N
         except (TypeError, ValueError) as exc:
             raise ConfigError(f"{where}: {exc}") from None
         r = lsc_design(model.G, w)
-        Kd = c2d(_one_dof(r.K), opts.Ts, opts.discretization, opts.prewarp_rad_s)
+        Kd = c2d(
+            _one_dof(r.K, float(tbl.get("prefilter_T_s", 0.0))),
+            opts.Ts,
+            opts.discretization,
+            opts.prewarp_rad_s,
+        )
         chk = check_discrete_loop(Kd, Gd)
         if not chk.stable:
             raise SynthesisError(
@@ -309,9 +329,15 @@ def design_from_spec(spec: Any, point: dict[str, float]) -> tuple[Any, float | N
         ws = WeightSet.from_dict({"Wp": tbl.get("W1"), "Wu": tbl.get("W2")})
         r2 = mixsyn_design(model.G, ws.Wp, ws.Wu, float(tbl.get("shift", 1e-3)))
         # u = K e = K (r - y)
+        # u = K e = K (r - y): the positive-feedback form of -K
         K = r2.K
-        K12 = StateSpace(K.A, np.hstack([K.B, -K.B]), K.C, np.hstack([K.D, -K.D]))
-        Kd = c2d(K12, opts.Ts, opts.discretization, opts.prewarp_rad_s)
+        Kneg = StateSpace(K.A, K.B, -K.C, -K.D)
+        Kd = c2d(
+            _one_dof(Kneg, float(tbl.get("prefilter_T_s", 0.0))),
+            opts.Ts,
+            opts.discretization,
+            opts.prewarp_rad_s,
+        )
         chk = check_discrete_loop(Kd, Gd)
         if not chk.stable:
             raise SynthesisError(

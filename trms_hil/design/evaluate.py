@@ -15,6 +15,8 @@ Metric names (all "smaller is better", each compared with ``value <= bound``)::
     <axis> in pitch, yaw; <metric> in rise_time_s, settling_time_s, overshoot_pct,
     u_peak_v (control peak of the axis's input), coupling_peak_rad (deviation of the
     other axis during this axis's steps), steady_state_error_rad.
+    linear.loop.inv_disk_margin             1/α of the multi-loop input disk margin
+                                            (α >= 0.4 <=> inv <= 2.5)
 
 Steps are cut and measured by :func:`trms_hil.metrics.compute_metrics` (the same
 definitions as Table 5 of a run). A metric that is undefined (a step that never settles,
@@ -141,7 +143,12 @@ def linear_metrics(artifact: Any, duration_s: float = 10.0) -> dict[str, float]:
     if not (np.all(np.isfinite(y)) and np.all(np.isfinite(u))):
         return {f"linear.{a}.{m}": math.inf for a in AXES for m in METRICS}
     run = compute_metrics(t, ref[:, 0], y[:, 0], ref[:, 1], y[:, 1], u[:, 0], u[:, 1])
-    return _metrics_dict("linear", run)
+    out = _metrics_dict("linear", run)
+    from trms_hil.design.analysis import loop_margins
+
+    alpha = loop_margins(artifact)[-1].disk_alpha
+    out["linear.loop.inv_disk_margin"] = 1.0 / alpha if alpha > 0 else math.inf
+    return out
 
 
 def _scenario(name: str) -> Any:

@@ -153,6 +153,9 @@ def _set_path(d: Any, path: str, value: float, where: str) -> None:
                 f"{where}: path {path!r}: no {'.'.join(parts[: i + 1])!r} in the base table"
             ) from None
     last = parts[-1]
+    if isinstance(node, list) and last.isdigit() and int(last) < len(node):
+        node[int(last)] = float(value)
+        return
     if not isinstance(node, dict):
         raise ConfigError(f"{where}: path {path!r} does not end in a table field")
     node[last] = int(round(value)) if last == "order" else float(value)
@@ -161,7 +164,7 @@ def _set_path(d: Any, path: str, value: float, where: str) -> None:
 _SUBTABLE = {"hinf_moi": "weights", "hinf_lsc": "lsc", "hinf_mixsyn": "mixsyn", "pid": "pid"}
 
 
-_KNOWN_METRICS = {"gamma"} | {
+_KNOWN_METRICS = {"gamma", "linear.loop.inv_disk_margin"} | {
     f"{g}.{a}.{m}"
     for g in _GROUPS
     for a in AXES

@@ -78,16 +78,13 @@ def build_generalized_plant(G: StateSpace, weights: WeightSet) -> GeneralizedPla
         raise ValueError("build_generalized_plant: G must be 2x2")
     W = weights.ss()
     Wp, Wu, Wn, M = W["Wp"], W["Wu"], W["Wn"], W["M"]
-    gd = weights.gd_matrix()
+    gi, go = weights.gd_matrices()
     Ag, Bg, Cg, Dg = G.A, G.B, G.C, G.D
     ng, nm, np_, nuw, nn = G.nstates, M.nstates, Wp.nstates, Wu.nstates, Wn.nstates
     Z = np.zeros
     I2 = np.eye(2)
-    # disturbance entry
-    if weights.Gd.kind == "input":
-        Bd, Dd = Bg @ gd, Dg @ gd
-    else:
-        Bd, Dd = Z((ng, 2)), gd
+    # disturbance entry: y = G(u + gi d) + go d
+    Bd, Dd = Bg @ gi, Dg @ gi + go
     # y = Cg xg + Dg u + Dd d ; ym = Cm xm + Dm r ; e = y - ym
     # rows: xg, xm, xp, xu, xn
     A = _blk(

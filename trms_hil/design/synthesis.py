@@ -181,10 +181,25 @@ class _Parts:
     Ddot1: np.ndarray  # [D11; D21]
     m1: int
     p1: int
+    d11_bound: float  # γ must exceed max(σ̄(U12⊥' D11), σ̄(D11 V21⊥))
+
+
+def _d11_bound(D11: np.ndarray, D12: np.ndarray, D21: np.ndarray) -> float:
+    """The D11 condition of the general (Glover-Doyle) case: the parts of D11 that no
+    controller can touch (orthogonal to range D12 on the left, to the row space of D21 on
+    the right) bound γ from below."""
+    if not np.any(D11):
+        return 0.0
+    U = sla.null_space(D12.T)  # complement of range(D12)
+    V = sla.null_space(D21)  # complement of the row space of D21
+    a = float(np.linalg.norm(U.T @ D11, 2)) if U.size else 0.0
+    b = float(np.linalg.norm(D11 @ V, 2)) if V.size else 0.0
+    return max(a, b)
 
 
 def _parts(P: StateSpace, ny: int, nu: int) -> _Parts:
     nw, nz = P.ninputs - nu, P.noutputs - ny
+    D11, D12, D21 = P.D[:nz, :nw], P.D[:nz, nw:], P.D[nz:, :nw]
     return _Parts(
         A=P.A,
         B=P.B,
@@ -195,15 +210,17 @@ def _parts(P: StateSpace, ny: int, nu: int) -> _Parts:
         Ddot1=P.D[:, :nw],
         m1=nw,
         p1=nz,
+        d11_bound=_d11_bound(D11, D12, D21),
     )
 
 
 def gamma_feasible(P: StateSpace, ny: int, nu: int, gamma: float) -> bool:
-    """Glover-Doyle existence test of a γ-suboptimal controller (requires D11 = 0).
+    """Glover-Doyle (1988) existence test of a γ-suboptimal controller, general D.
 
-    Conditions: the Hamiltonians H∞ and J∞ (built with R = D1•'D1• − diag(γ²I, 0) and
-    R̃ = D•1 D•1' − diag(γ²I, 0)) have stabilizing Riccati solutions X, Y >= 0 and
-    ρ(XY) < γ².
+    Conditions: γ > max(σ̄(U12⊥'D11), σ̄(D11 V21⊥)); the Hamiltonians H∞ and J∞ (built
+    with R = D1•'D1• − diag(γ²I, 0) and R̃ = D•1 D•1' − diag(γ²I, 0), invariant under the
+    normalizations of u and y) have stabilizing Riccati solutions X, Y >= 0; and
+    ρ(XY) < γ². D22 does not affect existence.
     """
     f = _coupling(P, ny, nu, gamma, None)
     return f is not None and f < 0.0
@@ -212,6 +229,8 @@ def gamma_feasible(P: StateSpace, ny: int, nu: int, gamma: float) -> bool:
 def _coupling(P: StateSpace, ny: int, nu: int, gamma: float, _p: _Parts | None) -> float | None:
     """log(ρ(XY)/γ²) if X, Y >= 0 exist at γ, else None (feasible iff the value < 0)."""
     p = _p if _p is not None else _parts(P, ny, nu)
+    if gamma <= p.d11_bound:
+        return None
     A, B, C, B1, C1 = p.A, p.B, p.C, p.B1, p.C1
     g2 = gamma * gamma
     n = A.shape[0]
@@ -385,8 +404,6 @@ def hinf_synthesize(
     with threadpool_limits(1):
         _check_ranks(P, ny, nu)
         Pb = P
-        nw, nz = P.ninputs - nu, P.noutputs - ny
-        d11_zero = not np.any(P.D[:nz, :nw])
         parts = _parts(Pb, ny, nu)
         its = 0
 
@@ -394,18 +411,11 @@ def hinf_synthesize(
             """Coupling value (< 0 feasible) or None when X or Y does not exist."""
             nonlocal its
             its += 1
-            if d11_zero:
-                return _coupling(Pb, ny, nu, g, parts)
-            # D11 != 0 (e.g. mixed sensitivity): slycot's formulas plus closed-loop check.
-            try:
-                K, _ = _sb10fd(Pb, ny, nu, g)
-            except SynthesisError:
-                return None
-            v, _ = verify_controller(Pb, K, ny, nu, g, 0.0, rtol=1e-6)
-            return -1.0 if v.ok else None
+            return _coupling(Pb, ny, nu, g, parts)
 
         f_hi = test(gamma_max)
         if f_hi is None or f_hi >= 0.0:
+            _sb10fd(Pb, ny, nu, gamma_max)  # raises the structural cause, if there is one
             raise SynthesisError(
                 f"H-infinity synthesis: no stabilizing controller achieves gamma <= {gamma_max:g} "
                 "(the weights ask for more than the plant can do: lower Wp bandwidth, raise A, "
@@ -424,7 +434,7 @@ def hinf_synthesize(
             side = 0
             while hi / lo - 1.0 > rtol:
                 llo, lhi = math.log(lo), math.log(hi)
-                if f_lo is not None and f_hi is not None and d11_zero:
+                if f_lo is not None and f_hi is not None:
                     lg = (llo * f_hi - lhi * f_lo) / (f_hi - f_lo)
                     eps = 0.3 * math.log1p(rtol)
                     lg = min(max(lg, llo + eps), lhi - eps)

@@ -193,29 +193,40 @@ class ReferenceModel:
 
 @dataclass(frozen=True)
 class DisturbanceModel:
-    """How the exogenous disturbance d enters: ``input`` (y = G(u + g·d)) or ``output``
-    (y = G u + g·d), with one gain per axis.
+    """How the exogenous disturbance d enters the plant.
+
+    ``input``: y = G(u + g·d) (input disturbance: weighs S·G, and keeps the plant's
+    integrators excited, as the rank condition of the problem requires);
+    ``output``: y = G u + g_out·d (weighs the sensitivity S directly; alone it leaves the
+    plant's integrators unexcited and violates that rank condition);
+    ``both``: y = G(u + g·d) + g_out·d, both effects.
 
     Parameters
     ----------
     kind : str
-        ``"input"`` or ``"output"``.
+        ``"input"``, ``"output"`` or ``"both"``.
     gain : tuple of float
-        Per-axis scaling of d (pitch, yaw).
+        Per-axis input-disturbance gain g (pitch, yaw).
+    output_gain : tuple of float
+        Per-axis output-disturbance gain g_out (``output`` and ``both``).
     """
 
     kind: str = "input"
     gain: tuple[float, float] = (1.0, 1.0)
+    output_gain: tuple[float, float] = (1.0, 1.0)
 
     def __post_init__(self) -> None:
-        if self.kind not in ("input", "output"):
+        if self.kind not in ("input", "output", "both"):
             raise ConfigError(
-                f"weight field 'Gd.kind': must be 'input' or 'output' (got {self.kind!r})"
+                f"weight field 'Gd.kind': must be 'input', 'output' or 'both' (got {self.kind!r})"
             )
-        if len(self.gain) != 2:
-            raise ConfigError("weight field 'Gd.gain': needs two values (pitch, yaw)")
-        for g in self.gain:
-            _pos("Gd.gain", float(g), allow_zero=True)
+        for name in ("gain", "output_gain"):
+            v = getattr(self, name)
+            if len(v) != 2:
+                raise ConfigError(f"weight field 'Gd.{name}': needs two values (pitch, yaw)")
+            for g in v:
+                _pos(f"Gd.{name}", float(g), allow_zero=True)
+            object.__setattr__(self, name, (float(v[0]), float(v[1])))
 
 
 def diag_ss(parts: list[StateSpace]) -> StateSpace:
@@ -271,11 +282,18 @@ class WeightSet:
                 Wn=pair("Wn", NoiseWeight),
                 M=pair("M", ReferenceModel),
                 Gd=DisturbanceModel(
-                    kind=gd.get("kind", "input"), gain=tuple(gd.get("gain", (1.0, 1.0)))
+                    kind=gd.get("kind", "input"),
+                    gain=tuple(gd.get("gain", (1.0, 1.0))),
+                    output_gain=tuple(gd.get("output_gain", (1.0, 1.0))),
                 ),
             )
         except TypeError as exc:
             raise ConfigError(f"weights: {exc}") from None
 
-    def gd_matrix(self) -> np.ndarray:
-        return np.diag(np.asarray(self.Gd.gain, dtype=float))
+    def gd_matrices(self) -> tuple[np.ndarray, np.ndarray]:
+        """(input gain, output gain) diagonal matrices of the disturbance model."""
+        gi = np.diag(self.Gd.gain) if self.Gd.kind in ("input", "both") else np.zeros((2, 2))
+        go = (
+            np.diag(self.Gd.output_gain) if self.Gd.kind in ("output", "both") else np.zeros((2, 2))
+        )
+        return gi, go

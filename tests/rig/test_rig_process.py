@@ -507,3 +507,44 @@ def test_mavlink_over_serial_pty_across_processes() -> None:
         os.close(slave)
     assert [f.seq for f in frames] == list(range(31))
     assert summary["stats"]["actuator_frames"] == 30
+
+
+def test_cli_config_file_ids_and_wire_faults(tmp_path: Path) -> None:
+    """A rig config TOML sets the system id, the host it listens to and wire faults; the
+    lockstep run survives dropped and corrupted frames (the rig resends) and both ends count
+    them."""
+    cfg = tmp_path / "rig.toml"
+    cfg.write_text(
+        "[rig]\nsystem_id = 7\nhost_system = 255\nresend_s = 0.02\nidle_timeout_s = 0.3\n"
+        "[faults]\ndrop_probability = 0.1\ncorrupt_probability = 0.1\nseed = 11\n"
+    )
+    host = UdpHost()
+    host.codec = MavlinkCodec(HOST_SYS, 190, peer_system=7, target_system=7)
+    stranger = MavlinkCodec(9, 1, target_system=7)
+    proc = subprocess.Popen(
+        rig_cmd(f"mavlink:udpout:127.0.0.1:{host.port}", "--config", str(cfg), "--armed"),
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    try:
+        seen: list[int] = []
+        f, _ = host.next_sensor()
+        while len(seen) < 40:
+            if not seen or f.seq != seen[-1]:
+                seen.append(f.seq)
+            host.send_actuator(f.seq, 0.5, 0.0)
+            # a frame from another system is dropped by the rig
+            host.ep.send(
+                stranger.encode_actuator(ActuatorFrame(0, f.seq, 2.0, 2.0, ModeFlags.ARMED))
+            )
+            f, _ = host.next_sensor()
+        summary = finish(proc)
+    finally:
+        host.close()
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert seen == list(range(40))  # no sample skipped despite the faults
+    c = host.codec.counters
+    assert c.bad_crc + c.truncated + c.bad_header + c.unknown_id > 0  # corrupted frames seen
+    assert summary["stats"]["resent_frames"] > 0  # dropped ones were resent
+    assert summary["wire"]["wrong_system"] >= 40

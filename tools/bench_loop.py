@@ -59,7 +59,7 @@ def run() -> dict:
         tmp = Path(d)
         ctrl = _artifact(tmp, 0.01)
         for link in ("mavlink", "inproc"):
-            res = _demo(link, ctrl, tmp / link)
+            _demo(link, ctrl, tmp / link)
             run = read_run(tmp / link)
             sim_s = float(run["t_s"][-1])
             # the service's own wall time (summary), without process start-up
@@ -77,7 +77,11 @@ def run() -> dict:
             f"[scenario]\nname='rt1k'\nduration_s={seconds}\nrate_hz=1000.0\nsubsteps=1\n"
             "[reference.pitch]\ntimes_s=[1.0]\nvalues_rad=[0.1]\n"
         )
-        _demo("mavlink", ctrl1k, tmp / "rt1k", ["--realtime", "--scenario", str(sc)])
+        cfg = tmp / "rt1k_service.toml"
+        # 1 kHz: a 3 ms sensor timeout would measure the machine's scheduler, not the loop
+        cfg.write_text("[safety]\nsensor_timeout_periods = 50\n")
+        _demo("mavlink", ctrl1k, tmp / "rt1k",
+              ["--realtime", "--scenario", str(sc), "--config", str(cfg)])  # fmt: skip
         summary = json.loads((tmp / "rt1k" / "summary.json").read_text())
         run = read_run(tmp / "rt1k")
         period = run["period_s"][np.isfinite(run["period_s"])]

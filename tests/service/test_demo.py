@@ -105,7 +105,7 @@ def test_ground_station_client_arms_sets_param_and_disarms(tmp_path, servo_artif
     service = subprocess.Popen(
         [*CLI, "demo", "--link", "mavlink", "--realtime", "--controller", str(servo_artifact),
          "--gcs", f"mavlink:udpout:127.0.0.1:{gcs_port}", "--no-rerun", "--scenario",
-         "dropout", "--out", str(tmp_path / "run"), "--json"],
+         "default", "--out", str(tmp_path / "run"), "--json"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
     try:
@@ -148,3 +148,47 @@ def test_rig_cuts_motors_and_exits_when_the_service_is_killed(tmp_path, servo_ar
     assert summary["exit_reason"] == "idle"
     assert summary["stats"]["arm_commands"] >= 1
     assert summary["stats"]["actuator_frames"] > 50
+
+
+@pytest.mark.slow
+def test_failsafe_on_a_scheduled_sensor_dropout_realtime(tmp_path, servo_artifact):
+    """Real time over UDP: the rig's sensor goes silent at 2.0 s; the service must send the
+    safe command within one period after its deadline and stay latched. The deadline is
+    10 periods here (the default is 3): two unsynchronised processes on a shared 2-core CI
+    machine can stall for 30 ms, and this test is about the dropout, not the stalls."""
+    timeout_periods = 10
+    cfg = tmp_path / "service.toml"
+    cfg.write_text(f"[safety]\nsensor_timeout_periods = {timeout_periods}\n")
+    sc = tmp_path / "drop.toml"
+    sc.write_text(
+        "[scenario]\nname='drop'\nduration_s=4.0\nrate_hz=100.0\n"
+        "[reference.pitch]\ntimes_s=[0.5]\nvalues_rad=[0.2]\n"
+        "[[dropout]]\nstart_s=2.0\nend_s=2.5\n"
+    )
+    out = tmp_path / "run"
+    proc = subprocess.run(
+        [*CLI, "demo", "--realtime", "--controller", str(servo_artifact), "--scenario", str(sc),
+         "--config", str(cfg), "--no-rerun", "--out", str(out), "--json"],
+        capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert proc.returncode == 1, proc.stderr[-2000:]  # the demo reports the failsafe
+    run = read_run(out)
+    state = run["state"]
+    fs = np.flatnonzero(state == 3)
+    assert fs.size > 0
+    i = fs[0]
+    assert np.all(state[i:] == 3)  # latched to the end
+    assert np.all(run["u1_v"][i:] == 0.0) and np.all(run["u2_v"][i:] == 0.0)
+    seq = run["sensor_seq"]
+    new = np.flatnonzero(np.diff(seq[: i + 1]) != 0) + 1
+    t_last = run["t_s"][new[-1]]
+    period = 0.01
+    # the silence is the scheduled one: it lasts 0.5 s, then the rig's frames come back
+    # (service and rig clocks are offset by the rig's start-up, so compare durations)
+    resumed = np.flatnonzero(np.diff(seq[i:]) != 0)
+    assert resumed.size > 0
+    t_resume = run["t_s"][i + resumed[0] + 1]
+    assert abs((t_resume - t_last) - 0.5) < 0.06
+    assert run["t_s"][i] - t_last <= (timeout_periods + 1) * period + 0.005
+    assert run["failsafe_reason"][i] == 1  # SENSOR_TIMEOUT
+    assert any("FAILSAFE" in e.text for e in run.events)

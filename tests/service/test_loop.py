@@ -53,9 +53,15 @@ def test_disarmed_commands_are_zero_and_arming_needs_the_rig(servo_artifact):
     assert loop.state == State.DISARMED
     assert (f.u1_v, f.u2_v) == (0.0, 0.0)
     loop.request_arm()
-    step(loop, link, 0.01)  # sends the arm command; the rig acks, its next frame says ARMED
+    # the arm request goes out only once the stream has been steady for 10 periods
+    sent = []
+    for k in range(1, 10):
+        step(loop, link, k * 0.01)
+        sent.append(link.core.stats.arm_commands)
+    # the 10th cycle with a fresh frame (t = 0.09) sends the arm command
+    assert sent == [0] * 8 + [1]
     assert loop.state == State.DISARMED
-    step(loop, link, 0.02)
+    step(loop, link, 0.10)  # the rig acked; its frame says ARMED
     assert loop.state == State.RUNNING
     assert [(a.name, b.name) for _, a, b, _ in loop.sm.transitions] == [
         ("DISARMED", "ARMED"),
@@ -77,18 +83,20 @@ def test_runs_the_scenario_and_tracks(servo_artifact):
 def test_bumpless_start_at_rest(servo_artifact):
     loop, link, rec = make_loop(servo_artifact)
     loop.request_arm()
-    for k in range(4):
+    for k in range(14):
         step(loop, link, k * 0.01)
     first_running = next(r for r in rec.rows if r[18] == State.RUNNING)
     assert abs(first_running[11]) < 0.05 and abs(first_running[12]) < 0.05  # u1, u2 near 0
 
 
-def run_until_running(loop, link):
+def run_until_running(loop, link, t=0.0):
     loop.request_arm()
-    for k in range(3):
-        step(loop, link, k * 0.01)
-    assert loop.state == State.RUNNING
-    return 0.03
+    for _ in range(30):
+        step(loop, link, t)
+        t += 0.01
+        if loop.state == State.RUNNING:
+            return t
+    raise AssertionError("did not reach RUNNING in 30 periods")
 
 
 def test_sensor_timeout_latches_failsafe_and_safe_command_every_period(servo_artifact):
@@ -121,10 +129,7 @@ def test_sensor_timeout_latches_failsafe_and_safe_command_every_period(servo_art
     loop.request_disarm()
     step(loop, link, t + 0.01)
     assert loop.state == State.DISARMED
-    loop.request_arm()
-    for k in range(3):
-        step(loop, link, t + 0.02 + k * 0.01)
-    assert loop.state == State.RUNNING
+    run_until_running(loop, link, t + 0.02)
 
 
 def _frame(seq, **kw):
@@ -149,8 +154,9 @@ def _frame(seq, **kw):
 def test_bad_measurements_trip_failsafe(servo_artifact, kw, reason):
     loop, link, _ = make_loop(servo_artifact)
     run_until_running(loop, link)
-    seq = loop.last_sensor.seq + 1
-    f = step(loop, link, 0.04, frames=[_frame(seq, **kw)])
+    last = loop.last_sensor
+    bad = dataclasses.replace(_frame(last.seq + 1, **kw), rig_time_us=last.rig_time_us + 10_000)
+    f = step(loop, link, 0.5, frames=[bad])
     assert loop.state == State.FAILSAFE
     assert loop.sm.reason == reason
     assert (f.u1_v, f.u2_v) == (0.0, 0.0)
@@ -160,7 +166,7 @@ def test_stale_and_duplicate_frames_are_counted_and_dropped(servo_artifact):
     loop, link, _ = make_loop(servo_artifact)
     run_until_running(loop, link)
     last = loop.last_sensor
-    step(loop, link, 0.04, frames=[last, dataclasses.replace(last, seq=last.seq - 1)])
+    step(loop, link, 0.5, frames=[last, dataclasses.replace(last, seq=last.seq - 1)])
     assert loop.counters.stale_frames == 2
     assert loop.last_sensor is last
 
@@ -170,7 +176,7 @@ def test_lockstep_rig_time_jump_counts_as_missed_periods(servo_artifact):
     run_until_running(loop, link)
     last = loop.last_sensor
     jump = dataclasses.replace(last, seq=last.seq + 1, rig_time_us=last.rig_time_us + 50_000)
-    step(loop, link, 0.09, frames=[jump])  # 4 samples missing > 3-period timeout
+    step(loop, link, 0.5, frames=[jump])  # 4 samples missing > 3-period timeout
     assert loop.sm.reason == FailsafeReason.SENSOR_TIMEOUT
 
 

@@ -63,12 +63,16 @@ class LoopConfig:
         What goes out in DISARMED and FAILSAFE (default 0 V on both motors).
     arm_retry_s : float
         Re-send the arm command at this interval until the rig confirms.
+    arm_after_fresh_periods : int
+        An arm request is sent only once the rig's sensor stream has been steady for this
+        many consecutive periods (a rig still starting up is not armed).
     """
 
     period_s: float = 0.01
     limits: SafetyLimits = field(default_factory=SafetyLimits)
     safe_command_v: tuple[float, float] = (0.0, 0.0)
     arm_retry_s: float = 0.2
+    arm_after_fresh_periods: int = 10
 
 
 @dataclass
@@ -129,6 +133,7 @@ class ServiceLoop:
         self._new_sensor = False
         self._gap_periods = 0
         self._periods_without_sensor = 0
+        self._fresh_streak = 0
         self._seq = 0
         self._t0: float | None = None
         self._t_prev: float | None = None
@@ -214,8 +219,10 @@ class ServiceLoop:
         if self._new_sensor:
             # a rig-time jump counts as the periods it skipped (lockstep drop-outs)
             self._periods_without_sensor = self._gap_periods
+            self._fresh_streak = self._fresh_streak + 1 if self._gap_periods == 0 else 0
             self._gap_periods = 0
         else:
+            self._fresh_streak = 0
             self._periods_without_sensor += 1
             self.counters.missed_periods += 1
         self._new_sensor = False
@@ -246,7 +253,10 @@ class ServiceLoop:
             if meas is not None and meas.status & StatusFlags.ARMED and self._new_or_fresh():
                 self._arm_requested = False
                 sm.armed_by_rig(t_rel)
-            elif t_rel - self._arm_sent_at >= cfg.arm_retry_s:
+            elif (
+                self._fresh_streak >= cfg.arm_after_fresh_periods
+                and t_rel - self._arm_sent_at >= cfg.arm_retry_s
+            ):
                 self.link.send(ArmCommand(arm=True))
                 self._arm_sent_at = t_rel
 

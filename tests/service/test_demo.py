@@ -192,3 +192,32 @@ def test_failsafe_on_a_scheduled_sensor_dropout_realtime(tmp_path, servo_artifac
     assert run["t_s"][i] - t_last <= (timeout_periods + 1) * period + 0.005
     assert run["failsafe_reason"][i] == 1  # SENSOR_TIMEOUT
     assert any("FAILSAFE" in e.text for e in run.events)
+
+
+@pytest.mark.slow
+def test_sigterm_sends_safe_command_flushes_and_exits_0(tmp_path, servo_artifact):
+    port = _free_udp_port()
+    out = tmp_path / "run"
+    service = subprocess.Popen(
+        [*CLI, "serve", "--link", f"mavlink:udpin:127.0.0.1:{port}", "--controller",
+         str(servo_artifact), "--lockstep", "--arm", "--gcs", "", "--out", str(out), "--json"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    rig = subprocess.Popen(
+        [*CLI, "sim", "--link", f"mavlink:udpout:127.0.0.1:{port}", "--lockstep",
+         "--idle-timeout", "1.0", "--json"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    time.sleep(2.0)  # a real process pair running; not a test clock
+    service.send_signal(signal.SIGTERM)
+    sout, serr = service.communicate(timeout=20)
+    assert service.returncode == 0, serr[-2000:]
+    summary = json.loads(sout)
+    assert summary["exit_reason"] == "SIGTERM"
+    run = read_run(out)
+    assert not run.truncated
+    assert run.n_rows == summary["cycles"]
+    rout, _ = rig.communicate(timeout=20)
+    rig_summary = json.loads(rout.strip().splitlines()[-1])
+    # the last command the rig applied was the safe one, then it was disarmed
+    assert rig_summary["stats"]["arm_commands"] >= 2

@@ -186,3 +186,12 @@ def test_controller_never_sees_more_than_the_saturation(servo_artifact):
     for k in range(400):
         step(loop, link, k * 0.01)
     assert max(max(abs(r[11]), abs(r[12])) for r in rec.rows) <= 2.5
+
+
+def test_link_error_trips_failsafe(servo_artifact):
+    loop, link, _ = make_loop(servo_artifact)
+    run_until_running(loop, link)
+    link.counters.send_errors += 1  # what Link.send counts when the transport refuses
+    f = step(loop, link, 0.5)
+    assert loop.sm.reason == FailsafeReason.LINK_ERROR
+    assert (f.u1_v, f.u2_v) == (0.0, 0.0)

@@ -134,6 +134,7 @@ class ServiceLoop:
         self._gap_periods = 0
         self._periods_without_sensor = 0
         self._fresh_streak = 0
+        self._link_errors = 0
         self._seq = 0
         self._t0: float | None = None
         self._t_prev: float | None = None
@@ -228,6 +229,11 @@ class ServiceLoop:
         self._new_sensor = False
 
         # ---- safety
+        lc = self.link.counters
+        errors = lc.send_errors + lc.recv_errors
+        if errors != self._link_errors:
+            self._link_errors = errors
+            self._failsafe(t_rel, FailsafeReason.LINK_ERROR, f"{errors} link errors")
         if meas is not None and sm.state in (State.ARMED, State.RUNNING):
             if self._periods_without_sensor >= cfg.limits.sensor_timeout_periods:
                 self._failsafe(t_rel, FailsafeReason.SENSOR_TIMEOUT,

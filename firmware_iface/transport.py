@@ -24,9 +24,9 @@ IPv6 hosts go in brackets: ``mavlink:udpin:[::1]:14560``.
 from __future__ import annotations
 
 import contextlib
+import math
 import select
 import socket
-import struct
 from dataclasses import dataclass
 from typing import Any, Protocol
 
@@ -158,26 +158,33 @@ def parse_link_url(url: str) -> LinkUrl:
 _DONTWAIT = getattr(socket, "MSG_DONTWAIT", 0)
 
 
-def _set_rcvtimeo(sock: socket.socket, timeout_s: float | None) -> None:
-    """Receive timeout in the kernel (SO_RCVTIMEO) on a blocking socket.
+def _wait_readable(sock: socket.socket, timeout_s: float | None) -> bool:
+    """Wait until ``sock`` is readable; µs-resolution timeout (select), poll for fd >= 1024."""
+    fd = sock.fileno()
+    if fd < 1024:
+        r, _, _ = select.select([fd], [], [], timeout_s)
+        return bool(r)
+    p = select.poll()
+    p.register(fd, select.POLLIN)
+    return bool(p.poll(None if timeout_s is None else max(1, math.ceil(timeout_s * 1000))))
 
-    One ``recv`` system call per datagram instead of Python's poll + recv for sockets with
-    a timeout: about twice the lockstep round-trip rate on loopback. A timeout raises
-    BlockingIOError (EAGAIN). Falls back to ``settimeout`` where SO_RCVTIMEO is missing.
+
+def _rx(sock: socket.socket, timeout_s: float | None, method: Any) -> Any:
+    """``method(_MAX_DATAGRAM, MSG_DONTWAIT)`` now, or after waiting up to ``timeout_s``.
+
+    The socket itself stays blocking (for sends). Data already queued costs one system
+    call; otherwise select() waits with µs resolution (SO_RCVTIMEO would round to kernel
+    ticks, 4-8 ms here, and Python's own timeouts round up to whole ms). Raises
+    BlockingIOError on timeout.
     """
-    if timeout_s is None:
-        sec, usec = 0, 0  # 0 = block forever
-    else:
-        sec = int(timeout_s)
-        usec = int(round((timeout_s - sec) * 1e6))
-        if usec >= 1_000_000:
-            sec, usec = sec + 1, usec - 1_000_000
-        if sec == 0 and usec == 0:
-            usec = 1
     try:
-        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVTIMEO, struct.pack("@ll", sec, usec))
-    except (OSError, AttributeError):  # pragma: no cover - non-Linux fallback
-        sock.settimeout(timeout_s)
+        return method(_MAX_DATAGRAM, _DONTWAIT)
+    except BlockingIOError:
+        if timeout_s is not None and timeout_s <= 0.0:
+            raise
+    if not _wait_readable(sock, timeout_s):
+        raise BlockingIOError
+    return method(_MAX_DATAGRAM, _DONTWAIT)
 
 
 class _SocketEndpoint:
@@ -193,19 +200,10 @@ class _SocketEndpoint:
         return self._sock
 
     def _set_timeout(self, sock: socket.socket, timeout_s: float | None) -> None:
-        # used for accept() only; data sockets use _recv_flags
+        # used for accept() only; data sockets stay blocking and use _rx
         if timeout_s != self._timeout:
             sock.settimeout(timeout_s)
             self._timeout = timeout_s
-
-    def _recv_flags(self, sock: socket.socket, timeout_s: float | None) -> int:
-        """Prepare a blocking ``recv`` with a timeout; return the flags to pass to it."""
-        if timeout_s is not None and timeout_s <= 0.0:
-            return _DONTWAIT
-        if timeout_s != self._timeout:
-            _set_rcvtimeo(sock, timeout_s)
-            self._timeout = timeout_s
-        return 0
 
     def fileno(self) -> int:
         return self._s().fileno()
@@ -274,9 +272,8 @@ class UdpInEndpoint(_SocketEndpoint):
     def recv(self, timeout_s: float | None) -> bytes:
         """Return one datagram (and remember its sender as the peer), or b"" on timeout."""
         sock = self._s()
-        flags = self._recv_flags(sock, timeout_s)
         try:
-            data, addr = sock.recvfrom(_MAX_DATAGRAM, flags)
+            data, addr = _rx(sock, timeout_s, sock.recvfrom)
         except (TimeoutError, BlockingIOError, ConnectionRefusedError):
             return b""
         self.peer = addr
@@ -314,9 +311,8 @@ class UdpOutEndpoint(_SocketEndpoint):
     def recv(self, timeout_s: float | None) -> bytes:
         """Return one datagram, or b"" on timeout."""
         sock = self._s()
-        flags = self._recv_flags(sock, timeout_s)
         try:
-            return sock.recv(_MAX_DATAGRAM, flags)
+            return _rx(sock, timeout_s, sock.recv)
         except (TimeoutError, BlockingIOError):
             return b""
         except ConnectionRefusedError:
@@ -349,9 +345,8 @@ class TcpClientEndpoint(_SocketEndpoint):
     def recv(self, timeout_s: float | None) -> bytes:
         """Return what the stream has (b"" on timeout); raises if the peer closed."""
         sock = self._s()
-        flags = self._recv_flags(sock, timeout_s)
         try:
-            data = sock.recv(_MAX_DATAGRAM, flags)
+            data = _rx(sock, timeout_s, sock.recv)
         except (TimeoutError, BlockingIOError):
             return b""
         except OSError as exc:
@@ -382,7 +377,6 @@ class TcpServerEndpoint(_SocketEndpoint):
             raise TransportError(f"tcpin {host}:{port}: cannot listen ({exc.strerror})") from None
         self._sock = sock
         self._conn: socket.socket | None = None
-        self._conn_timeout: float | str | None = "unset"
 
     def fileno(self) -> int:
         """The connected peer's fd if any, else the listening socket's."""
@@ -406,7 +400,6 @@ class TcpServerEndpoint(_SocketEndpoint):
         conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         conn.settimeout(None)
         self._conn = conn
-        self._conn_timeout = "unset"
         return True
 
     def _drop_peer(self) -> None:
@@ -430,14 +423,8 @@ class TcpServerEndpoint(_SocketEndpoint):
             return b""
         conn = self._conn
         assert conn is not None
-        flags = 0
-        if timeout_s is not None and timeout_s <= 0.0:
-            flags = _DONTWAIT
-        elif timeout_s != self._conn_timeout:
-            _set_rcvtimeo(conn, timeout_s)
-            self._conn_timeout = timeout_s
         try:
-            data = conn.recv(_MAX_DATAGRAM, flags)
+            data = _rx(conn, timeout_s, conn.recv)
         except (TimeoutError, BlockingIOError):
             return b""
         except OSError:

@@ -9,13 +9,15 @@ Keys (medians per frame unless stated):
   (three CAN frames) per operation.
 - ``udp_lockstep_roundtrips_per_s``: two processes over UDP loopback, the "rig" sends a
   sensor frame and waits for the actuator frame the "host" sends back (codecs on both
-  sides, :mod:`firmware_iface.transport` endpoints).
+  sides, :mod:`firmware_iface.transport` endpoints); median of 5 batches.
 - ``rig_lockstep_steps_per_s``: the same against the real virtual rig process
   (``trms-hil sim --lockstep``: plant RK4, sensor model, codec), the host answering.
+- ``load_average_1m``: the machine's load while measuring (2 cores, shared).
 """
 
 from __future__ import annotations
 
+import os
 import statistics
 import subprocess
 import sys
@@ -82,7 +84,7 @@ def _codec_figures() -> dict[str, float]:
     }
 
 
-def _udp_roundtrips(n: int = 20_000) -> float:
+def _udp_roundtrips(n: int = 20_000, batches: int = 5) -> float:
     from firmware_iface.frames import ActuatorFrame, SensorFrame, StatusFlags
     from firmware_iface.mavlink.codec import MavlinkCodec
     from firmware_iface.transport import UdpOutEndpoint
@@ -107,12 +109,16 @@ def _udp_roundtrips(n: int = 20_000) -> float:
 
         for k in range(500):  # warm up
             one(k)
-        t0 = time.perf_counter()
-        for k in range(500, 500 + n):
-            one(k)
-        rate = n / (time.perf_counter() - t0)
+        rates = []
+        k = 500
+        for _ in range(batches):
+            t0 = time.perf_counter()
+            for _ in range(n // batches):
+                one(k)
+                k += 1
+            rates.append((n // batches) / (time.perf_counter() - t0))
         ep.close()
-        return round(rate, 1)
+        return round(statistics.median(rates), 1)
     finally:
         proc.wait(timeout=10)
 
@@ -174,6 +180,8 @@ def run() -> dict[str, float]:
         out: dict[str, float] = _codec_figures()
         out["udp_lockstep_roundtrips_per_s"] = _udp_roundtrips()
         out["rig_lockstep_steps_per_s"] = _rig_steps()
+    # context: these machines are shared; figures drop when other jobs hold the cores
+    out["load_average_1m"] = round(os.getloadavg()[0], 2)
     return out
 
 

@@ -52,6 +52,7 @@ class UdpHost:
         self.port = self.ep.local_address[1]
         self.codec = MavlinkCodec(HOST_SYS, 190, peer_system=1, target_system=1, signing=signing)
         self.seq = 0
+        self.last_seq = -1
 
     def recv_frames(self, timeout_s: float = 10.0) -> list[Any]:
         data = self.ep.recv(timeout_s)
@@ -59,12 +60,16 @@ class UdpHost:
         return self.codec.decode(data)
 
     def next_sensor(self, timeout_s: float = 10.0) -> tuple[SensorFrame, list[Any]]:
+        """The next new sensor frame (a resend of one already seen is skipped)."""
         others: list[Any] = []
         while True:
             for f in self.recv_frames(timeout_s):
                 if isinstance(f, SensorFrame):
-                    return f, others
-                others.append(f)
+                    if f.seq > self.last_seq:
+                        self.last_seq = f.seq
+                        return f, others
+                else:
+                    others.append(f)
 
     def send_actuator(self, echo: int, u1: float, u2: float) -> None:
         self.ep.send(
@@ -287,7 +292,7 @@ def can_host_loop(bus: Any, codec: CanCodec, steps: int) -> list[SensorFrame]:
         m = bus.recv(10.0)
         assert m is not None, "the rig went silent"
         f = codec.decode(m)
-        if isinstance(f, SensorFrame):
+        if isinstance(f, SensorFrame) and not (frames and f.seq <= frames[-1].seq):
             if not frames:  # the rig is up: arm it
                 bus.send(codec.encode_arm(ArmCommand(True, 1, 1)))
             frames.append(f)
@@ -448,7 +453,7 @@ def _stream_lockstep(send: Any, recv: Any, steps: int) -> list[SensorFrame]:
         chunk = recv()
         assert chunk, "the rig went silent"
         for f in codec.feed(chunk):
-            if isinstance(f, SensorFrame):
+            if isinstance(f, SensorFrame) and not (frames and f.seq <= frames[-1].seq):
                 if not frames:
                     send(codec.encode_arm(ArmCommand(True, 1, 1)))
                 frames.append(f)

@@ -36,7 +36,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from firmware_iface.errors import EncodeRangeError, NoPeerError, TransportError
+from firmware_iface.errors import NoPeerError, TransportError
 from firmware_iface.frames import (
     ARM_DISARM_COMMAND,
     AckResult,
@@ -854,7 +854,6 @@ def open_rig_wire(link: str, config: RigConfig) -> RigWire:
 
 __all__ = [
     "CanRigWire",
-    "EncodeRangeError",
     "MavlinkRigWire",
     "RigConfig",
     "RigCore",

@@ -56,6 +56,21 @@ def _free_udp_port():
         return s.getsockname()[1]
 
 
+def _wait_for_rows(run_dir, n_rows, proc, timeout_s=60.0):
+    """Wait until the live archive of a running service holds ``n_rows`` rows (the
+    archive is flushed every <= 200 ms and readable while written)."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        assert proc.poll() is None, proc.communicate()[1][-2000:]
+        try:
+            if read_run(run_dir).n_rows >= n_rows:
+                return
+        except Exception:  # not created yet
+            pass
+        time.sleep(0.1)
+    raise AssertionError(f"service did not record {n_rows} rows in {timeout_s} s")
+
+
 GCS_CLIENT = r"""
 import os, sys, time
 os.environ["MAVLINK20"] = "1"
@@ -136,8 +151,8 @@ def test_rig_cuts_motors_and_exits_when_the_service_is_killed(tmp_path, servo_ar
          "--idle-timeout", "1.0", "--json"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
-    time.sleep(2.0)  # let the service arm the rig and run (a process, not a test clock)
-    assert service.poll() is None and rig.poll() is None
+    _wait_for_rows(tmp_path / "run", 200, service)  # running, armed, exchanging frames
+    assert rig.poll() is None
     os.kill(service.pid, signal.SIGKILL)
     service.wait(timeout=10)
     out, err = rig.communicate(timeout=20)
@@ -208,7 +223,7 @@ def test_sigterm_sends_safe_command_flushes_and_exits_0(tmp_path, servo_artifact
          "--idle-timeout", "1.0", "--json"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
-    time.sleep(2.0)  # a real process pair running; not a test clock
+    _wait_for_rows(out, 200, service)
     service.send_signal(signal.SIGTERM)
     sout, serr = service.communicate(timeout=20)
     assert service.returncode == 0, serr[-2000:]

@@ -14,6 +14,7 @@ packed by cantools with ``scaling=False``, so no float rounding happens inside c
 
 from __future__ import annotations
 
+import functools
 from pathlib import Path
 from typing import Any
 
@@ -66,8 +67,12 @@ MAX_PENDING = 4
 REORDER_WINDOW = 2
 
 
+@functools.cache
 def load_database() -> Any:
-    """Load ``trms.dbc`` with cantools (a ``cantools.database.can.Database``)."""
+    """Load ``trms.dbc`` with cantools (a ``cantools.database.can.Database``).
+
+    Parsed once per process and shared (codecs only read it).
+    """
     return cantools.database.load_file(str(DBC_PATH))
 
 

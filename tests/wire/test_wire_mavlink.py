@@ -359,3 +359,15 @@ def test_fuzz_mixture_counts_everything() -> None:
         buf += d
     _, host = pair()
     assert host.decode(bytes(buf)) == frames
+
+
+def test_stream_frame_after_truncated_one_survives() -> None:
+    """On a stream, a cut frame is disproved by its CRC once enough bytes arrived; every
+    later frame is decoded, none is lost."""
+    datas, frames = sample_stream(6)
+    _, host = pair()
+    out = host.feed(datas[0][:-7] + datas[1])
+    for d in datas[2:]:
+        out += host.feed(d)
+    assert out == frames[1:]
+    assert host.counters.bad_crc >= 1

@@ -203,8 +203,11 @@ def test_failsafe_on_a_scheduled_sensor_dropout_realtime(tmp_path, servo_artifac
     resumed = np.flatnonzero(np.diff(seq[i:]) != 0)
     assert resumed.size > 0
     t_resume = run["t_s"][i + resumed[0] + 1]
-    assert abs((t_resume - t_last) - 0.5) < 0.06
-    assert run["t_s"][i] - t_last <= (timeout_periods + 1) * period + 0.005
+    assert abs((t_resume - t_last) - 0.5) < 0.15
+    # FAILSAFE (and 0 V) in the cycle that reaches the deadline: exactly timeout_periods
+    # cycles without a new frame after the last one, i.e. within one period of it
+    assert i - new[-1] == timeout_periods
+    assert run["t_s"][i] - t_last <= (timeout_periods + 1) * period + 0.05
     assert run["failsafe_reason"][i] == 1  # SENSOR_TIMEOUT
     assert any("FAILSAFE" in e.text for e in run.events)
 

@@ -146,4 +146,30 @@ def test_viewer_subprocesses_bind_loopback_only():
         argv = rerun_cli_argv(ViewerSpec(mode), "rerun+http://127.0.0.1:9876/proxy")
         assert argv[argv.index("--bind") + 1] == "127.0.0.1"
     web = rerun_cli_argv(ViewerSpec("web", web_port=9191), "rerun+http://127.0.0.1:9876/proxy")
-    assert "--web-viewer" in web and web[web.index("--web-viewer-port") + 1] == "9191"
+    assert "--serve-web" in web and web[web.index("--web-viewer-port") + 1] == "9191"
+    assert web[-1] == "rerun+http://127.0.0.1:9876/proxy"
+
+
+def test_viewer_binary_is_the_real_executable_not_the_launcher():
+    from trms_hil.telemetry.rerun_sink import rerun_executable
+
+    exe = Path(rerun_executable())
+    assert exe.exists() and exe.read_bytes()[:4] == b"\x7fELF"  # not the Python shim
+
+
+@pytest.mark.slow
+def test_unreachable_viewer_does_not_hang_or_lose_the_rrd(tmp_path: Path):
+    """connect to a closed loopback port: close is bounded and the .rrd is complete."""
+    spec = ViewerSpec("connect", url="rerun+http://127.0.0.1:1/proxy")
+    sink = RerunSink(tmp_path, LOOP_SCHEMA, viewer=spec)
+    sink.close_timeout_s = 0.5
+    sink.write_batch(
+        LOOP_SCHEMA.rows_to_columns(
+            [LOOP_SCHEMA.make_row(t_s=i * 0.01, pitch_rad=0.5) for i in range(40)]
+        )
+    )
+    sink.close()
+    assert sink.viewer_error  # a timeout or "unable to connect", reported not raised
+    reader = rr_chunk.RrdReader(tmp_path / RRD_FILE)
+    rows = sum(c.num_rows for c in reader.stream() if c.entity_path == "/pitch" and not c.is_static)
+    assert rows == 40

@@ -26,6 +26,7 @@ compatibility guarantee across rerun versions.
 
 from __future__ import annotations
 
+import importlib.util
 import os
 import shutil
 import subprocess
@@ -35,6 +36,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
+from urllib.parse import quote
 
 import numpy as np
 
@@ -251,15 +253,32 @@ def parse_viewer(words: str | Sequence[str] | None) -> ViewerSpec | None:
     return ViewerSpec(mode)
 
 
+def rerun_executable() -> str:
+    """The rerun viewer binary itself (not the Python launcher script, which would leave
+    the binary orphaned when killed): ``RERUN_CLI_PATH``, the ``rerun_cli`` package's
+    bundled binary, or ``rerun`` on PATH."""
+    env = os.environ.get("RERUN_CLI_PATH")
+    if env:
+        return env
+    spec = importlib.util.find_spec("rerun_cli")
+    if spec is not None and spec.origin is not None:
+        exe = Path(spec.origin).with_name("rerun.exe" if sys.platform == "win32" else "rerun")
+        if exe.exists():
+            return str(exe)
+    return shutil.which("rerun") or str(Path(sys.executable).with_name("rerun"))
+
+
 def rerun_cli_argv(spec: ViewerSpec, grpc_url: str) -> list[str]:
     """Command line of the viewer subprocess for "spawn" and "web" (all on 127.0.0.1)."""
-    exe = shutil.which("rerun") or str(Path(sys.executable).with_name("rerun"))
+    exe = rerun_executable()
     if spec.mode == "spawn":
         return [exe, "--bind", "127.0.0.1", "--port", str(spec.grpc_port)]
     if spec.mode == "web":
+        # --serve-web with a URL only hosts the web viewer (no browser is opened); the
+        # gRPC server is this process's GrpcServerSink, also on 127.0.0.1.
         return [
             exe,
-            "--web-viewer",
+            "--serve-web",
             "--bind",
             "127.0.0.1",
             "--web-viewer-port",
@@ -317,6 +336,8 @@ class RerunSink:
         self.viewer = viewer
         self.viewer_process: subprocess.Popen[bytes] | None = None
         self.viewer_url: str | None = None
+        self.web_url: str | None = None
+        self.viewer_error: str | None = None
         names = set(schema.names)
         if "t_s" not in names:
             raise ConfigError("rerun sink: schema has no t_s column")
@@ -348,29 +369,47 @@ class RerunSink:
             )
         self._closed = False
         self.rows_written = 0
+        self.close_timeout_s = 2.0
 
     def _viewer_sink(self, spec: ViewerSpec) -> Any:
         rr = self._rr
         if spec.mode == "connect":
             self.viewer_url = spec.url
             return rr.GrpcSink(spec.url)
+        self.viewer_url = f"rerun+http://127.0.0.1:{spec.grpc_port}/proxy"
         if spec.mode == "spawn":
-            self.viewer_url = f"rerun+http://127.0.0.1:{spec.grpc_port}/proxy"
-            self.viewer_process = subprocess.Popen(
-                rerun_cli_argv(spec, self.viewer_url),
-                stdin=subprocess.DEVNULL,
-                start_new_session=True,
-            )
+            self._start_viewer(spec)
             return rr.GrpcSink(self.viewer_url)
         # web: gRPC server in this process on loopback, web viewer subprocess on loopback
         server = rr.GrpcServerSink(bind_ip="127.0.0.1", port=spec.grpc_port)
-        self.viewer_url = f"rerun+http://127.0.0.1:{spec.grpc_port}/proxy"
-        self.viewer_process = subprocess.Popen(
-            rerun_cli_argv(spec, self.viewer_url),
-            stdin=subprocess.DEVNULL,
-            start_new_session=True,
-        )
+        self.web_url = f"http://127.0.0.1:{spec.web_port}/?url=" + quote(self.viewer_url, safe="")
+        self._start_viewer(spec)
         return server
+
+    def _start_viewer(self, spec: ViewerSpec) -> None:
+        assert self.viewer_url is not None
+        log = open(self.path.with_name("viewer.log"), "ab")
+        try:
+            self.viewer_process = subprocess.Popen(
+                rerun_cli_argv(spec, self.viewer_url),
+                stdin=subprocess.DEVNULL,
+                stdout=log,
+                stderr=subprocess.STDOUT,
+                start_new_session=True,
+            )
+        finally:
+            log.close()
+
+    def stop_viewer(self) -> None:
+        """Terminate the viewer subprocess this sink started (if any)."""
+        p = self.viewer_process
+        if p is not None and p.poll() is None:
+            p.terminate()
+            try:
+                p.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
 
     def write_batch(self, columns: dict[str, np.ndarray]) -> None:
         """Send one batch: one ``send_columns`` per group."""
@@ -416,9 +455,22 @@ class RerunSink:
         )
 
     def close(self) -> None:
-        """Flush and finalize the ``.rrd`` (idempotent). A spawned viewer keeps running."""
+        """Flush and finalize the ``.rrd`` (idempotent).
+
+        A spawned native viewer keeps running (it holds the data); the web viewer
+        subprocess is stopped. The viewer's output goes to ``viewer.log`` beside the .rrd.
+        """
         if self._closed:
             return
         self._closed = True
-        self.rec.flush()
+        # bounded: a viewer that went away must not hang the end of the run, nor keep
+        # the .rrd from being finalized (rerun raises when a gRPC sink never connected)
+        try:
+            self.rec.flush(timeout_sec=self.close_timeout_s)
+        except RuntimeError as exc:
+            self.viewer_error = " ".join(str(exc).split())
         self.rec.disconnect()
+        if self.viewer is not None and self.viewer.mode == "web":
+            # the web viewer only serves this process's gRPC server, which is gone now;
+            # the .rrd stays viewable with `rerun <run_dir>/telemetry.rrd`
+            self.stop_viewer()

@@ -56,6 +56,23 @@ def _free_udp_port():
         return s.getsockname()[1]
 
 
+def _serve_with_rig(out, controller):
+    """`trms-hil serve` (lockstep, armed at start) and `trms-hil sim` as two processes
+    over UDP loopback; returns (service, rig) Popen objects."""
+    port = _free_udp_port()
+    service = subprocess.Popen(
+        [*CLI, "serve", "--link", f"mavlink:udpin:127.0.0.1:{port}", "--controller",
+         str(controller), "--lockstep", "--arm", "--gcs", "", "--out", str(out), "--json"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    rig = subprocess.Popen(
+        [*CLI, "sim", "--link", f"mavlink:udpout:127.0.0.1:{port}", "--lockstep",
+         "--idle-timeout", "1.0", "--json"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    return service, rig
+
+
 def _wait_for_rows(run_dir, n_rows, proc, timeout_s=60.0):
     """Wait until the live archive of a running service holds ``n_rows`` rows (the
     archive is flushed every <= 200 ms and readable while written)."""
@@ -140,18 +157,9 @@ def test_ground_station_client_arms_sets_param_and_disarms(tmp_path, servo_artif
 
 @pytest.mark.slow
 def test_rig_cuts_motors_and_exits_when_the_service_is_killed(tmp_path, servo_artifact):
-    port = _free_udp_port()
-    service = subprocess.Popen(
-        [*CLI, "serve", "--link", f"mavlink:udpin:127.0.0.1:{port}", "--controller",
-         str(servo_artifact), "--lockstep", "--arm", "--gcs", "", "--out", str(tmp_path / "run")],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-    )  # fmt: skip
-    rig = subprocess.Popen(
-        [*CLI, "sim", "--link", f"mavlink:udpout:127.0.0.1:{port}", "--lockstep",
-         "--idle-timeout", "1.0", "--json"],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-    )  # fmt: skip
-    _wait_for_rows(tmp_path / "run", 200, service)  # running, armed, exchanging frames
+    out = tmp_path / "run"
+    service, rig = _serve_with_rig(out, servo_artifact)
+    _wait_for_rows(out, 200, service)  # running, armed, exchanging frames
     assert rig.poll() is None
     os.kill(service.pid, signal.SIGKILL)
     service.wait(timeout=10)
@@ -169,9 +177,9 @@ def test_rig_cuts_motors_and_exits_when_the_service_is_killed(tmp_path, servo_ar
 def test_failsafe_on_a_scheduled_sensor_dropout_realtime(tmp_path, servo_artifact):
     """Real time over UDP: the rig's sensor goes silent at 2.0 s; the service must send the
     safe command within one period after its deadline and stay latched. The deadline is
-    10 periods here (the default is 3): two unsynchronised processes on a shared 2-core CI
+    20 periods here (the default is 3): two unsynchronised processes on a shared 2-core CI
     machine can stall for 30 ms, and this test is about the dropout, not the stalls."""
-    timeout_periods = 10
+    timeout_periods = 20
     cfg = tmp_path / "service.toml"
     cfg.write_text(f"[safety]\nsensor_timeout_periods = {timeout_periods}\n")
     sc = tmp_path / "drop.toml"
@@ -188,6 +196,7 @@ def test_failsafe_on_a_scheduled_sensor_dropout_realtime(tmp_path, servo_artifac
     )  # fmt: skip
     assert proc.returncode == 1, proc.stderr[-2000:]  # the demo reports the failsafe
     run = read_run(out)
+    why = json.loads((out / "summary.json").read_text())["transitions"]
     state = run["state"]
     fs = np.flatnonzero(state == 3)
     assert fs.size > 0
@@ -203,10 +212,10 @@ def test_failsafe_on_a_scheduled_sensor_dropout_realtime(tmp_path, servo_artifac
     resumed = np.flatnonzero(np.diff(seq[i:]) != 0)
     assert resumed.size > 0
     t_resume = run["t_s"][i + resumed[0] + 1]
-    assert abs((t_resume - t_last) - 0.5) < 0.15
+    assert abs((t_resume - t_last) - 0.5) < 0.15, why
     # FAILSAFE (and 0 V) in the cycle that reaches the deadline: exactly timeout_periods
     # cycles without a new frame after the last one, i.e. within one period of it
-    assert i - new[-1] == timeout_periods
+    assert i - new[-1] == timeout_periods, why
     assert run["t_s"][i] - t_last <= (timeout_periods + 1) * period + 0.05
     assert run["failsafe_reason"][i] == 1  # SENSOR_TIMEOUT
     assert any("FAILSAFE" in e.text for e in run.events)
@@ -214,18 +223,8 @@ def test_failsafe_on_a_scheduled_sensor_dropout_realtime(tmp_path, servo_artifac
 
 @pytest.mark.slow
 def test_sigterm_sends_safe_command_flushes_and_exits_0(tmp_path, servo_artifact):
-    port = _free_udp_port()
     out = tmp_path / "run"
-    service = subprocess.Popen(
-        [*CLI, "serve", "--link", f"mavlink:udpin:127.0.0.1:{port}", "--controller",
-         str(servo_artifact), "--lockstep", "--arm", "--gcs", "", "--out", str(out), "--json"],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-    )  # fmt: skip
-    rig = subprocess.Popen(
-        [*CLI, "sim", "--link", f"mavlink:udpout:127.0.0.1:{port}", "--lockstep",
-         "--idle-timeout", "1.0", "--json"],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-    )  # fmt: skip
+    service, rig = _serve_with_rig(out, servo_artifact)
     _wait_for_rows(out, 200, service)
     service.send_signal(signal.SIGTERM)
     sout, serr = service.communicate(timeout=20)

@@ -43,6 +43,8 @@ class Link(ABC):
 
     #: True if the peer advances only when it receives an actuator frame (lockstep).
     lockstep_capable: bool = False
+    #: The backend's decoder, if it has one with ``counters`` (firmware_iface codecs).
+    codec: Any = None
 
     def __init__(self, url: str) -> None:
         self.url = url
@@ -63,11 +65,11 @@ class Link(ABC):
 
     def bad_frames(self) -> int:
         """Input frames counted as bad and dropped by the codec."""
-        return 0
+        return 0 if self.codec is None else int(self.codec.counters.dropped)
 
     def codec_counters(self) -> dict[str, int]:
         """The codec's detailed counters (backend specific)."""
-        return {}
+        return {} if self.codec is None else dict(asdict(self.codec.counters))
 
     # ---- public API
     def send(self, frame: Frame) -> bool:
@@ -109,6 +111,13 @@ class Link(ABC):
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def check_options(backend: str, options: dict[str, Any], known: set[str]) -> None:
+    """Refuse backend options the backend does not know (one-line ConfigError)."""
+    unknown = set(options) - known
+    if unknown:
+        raise ConfigError(f"{backend} link: unknown option {sorted(unknown)[0]!r}")
 
 
 def open_link(url: str, **options: Any) -> Link:

@@ -15,8 +15,8 @@ from firmware_iface.can.codec import CanCodec
 from firmware_iface.errors import WireError
 from firmware_iface.frames import Frame
 from firmware_iface.transport import open_can_bus, parse_link_url
-from trms_hil.core.errors import ConfigError, LinkError
-from trms_hil.links.base import Link
+from trms_hil.core.errors import LinkError
+from trms_hil.links.base import Link, check_options
 
 DEFAULT_NODE_ID = 200
 DEFAULT_RIG_NODE_ID = 1
@@ -91,14 +91,6 @@ class CanLink(Link):
             raise OSError(str(exc)) from None
         return out
 
-    def bad_frames(self) -> int:
-        return self.codec.counters.dropped
-
-    def codec_counters(self) -> dict[str, int]:
-        from dataclasses import asdict
-
-        return asdict(self.codec.counters)
-
     def _close(self) -> None:
         self.bus.shutdown()
         if self._log is not None:
@@ -106,8 +98,5 @@ class CanLink(Link):
 
 
 def open(url: str, **options: Any) -> CanLink:
-    known = {"node_id", "rig_node_id", "candump", "bus_options"}
-    unknown = set(options) - known
-    if unknown:
-        raise ConfigError(f"can link: unknown option {sorted(unknown)[0]!r}")
+    check_options("can", options, {"node_id", "rig_node_id", "candump", "bus_options"})
     return CanLink(url, **options)

@@ -16,7 +16,7 @@ from firmware_iface.frames import ActuatorFrame, ArmCommand, Frame, Heartbeat
 from sim.rig import RigConfig, RigCore
 from sim.scenario import Scenario, load_scenario
 from trms_hil.core.errors import ConfigError
-from trms_hil.links.base import Link
+from trms_hil.links.base import Link, check_options
 
 
 class InprocLink(Link):
@@ -75,7 +75,5 @@ class InprocLink(Link):
 def open(url: str, **options: Any) -> InprocLink:
     if url != "inproc":
         raise ConfigError(f"inproc link takes no address, got {url!r}")
-    unknown = set(options) - {"scenario", "rig_config"}
-    if unknown:
-        raise ConfigError(f"inproc link: unknown option {sorted(unknown)[0]!r}")
+    check_options("inproc", options, {"scenario", "rig_config"})
     return InprocLink(**options)

@@ -15,8 +15,8 @@ from firmware_iface.frames import Frame
 from firmware_iface.mavlink.codec import MavlinkCodec
 from firmware_iface.mavlink.signing import SigningConfig
 from firmware_iface.transport import open_endpoint, parse_link_url
-from trms_hil.core.errors import ConfigError, LinkError
-from trms_hil.links.base import Link
+from trms_hil.core.errors import LinkError
+from trms_hil.links.base import Link, check_options
 
 #: The service's MAVLink identity on the rig link (host 200; the rig is system 1 by default).
 DEFAULT_SYSTEM_ID = 200
@@ -86,18 +86,6 @@ class MavlinkLink(Link):
             data = self.endpoint.recv(0.0)
         return out
 
-    def send_raw(self, data: bytes) -> None:
-        """Send already encoded bytes (ground-station helpers, tests)."""
-        self.endpoint.send(data)
-
-    def bad_frames(self) -> int:
-        return self.codec.counters.dropped
-
-    def codec_counters(self) -> dict[str, int]:
-        from dataclasses import asdict
-
-        return asdict(self.codec.counters)
-
     def _close(self) -> None:
         self.endpoint.close()
         if self._tlog is not None:
@@ -105,8 +93,5 @@ class MavlinkLink(Link):
 
 
 def open(url: str, **options: Any) -> MavlinkLink:
-    known = {"system_id", "component_id", "rig_system_id", "signing_key", "tlog"}
-    unknown = set(options) - known
-    if unknown:
-        raise ConfigError(f"mavlink link: unknown option {sorted(unknown)[0]!r}")
+    check_options("mavlink", options, {"system_id", "component_id", "rig_system_id", "signing_key", "tlog"})
     return MavlinkLink(url, **options)

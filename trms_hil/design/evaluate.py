@@ -15,6 +15,9 @@ Metric names (all "smaller is better", each compared with ``value <= bound``)::
     <axis> in pitch, yaw; <metric> in rise_time_s, settling_time_s, overshoot_pct,
     u_peak_v (control peak of the axis's input), coupling_peak_rad (deviation of the
     other axis during this axis's steps), steady_state_error_rad.
+    u_noise_v (nonlinear groups only): the standard deviation of the axis's input over
+    the steady part of every step segment (from 5 s after the step to the next one),
+    the worst segment: control activity driven by sensor noise and quantization.
     linear.loop.inv_disk_margin             1/α of the multi-loop input disk margin
                                             (α >= 0.4 <=> inv <= 2.5)
 
@@ -25,6 +28,7 @@ a diverged run) evaluates to ``inf``.
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import dataclass
 from typing import Any
@@ -44,6 +48,7 @@ __all__ = [
 
 AXES = ("pitch", "yaw")
 METRICS = (
+    "u_noise_v",
     "rise_time_s",
     "settling_time_s",
     "overshoot_pct",
@@ -74,6 +79,13 @@ class EvalSettings:
         Run the nominal nonlinear scenario.
     duration_s : float or None
         Shorter nonlinear runs (None: the whole scenario).
+    perturbed_method : str
+        "simulate" (per plant, the scenario's sensors) or "batch" (exact sensors).
+    corners : bool
+        Make the first two perturbed plants the slow/fast corners (:func:`corner_params`).
+    search_perturbed_duration_s : float or None
+        During the search only, run the perturbed plants for this long (the first steps
+        of each axis); the final evaluation of the optimum always runs the whole scenario.
     """
 
     scenario: str = "default"
@@ -84,6 +96,9 @@ class EvalSettings:
     nonlinear: bool = True
     duration_s: float | None = None
     perturbed_method: str = "simulate"
+    corners: bool = False
+    search_perturbed_duration_s: float | None = None
+    perturbed_duration_s: float | None = None
 
     def __post_init__(self) -> None:
         from trms_hil.core.errors import ConfigError
@@ -106,6 +121,8 @@ def _metrics_dict(prefix: str, run: Any) -> dict[str, float]:
         am = run.axis(axis)
         w = am.worst()
         for m in METRICS:
+            if m == "u_noise_v":  # set from the time series (nonlinear groups)
+                continue
             v = w.get(m, math.nan)
             out[f"{prefix}.{axis}.{m}"] = float(v)
         # a step that never settles / rises is a violation, not a missing value
@@ -117,6 +134,29 @@ def _metrics_dict(prefix: str, run: Any) -> dict[str, float]:
         out[f"{prefix}.{axis}.mean_overshoot_pct"] = float(am.overshoot_pct)
         out[f"{prefix}.{axis}.mean_rise_time_s"] = float(am.rise_time_s)
     return {k: (math.inf if not math.isfinite(v) else v) for k, v in out.items()}
+
+
+def u_noise(
+    t_s: np.ndarray, ref: np.ndarray, u: np.ndarray, settle_s: float = 5.0
+) -> tuple[float, float]:
+    """Worst steady-segment standard deviation of u1 and u2 (see the module docstring)."""
+    change = np.flatnonzero(np.any(np.abs(np.diff(ref, axis=0)) > 0, axis=1)) + 1
+    bounds = [0, *change.tolist(), len(t_s)]
+    worst = [0.0, 0.0]
+    for a, b in itertools.pairwise(bounds):
+        seg = (t_s[a:b] >= t_s[a] + settle_s) if b > a else np.zeros(0, dtype=bool)
+        if np.count_nonzero(seg) < 10:
+            continue
+        for i in (0, 1):
+            worst[i] = max(worst[i], float(np.std(u[a:b, i][seg])))
+    return worst[0], worst[1]
+
+
+def _with_noise(prefix: str, out: dict[str, float], t_s: Any, ref: Any, u: Any) -> dict[str, float]:
+    n1, n2 = u_noise(t_s, ref, u)
+    out[f"{prefix}.pitch.u_noise_v"] = n1
+    out[f"{prefix}.yaw.u_noise_v"] = n2
+    return out
 
 
 def linear_metrics(artifact: Any, duration_s: float = 10.0) -> dict[str, float]:
@@ -174,16 +214,43 @@ def nonlinear_metrics(
     run = compute_metrics(
         res.t_s, res.ref[:, 0], res.y[:, 0], res.ref[:, 1], res.y[:, 1], res.u[:, 0], res.u[:, 1]
     )
-    return _metrics_dict("nonlinear", run)
+    return _with_noise("nonlinear", _metrics_dict("nonlinear", run), res.t_s, res.ref, res.u)
 
 
-def perturbed_params(k: int, rel: float, seed: int) -> list[Any]:
-    """K perturbed parameter sets (uniform ±rel on every physical parameter), seeded."""
+# Corner plants: every parameter at ±rel in the direction that makes the loop slower and
+# weaker ("slow": more inertia, damping, gravity and coupling, less thrust and motor
+# gain, slower motors) or faster and stronger ("fast": the opposite). Parameters not
+# listed keep their nominal value.
+_SLOW = {
+    "I1": +1, "I2": +1, "a1": -1, "b1": -1, "a2": -1, "b2": -1, "Mg": +1, "B1_theta": +1,
+    "B1_phi": +1, "kgy": +1, "k1": -1, "k2": -1, "T11": +1, "T21": +1, "kc": +1,
+}  # fmt: skip
+
+
+def corner_params(rel: float) -> list[Any]:
+    """The two corner plants (slow/weak, fast/strong) at ±rel."""
+    from sim.model import TRMSParams
+
+    base = TRMSParams()
+    out = []
+    for sign in (+1, -1):
+        out.append(
+            base.replace(**{k: getattr(base, k) * (1 + sign * d * rel) for k, d in _SLOW.items()})
+        )
+    return out
+
+
+def perturbed_params(k: int, rel: float, seed: int, corners: bool = False) -> list[Any]:
+    """K perturbed parameter sets (uniform ±rel on every physical parameter), seeded.
+
+    With ``corners``, the first two are the corner plants of :func:`corner_params`.
+    """
     from sim.model import TRMSParams
 
     rng = np.random.default_rng(seed)
     base = TRMSParams()
-    return [base.perturbed(rng, rel) for _ in range(k)]
+    head = corner_params(rel)[: min(k, 2)] if corners else []
+    return head + [base.perturbed(rng, rel) for _ in range(k - len(head))]
 
 
 def perturbed_metrics(
@@ -194,6 +261,7 @@ def perturbed_metrics(
     seed: int = 7,
     duration_s: float | None = None,
     method: str = "simulate",
+    corners: bool = False,
 ) -> dict[str, float]:
     """Worst over K perturbed plants of the worst-step metrics.
 
@@ -204,7 +272,7 @@ def perturbed_metrics(
     from trms_hil.metrics import compute_metrics
 
     sc = _scenario(scenario)
-    plist = perturbed_params(k, rel, seed)
+    plist = perturbed_params(k, rel, seed, corners)
     runs: list[tuple[Any, Any, Any, Any, bool]] = []
     if method == "batch":
         from trms_hil.control.closedloop import simulate_batch
@@ -226,7 +294,8 @@ def perturbed_metrics(
         if diverged:
             return {f"perturbed.{a}.{m}": math.inf for a in AXES for m in METRICS}
         run = compute_metrics(t_s, ref[:, 0], y[:, 0], ref[:, 1], y[:, 1], u[:, 0], u[:, 1])
-        for key, v in _metrics_dict("perturbed", run).items():
+        vals = _with_noise("perturbed", _metrics_dict("perturbed", run), t_s, ref, u)
+        for key, v in vals.items():
             worst[key] = max(worst.get(key, -math.inf), v)
     return worst
 
@@ -251,8 +320,9 @@ def evaluate_artifact(
                 settings.perturbed_plants,
                 settings.perturbation,
                 settings.perturbation_seed,
-                settings.duration_s,
+                settings.perturbed_duration_s or settings.duration_s,
                 settings.perturbed_method,
+                settings.corners,
             )
         )
     return out

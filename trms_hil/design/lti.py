@@ -238,6 +238,8 @@ def hinf_norm(sys: StateSpace, rtol: float = 1e-6, max_iter: int = 30) -> HinfNo
     dnorm = float(np.linalg.norm(D, 2))
     if dnorm > lb:
         lb, wpk = dnorm, float("inf")
+    if lb <= 0.0:
+        lb = 1e-300  # a zero system: the first Hamiltonian test settles it
     it = 0
     eye_p = np.eye(D.shape[0])
     while it < max_iter:
@@ -256,7 +258,7 @@ def hinf_norm(sys: StateSpace, rtol: float = 1e-6, max_iter: int = 30) -> HinfNo
         scale = max(1.0, float(np.max(np.abs(ev))))
         im = np.sort(ev.imag[(np.abs(ev.real) < 1e-8 * scale) & (ev.imag > 0)])
         if im.size == 0:
-            return HinfNorm(lb, wpk, it)
+            return HinfNorm(lb if lb > 1e-300 else 0.0, wpk, it)
         # midpoints of consecutive imaginary frequencies (and the single one if odd)
         if im.size == 1:
             mids = im

@@ -99,6 +99,7 @@ class SearchSettings:
     popsize: int = 2
     target: float = 1.0
     workers: int = 1
+    step: float = 0.08
 
 
 @dataclass(frozen=True)
@@ -251,9 +252,9 @@ def parse_spec(data: dict[str, Any], source: str = "spec") -> MOISpec:
         search = SearchSettings(**se)
     except TypeError as exc:
         raise ConfigError(f"{source}: search: {exc}") from None
-    if search.method not in ("de", "none"):
+    if search.method not in ("de", "local", "none"):
         raise ConfigError(
-            f"{source}: search.method: must be 'de' or 'none' (got {search.method!r})"
+            f"{source}: search.method: must be 'de', 'local' or 'none' (got {search.method!r})"
         )
     optimum = {
         str(k): _num(f"{source}: optimum.{k}", v) for k, v in data.get("optimum", {}).items()
@@ -338,9 +339,12 @@ def build_candidate(spec: MOISpec, point: dict[str, float]) -> tuple[Any, float 
 
 
 def evaluate_point(
-    spec: MOISpec, point: dict[str, float], keep_artifact: bool = False
+    spec: MOISpec, point: dict[str, float], keep_artifact: bool = False, final: bool = True
 ) -> PointResult:
-    """Design at ``point`` and evaluate every inequality group the spec needs."""
+    """Design at ``point`` and evaluate every inequality group the spec needs.
+
+    ``final=False`` (inside the search) applies ``search_perturbed_duration_s``.
+    """
     from threadpoolctl import threadpool_limits
 
     from trms_hil.core.errors import TrmsError
@@ -352,6 +356,10 @@ def evaluate_point(
         nonlinear=("nonlinear" in groups) and spec.evaluation.nonlinear,
         perturbed_plants=spec.evaluation.perturbed_plants if "perturbed" in groups else 0,
     )
+    if not final and spec.evaluation.search_perturbed_duration_s is not None:
+        settings = replace(
+            settings, perturbed_duration_s=spec.evaluation.search_perturbed_duration_s
+        )
     with threadpool_limits(1):
         try:
             art, gamma = build_candidate(spec, point)
@@ -376,7 +384,7 @@ class _Objective:
         return {v.name: v.from_unit(x) for v, x in zip(self.spec.variables, u)}
 
     def __call__(self, u: Sequence[float] | np.ndarray) -> PointResult:
-        return evaluate_point(self.spec, self.point(u))
+        return evaluate_point(self.spec, self.point(u), final=False)
 
 
 # ------------------------------------------------------------------ results
@@ -522,6 +530,17 @@ def run_moi(
     try:
         if spec.search.method == "none" or nvar == 0 or budget <= 1:
             evaluate_batch([u0])
+        elif spec.search.method == "local":
+            _local_search(
+                evaluate_batch,
+                u0,
+                nvar,
+                budget,
+                spec.search.seed,
+                max(2, nw) * 2,
+                spec.search.target,
+                spec.search.step,
+            )
         else:
             _differential_evolution(
                 evaluate_batch,
@@ -601,6 +620,47 @@ def _differential_evolution(
         for i, tr, f in zip(idx, trials, ft):
             if f <= fit[i]:
                 pop[i], fit[i] = tr, f
+
+
+def _local_search(
+    evaluate_batch: Callable[[list[np.ndarray]], list[float]],
+    u0: np.ndarray,
+    nvar: int,
+    budget: int,
+    seed: int,
+    lam: int,
+    target: float,
+    step: float,
+) -> None:
+    """Seeded (1+λ) evolution strategy in the unit cube around the incumbent.
+
+    Each generation samples λ Gaussian moves of size σ (per coordinate) around the best
+    point so far; σ grows by 1.5 after an improving generation and shrinks by 0.6
+    otherwise (a success rule in the spirit of the moving-boundaries process: small moves
+    that push the worst normalized violation down). Stops at the budget or the target.
+    """
+    rng = np.random.default_rng(seed)
+    sigma = step
+    # first generation: the start point and λ-1 moves around it (keeps every worker busy)
+    first = [np.array(u0, dtype=float)] + [
+        np.clip(u0 + sigma * rng.standard_normal(nvar), 0.0, 1.0)
+        for _ in range(min(lam, budget) - 1)
+    ]
+    fs0 = evaluate_batch(first)
+    used = len(first)
+    i0 = int(np.argmin(fs0))
+    best_u, best_f = first[i0], fs0[i0]
+    while used < budget and best_f > target and sigma > 1e-4:
+        n = min(lam, budget - used)
+        cand = [np.clip(best_u + sigma * rng.standard_normal(nvar), 0.0, 1.0) for _ in range(n)]
+        fs = evaluate_batch(cand)
+        used += n
+        i = int(np.argmin(fs))
+        if fs[i] < best_f:
+            best_u, best_f = cand[i], fs[i]
+            sigma = min(0.3, sigma * 1.5)
+        else:
+            sigma *= 0.6
 
 
 def _annotate(art: Any, res: MOIResult) -> Any:

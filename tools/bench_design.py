@@ -1,0 +1,131 @@
+"""Design benchmarks (``python tools/bench.py design --json``).
+
+- ``synthesis_ms``: median wall time of generalized-plant assembly + γ iteration +
+  slycot controller + verification (closed-loop poles and H∞ norm) for the default MOI
+  spec at its recorded optimum (trms_hil/controllers/moi.json).
+- ``python_control_ms``: the same problem the python-control way, in the same run:
+  ``control.interconnect`` of the named blocks (G, Wp, Wu, Wn, M, Gd, summing
+  junctions) + ``control.hinfsyn`` (slycot sb10ad from γ = 1e100); median of a few runs.
+- ``speedup_vs_python_control``: the ratio.
+- ``moi_design_s``: the default MOI design (``run_moi`` on trms_hil/controllers/moi.toml
+  with 2 worker processes; the search starts from the spec's start point and stops at
+  its target), wall time; ``moi_evaluations`` and ``moi_objective`` beside it.
+- ``candidate_eval_s``: one candidate's full evaluation (design + linear + nominal
+  nonlinear + perturbed plants), single process.
+
+Set ``TRMS_BENCH_DESIGN_QUICK=1`` to skip the MOI design (the slow part).
+"""
+
+from __future__ import annotations
+
+import copy
+import os
+import statistics
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+CONTROLLERS = ROOT / "trms_hil" / "controllers"
+
+
+def _weights_and_model() -> tuple[Any, Any, Any]:
+    from trms_hil.control.artifact import load_artifact
+    from trms_hil.design.moi import parse_spec, weights_at
+    from trms_hil.design.pipeline import design_model
+
+    art = load_artifact(CONTROLLERS / "moi.json")
+    spec = parse_spec(copy.deepcopy(art.spec), "moi.json")
+    ws = weights_at(spec, art.spec["optimum"])
+    return spec, ws, design_model(spec.options.structure).G
+
+
+def _ours(G: Any, ws: Any, spec: Any) -> float:
+    from trms_hil.design.plant import build_generalized_plant
+    from trms_hil.design.synthesis import hinf_synthesize
+
+    o = spec.options
+    gp = build_generalized_plant(G, ws)
+    r = hinf_synthesize(gp.P, gp.ny, gp.nu, o.gamma_min, o.gamma_max, o.gamma_rtol, o.backoff)
+    assert r.verification.ok
+    return r.gamma
+
+
+def _python_control(G: Any, ws: Any) -> float:
+    import control as ct
+
+    W = ws.ss()
+    gi, go = ws.gd_matrices()
+
+    def ss(sys: Any, name: str, inputs: Any, outputs: Any) -> Any:
+        return ct.ss(sys.A, sys.B, sys.C, sys.D, name=name, inputs=inputs, outputs=outputs)
+
+    Gs = ss(G, "G", ["ug[0]", "ug[1]"], ["y[0]", "y[1]"])
+    Wp = ss(W["Wp"], "Wp", ["e[0]", "e[1]"], ["z1[0]", "z1[1]"])
+    Wu = ss(W["Wu"], "Wu", ["u[0]", "u[1]"], ["z2[0]", "z2[1]"])
+    Wn = ss(W["Wn"], "Wn", ["n[0]", "n[1]"], ["nw[0]", "nw[1]"])
+    M = ss(W["M"], "M", ["r[0]", "r[1]"], ["ym[0]", "ym[1]"])
+    gin = ct.ss([], [], [], gi, name="gin", inputs=["d[0]", "d[1]"], outputs=["di[0]", "di[1]"])
+    gout = ct.ss([], [], [], go, name="gout", inputs=["d[0]", "d[1]"], outputs=["do[0]", "do[1]"])
+    rpass = ct.ss(
+        [], [], [], np.eye(2), name="rpass", inputs=["r[0]", "r[1]"], outputs=["rm[0]", "rm[1]"]
+    )
+    sum_u = ct.summing_junction(["u", "di"], "ug", dimension=2, name="sum_u")
+    sum_y = ct.summing_junction(["y", "do"], "yd", dimension=2, name="sum_y")
+    sum_e = ct.summing_junction(["yd", "-ym"], "e", dimension=2, name="sum_e")
+    sum_m = ct.summing_junction(["yd", "nw"], "ymeas", dimension=2, name="sum_m")
+    P = ct.interconnect(
+        [Gs, Wp, Wu, Wn, M, gin, gout, rpass, sum_u, sum_y, sum_e, sum_m],
+        inplist=["r[0]", "r[1]", "d[0]", "d[1]", "n[0]", "n[1]", "u[0]", "u[1]"],
+        outlist=["z1[0]", "z1[1]", "z2[0]", "z2[1]", "rm[0]", "rm[1]", "ymeas[0]", "ymeas[1]"],
+    )
+    # measurements [r; y + Wn n]: r passes straight through to the controller
+    P = ct.ss(P.A, P.B, P.C, P.D)
+    _K, _CL, gam, _ = ct.hinfsyn(P, 4, 2)
+    return float(gam)
+
+
+def run() -> dict[str, Any]:
+    from threadpoolctl import threadpool_limits
+
+    out: dict[str, Any] = {}
+    with threadpool_limits(1):
+        spec, ws, G = _weights_and_model()
+        _ours(G, ws, spec)  # warm-up (imports)
+        times = []
+        for _ in range(30):
+            t = time.perf_counter()
+            g_ours = _ours(G, ws, spec)
+            times.append(time.perf_counter() - t)
+        out["synthesis_ms"] = round(1e3 * statistics.median(times), 3)
+        out["gamma"] = round(g_ours, 6)
+        _python_control(G, ws)  # warm-up
+        pc = []
+        for _ in range(3):
+            t = time.perf_counter()
+            g_pc = _python_control(G, ws)
+            pc.append(time.perf_counter() - t)
+        out["python_control_ms"] = round(1e3 * statistics.median(pc), 3)
+        out["python_control_gamma"] = round(g_pc, 6)
+        out["speedup_vs_python_control"] = round(out["python_control_ms"] / out["synthesis_ms"], 1)
+
+        from trms_hil.design.moi import evaluate_point, load_spec
+
+        mspec = load_spec(CONTROLLERS / "moi.toml")
+        t = time.perf_counter()
+        evaluate_point(mspec, mspec.start_point())
+        out["candidate_eval_s"] = round(time.perf_counter() - t, 3)
+    if os.environ.get("TRMS_BENCH_DESIGN_QUICK"):
+        return out
+    from trms_hil.design.moi import run_moi
+
+    t = time.perf_counter()
+    res = run_moi(mspec, workers=2)
+    out["moi_design_s"] = round(time.perf_counter() - t, 2)
+    out["moi_evaluations"] = res.evaluations
+    out["moi_objective"] = round(res.objective, 4)
+    out["moi_satisfied"] = res.satisfied
+    out["cores"] = os.cpu_count()
+    return out

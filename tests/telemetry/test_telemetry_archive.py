@@ -206,3 +206,27 @@ def test_sigkill_of_a_real_writer_leaves_a_readable_archive(tmp_path: Path):
     msgs = list(can.LogReader(str(tmp_path / "can.log")))
     assert len(msgs) >= 500
     assert [int.from_bytes(m.data, "big") for m in msgs] == list(range(len(msgs)))
+
+
+def test_metadata_with_numpy_paths_and_nan_is_embedded(tmp_path: Path):
+    from dataclasses import dataclass
+
+    @dataclass
+    class Weights:
+        wb_rad_s: float
+        order: int
+
+    meta = run_metadata(
+        controller={"path": tmp_path / "k.json", "Ts": np.float64(0.01), "A": np.eye(2)},
+        extra={"weights": Weights(2.0, 1), "gamma": float("nan"), "tags": {"b", "a"}},
+    )
+    with Recorder(LOOP_SCHEMA, [ArchiveSink(tmp_path, LOOP_SCHEMA, meta)], start=False) as rec:
+        rec.record(LOOP_SCHEMA.make_row(t_s=0.0))
+    m = read_run(tmp_path).metadata
+    assert m["controller"] == {
+        "path": str(tmp_path / "k.json"),
+        "Ts": 0.01,
+        "A": [[1.0, 0.0], [0.0, 1.0]],
+    }
+    assert m["weights"] == {"wb_rad_s": 2.0, "order": 1}
+    assert np.isnan(m["gamma"]) and m["tags"] == ["a", "b"]

@@ -204,3 +204,16 @@ def test_nan_samples_are_ignored_and_inputs_validated():
         metrics_from_columns({"t": t, "ref_pitch": ref, "pitch": y, "yaw": zero})
     with pytest.raises(ValueError):
         MetricsParams(rise_limits=(0.9, 0.1))
+
+
+@pytest.mark.parametrize(("band", "limits"), [(0.05, (0.1, 0.9)), (0.01, (0.05, 0.95))])
+def test_thresholds_are_passed_like_step_info(band, limits):
+    """Tolerance: exact (1e-12), the same samples go through the same definitions."""
+    T = np.arange(0, 15.0, DT)
+    t, ref, y, zero, k = _single_step(second_order_step(T, 0.35, 1.2), 0.1, 0.3)
+    p = MetricsParams(settling_band=band, rise_limits=limits)
+    (s,) = compute_metrics(t, ref, y, zero, zero, params=p).pitch.steps
+    z = (y[k:] - 0.1) / 0.2
+    info = ct.step_info(z, T, final_output=1.0, SettlingTimeThreshold=band, RiseTimeLimits=limits)
+    assert s.rise_time_s == pytest.approx(info["RiseTime"], abs=1e-12)
+    assert s.settling_time_s == pytest.approx(info["SettlingTime"], abs=1e-12)

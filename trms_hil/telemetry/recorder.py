@@ -161,6 +161,7 @@ class Recorder:
         self._last_error = ""
         self._max_depth = 0
         self._drain_lock = threading.Lock()
+        self._event_lock = threading.Lock()
         self._stop = threading.Event()
         self._closed = False
         self._thread: threading.Thread | None = None
@@ -188,13 +189,18 @@ class Recorder:
         return True
 
     def record_event(self, t_s: float, kind: str, text: str = "") -> bool:
-        """Queue one event (any thread that is the single event producer)."""
-        if len(self._events) >= self._event_capacity:
-            self._events_dropped += 1
-            return False
-        self._events.append(Event(float(t_s), str(kind), str(text)))
-        self._events_recorded += 1
-        return True
+        """Queue one event (any thread; events are rare, so this one takes a lock).
+
+        Conventional kinds: ``state`` (state machine transition), ``failsafe`` (reason),
+        ``operator`` (arm/disarm/command), ``link`` (connect, timeout), ``error``.
+        """
+        with self._event_lock:
+            if len(self._events) >= self._event_capacity:
+                self._events_dropped += 1
+                return False
+            self._events.append(Event(float(t_s), str(kind), str(text)))
+            self._events_recorded += 1
+            return True
 
     # ---------------------------------------------------------------- consumer side
     def _run(self) -> None:

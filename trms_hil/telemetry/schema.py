@@ -171,7 +171,7 @@ class TelemetrySchema:
         ]
         meta = {
             "trms_hil.schema": json.dumps(self.to_json()),
-            "trms_hil.run": json.dumps(dict(metadata or {}), default=str, allow_nan=False),
+            "trms_hil.run": json.dumps(dict(metadata or {}), default=json_default),
         }
         return pa.schema(fields, metadata=meta)
 
@@ -214,6 +214,25 @@ class TelemetrySchema:
                 )
             )
         return cls(tuple(specs))
+
+
+def json_default(obj: Any) -> Any:
+    """``json.dumps`` fallback for run metadata: numpy values and arrays, paths,
+    dataclasses, sets; anything else as its ``str``."""
+    import dataclasses
+    import os
+
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, os.PathLike):
+        return os.fspath(obj)
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return dataclasses.asdict(obj)
+    if isinstance(obj, (set, frozenset)):
+        return sorted(obj, key=str)
+    return str(obj)
 
 
 def _f(name: str, unit: str, description: str) -> ColumnSpec:

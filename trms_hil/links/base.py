@@ -9,6 +9,7 @@ backend's codec counts and drops it.
 from __future__ import annotations
 
 import importlib
+import time
 from abc import ABC, abstractmethod
 from dataclasses import asdict, dataclass
 from typing import Any
@@ -50,6 +51,9 @@ class Link(ABC):
         self.url = url
         self.counters = LinkCounters()
         self._closed = False
+        #: perf_counter time at which the last frame was encoded, just before the
+        #: transmit syscall (backends set it; the loop's compute time ends there)
+        self.t_encoded = 0.0
 
     # ---- primitives a backend implements
     @abstractmethod
@@ -76,6 +80,7 @@ class Link(ABC):
         """Send ``frame``; returns False (and counts) if the transport refused it."""
         if self._closed:
             raise LinkError(f"link {self.url} is closed")
+        self.t_encoded = time.perf_counter()
         try:
             self._send_frame(frame)
         except (OSError, TransportError):

@@ -66,7 +66,9 @@ class CanLink(Link):
     def _send_frame(self, frame: Frame) -> None:
         import can
 
-        for msg in self.codec.encode(frame):
+        msgs = self.codec.encode(frame)
+        self.t_encoded = time.perf_counter()
+        for msg in msgs:
             try:
                 self.bus.send(msg)
             except can.CanError as exc:

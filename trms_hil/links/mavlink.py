@@ -71,6 +71,7 @@ class MavlinkLink(Link):
 
     def _send_frame(self, frame: Frame) -> None:
         data = self.codec.encode(frame)
+        self.t_encoded = time.perf_counter()
         self.endpoint.send(data)
         if self._tlog is not None:
             self._tlog.write(data, time.time())

@@ -106,8 +106,6 @@ class ServiceLoop:
     config : LoopConfig
     recorder : RecorderLike or None
         Receives one row per cycle (schema ``trms_hil.telemetry.schema.LOOP_SCHEMA``).
-    perf_counter : callable
-        Clock for compute-time measurement (injected in tests).
     """
 
     def __init__(
@@ -117,14 +115,12 @@ class ServiceLoop:
         reference: Callable[[float], tuple[float, float]],
         config: LoopConfig,
         recorder: RecorderLike | None = None,
-        perf_counter: Callable[[], float] = time.perf_counter,
     ) -> None:
         self.link = link
         self.controller = controller
         self.reference = reference
         self.config = config
         self.recorder = recorder
-        self.perf = perf_counter
         self.sm = StateMachine()
         self.safety = SafetyMonitor(config.limits)
         self.counters = LoopCounters()
@@ -198,7 +194,7 @@ class ServiceLoop:
         ``t_read_s`` is the perf-counter time when the frames were decoded (for the
         compute-time column); default: now.
         """
-        t_c0 = self.perf() if t_read_s is None else t_read_s
+        t_c0 = time.perf_counter() if t_read_s is None else t_read_s
         cfg = self.config
         sm = self.sm
         if self._t0 is None:
@@ -291,7 +287,10 @@ class ServiceLoop:
         frame = ActuatorFrame(self._seq, echo, float(u[0]), float(u[1]), flags)
         self.link.send(frame)
         self.last_u = (float(u[0]), float(u[1]))
-        compute_s = self.perf() - t_c0
+        # decode -> encode: up to the encoded frame, the transmit syscall excluded
+        compute_s = self.link.t_encoded - t_c0
+        # age of the measurement used: this cycle's work, plus the periods it was reused
+        latency_s = compute_s + self._periods_without_sensor * cfg.period_s
 
         # ---- telemetry
         self._emit_transitions()
@@ -305,7 +304,7 @@ class ServiceLoop:
                 NAN if m is None else m.main_rotor_rad_s, NAN if m is None else m.tail_rotor_rad_s,
                 float(u_cmd[0]), float(u_cmd[1]), float(u[0]), float(u[1]),
                 float(v[0]), float(v[1]),
-                period_meas, compute_s, NAN, int(sm.state), echo,
+                period_meas, compute_s, latency_s, int(sm.state), echo,
                 lc.rx_frames, self.link.bad_frames(), self.counters.stale_frames,
                 lc.tx_frames, self._overruns(), int(sm.reason),
             ))  # fmt: skip

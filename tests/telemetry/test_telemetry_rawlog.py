@@ -113,3 +113,42 @@ def test_candump_rejects_bad_frames(tmp_path: Path):
             w.write(0x1, bytes(9))
     with pytest.raises(ValueError, match="channel"):
         CandumpWriter(tmp_path / "c.log", channel="can 0")
+
+
+def test_background_writer_keeps_order_times_and_counts_bad_frames(tmp_path: Path):
+    import can
+
+    from trms_hil.telemetry.rawlog import BackgroundWriter
+
+    path = tmp_path / "bg.log"
+    bg = BackgroundWriter(CandumpWriter(path), start=False)
+    for i in range(50):
+        assert bg.write(0x200 + i, bytes([i]), t_unix_s=1000.0 + i)
+    bg.write(0x900, b"")  # invalid standard id: counted, not raised in the writer
+    bg.write_message(
+        can.Message(arbitration_id=0x7, data=b"\x01\x02", timestamp=2000.0, is_extended_id=False)
+    )
+    assert path.read_text() == ""  # nothing written by the producer itself
+    bg.close()
+    msgs = list(can.LogReader(str(path)))
+    assert [m.arbitration_id for m in msgs] == [*range(0x200, 0x232), 0x7]
+    assert [m.timestamp for m in msgs[:3]] == [1000.0, 1001.0, 1002.0]
+    assert bg.errors == 1 and "out of range" in bg.last_error
+
+
+def test_background_tlog_with_thread(tmp_path: Path):
+    from pymavlink import mavutil
+
+    from trms_hil.telemetry.rawlog import BackgroundWriter
+
+    _, m = _mavlink2()
+    path = tmp_path / "bg.tlog"
+    with BackgroundWriter(TlogWriter(path), flush_period_s=0.01) as bg:
+        for i in range(200):
+            bg.write(m.heartbeat_encode(2, 3, 0, i, 4).pack(m), t_unix_s=1.7e9 + i)
+    conn = mavutil.mavlink_connection(str(path), dialect="common")
+    n = 0
+    while (msg := conn.recv_match(type="HEARTBEAT", blocking=False)) is not None:
+        assert msg.custom_mode == n
+        n += 1
+    assert n == 200 and bg.dropped == 0

@@ -14,20 +14,24 @@ candump ``.log`` is the text format of can-utils' ``candump -l`` that python-can
     (1700000000.123456) can0 123##1DEADBEEF      CAN FD (flags nibble, then data)
 
 Both writers flush every record to the kernel, so a killed process loses nothing it
-wrote (unlike BLF, whose compressed container is only valid when closed). They are
-meant for the link's receive/transmit path at loop rate: one ``write`` and one
-``flush`` per frame. Timestamps come from the caller (``t_unix_s``) or ``time.time()``.
+wrote (unlike BLF, whose compressed container is only valid when closed): one ``write``
+syscall per frame, a few µs. To keep even that off the control loop, wrap either in
+:class:`BackgroundWriter`: the caller's cost is a deque append (timestamp taken at the
+call), a thread writes and flushes every ``flush_period_s`` (so a SIGKILL loses at most
+that much). Timestamps come from the caller (``t_unix_s``) or ``time.time()``.
 """
 
 from __future__ import annotations
 
 import os
 import struct
+import threading
 import time
+from collections import deque
 from pathlib import Path
 from typing import Any
 
-__all__ = ["CandumpWriter", "TlogWriter"]
+__all__ = ["BackgroundWriter", "CandumpWriter", "TlogWriter"]
 
 _TLOG_TS = struct.Struct(">Q")
 
@@ -161,6 +165,105 @@ class CandumpWriter:
             self._fh.close()
 
     def __enter__(self) -> CandumpWriter:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+class BackgroundWriter:
+    """Run a :class:`TlogWriter` / :class:`CandumpWriter` on a thread.
+
+    Parameters
+    ----------
+    writer : TlogWriter or CandumpWriter
+        Closed by :meth:`close`.
+    capacity : int
+        Queued frames before new ones are dropped (counted in :attr:`dropped`).
+    flush_period_s : float
+        Writer thread period (<= 0.1 s).
+    start : bool
+        Start the thread (False: call :meth:`drain` yourself).
+    """
+
+    def __init__(
+        self,
+        writer: TlogWriter | CandumpWriter,
+        *,
+        capacity: int = 65536,
+        flush_period_s: float = 0.02,
+        start: bool = True,
+    ) -> None:
+        if not 0.0 < flush_period_s <= 0.1:
+            raise ValueError(f"flush_period_s must be in (0, 0.1], got {flush_period_s}")
+        self.writer = writer
+        self._q: deque[tuple[float, tuple[Any, ...], dict[str, Any]]] = deque()
+        self._capacity = capacity
+        self._period = flush_period_s
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self.dropped = 0
+        self.errors = 0
+        self.last_error = ""
+        self._closed = False
+        self._thread: threading.Thread | None = None
+        if start:
+            self._thread = threading.Thread(target=self._run, name="trms-rawlog", daemon=True)
+            self._thread.start()
+
+    def write(self, *args: Any, t_unix_s: float | None = None, **kwargs: Any) -> bool:
+        """Queue ``writer.write(*args, t_unix_s=..., **kwargs)``; the time is taken now."""
+        if len(self._q) >= self._capacity:
+            self.dropped += 1
+            return False
+        self._q.append((time.time() if t_unix_s is None else t_unix_s, args, kwargs))
+        return True
+
+    def write_message(self, msg: Any) -> bool:
+        """Queue a ``can.Message`` (CandumpWriter only)."""
+        flags = (1 if getattr(msg, "bitrate_switch", False) else 0) | (
+            2 if getattr(msg, "error_state_indicator", False) else 0
+        )
+        return self.write(
+            int(msg.arbitration_id),
+            bytes(msg.data),
+            t_unix_s=float(msg.timestamp) if msg.timestamp else None,
+            is_extended_id=bool(msg.is_extended_id),
+            is_remote_frame=bool(msg.is_remote_frame),
+            is_fd=bool(msg.is_fd),
+            fd_flags=flags,
+        )
+
+    def drain(self) -> int:
+        """Write everything queued now (not from the producer thread). Returns frames."""
+        with self._lock:
+            n = len(self._q)
+            for _ in range(n):
+                t, args, kwargs = self._q.popleft()
+                try:
+                    write: Any = self.writer.write
+                    write(*args, t_unix_s=t, **kwargs)
+                except (ValueError, TypeError, OSError) as exc:
+                    self.errors += 1
+                    self.last_error = " ".join(str(exc).split())
+            return n
+
+    def _run(self) -> None:
+        while not self._stop.wait(self._period):
+            self.drain()
+
+    def close(self) -> None:
+        """Stop the thread, write the rest, close the file (idempotent)."""
+        if self._closed:
+            return
+        self._closed = True
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join()
+        self.drain()
+        self.writer.close()
+
+    def __enter__(self) -> BackgroundWriter:
         return self
 
     def __exit__(self, *exc: object) -> None:

@@ -33,6 +33,12 @@ from trms_hil.runtime.state import (
 )
 
 NAN = math.nan
+# plain ints for the per-cycle flag tests (IntFlag arithmetic costs ~1 µs per operation)
+_FAULT = int(StatusFlags.FAULT)
+_MOTOR_CUT = int(StatusFlags.MOTOR_CUT_TIMEOUT)
+_ARMED = int(StatusFlags.ARMED)
+_MODE_RUNNING = ModeFlags.ARMED | ModeFlags.RUNNING
+_MODE_FAILSAFE = ModeFlags.FAILSAFE | ModeFlags.ARMED
 
 
 class ControllerLike(Protocol):
@@ -213,6 +219,7 @@ class ServiceLoop:
 
         # ---- read: age of the newest sensor frame
         meas = self.last_sensor
+        status = 0 if meas is None else int(meas.status)
         if self._new_sensor:
             # a rig-time jump counts as the periods it skipped (lockstep drop-outs)
             self._periods_without_sensor = self._gap_periods
@@ -241,18 +248,18 @@ class ServiceLoop:
                 )  # fmt: skip
                 if reason != FailsafeReason.NONE:
                     self._failsafe(t_rel, reason, detail)
-                elif meas.status & StatusFlags.FAULT:
+                elif status & _FAULT:
                     self._failsafe(t_rel, FailsafeReason.RIG_FAULT, "rig reports a fault")
-                elif meas.status & StatusFlags.MOTOR_CUT_TIMEOUT:
+                elif status & _MOTOR_CUT:
                     self._failsafe(t_rel, FailsafeReason.MOTOR_CUT, "rig cut the motors")
-                elif not meas.status & StatusFlags.ARMED:
+                elif not status & _ARMED:
                     self._failsafe(t_rel, FailsafeReason.RIG_FAULT, "rig disarmed itself")
         elif meas is None and sm.state in (State.ARMED, State.RUNNING):
             self._failsafe(t_rel, FailsafeReason.SENSOR_TIMEOUT, "no sensor frame")
 
         # ---- arming handshake
         if self._arm_requested and sm.state == State.DISARMED:
-            if meas is not None and meas.status & StatusFlags.ARMED and self._new_or_fresh():
+            if meas is not None and status & _ARMED and self._new_or_fresh():
                 self._arm_requested = False
                 sm.armed_by_rig(t_rel)
             elif (
@@ -279,9 +286,9 @@ class ServiceLoop:
         # ---- write
         flags = ModeFlags.NONE
         if sm.state in (State.ARMED, State.RUNNING):
-            flags = ModeFlags.ARMED | ModeFlags.RUNNING
+            flags = _MODE_RUNNING
         elif sm.state == State.FAILSAFE:
-            flags = ModeFlags.FAILSAFE | ModeFlags.ARMED
+            flags = _MODE_FAILSAFE
         echo = meas.seq if meas is not None else 0
         self._seq = (self._seq + 1) & 0xFFFFFFFF
         frame = ActuatorFrame(self._seq, echo, float(u[0]), float(u[1]), flags)

@@ -208,3 +208,10 @@ def test_add_viewer_argument_parses_to_viewer_spec():
         p.parse_args(["--viewer", "connect", "rerun+http://127.0.0.1:1/proxy"]).viewer
     )
     assert spec is not None and spec.mode == "connect" and spec.url.endswith(":1/proxy")
+
+
+def test_schema_markdown_lists_every_column_in_order():
+    md = LOOP_SCHEMA.to_markdown().splitlines()
+    assert md[0] == "| column | type | unit | description |"
+    assert [line.split("`")[1] for line in md[2:]] == EXPECTED
+    assert "| `state` | int8 | 1 |" in md[2 + EXPECTED.index("state")]

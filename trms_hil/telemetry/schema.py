@@ -175,6 +175,12 @@ class TelemetrySchema:
         }
         return pa.schema(fields, metadata=meta)
 
+    def to_markdown(self) -> str:
+        """The schema as a Markdown table (name, type, unit, description)."""
+        lines = ["| column | type | unit | description |", "|---|---|---|---|"]
+        lines += [f"| `{c.name}` | {c.dtype} | {c.unit} | {c.description} |" for c in self.columns]
+        return "\n".join(lines) + "\n"
+
     def to_json(self) -> list[dict[str, str]]:
         """The schema as a list of ``{name, dtype, unit, description}``."""
         return [
@@ -280,3 +286,7 @@ LOOP_COLUMNS: tuple[str, ...] = LOOP_SCHEMA.names
 
 #: The event stream: (t_s float64 [s], kind str, text str).
 EVENT_COLUMNS: tuple[str, ...] = ("t_s", "kind", "text")
+
+
+if __name__ == "__main__":  # pragma: no cover - documentation helper
+    print(LOOP_SCHEMA.to_markdown())

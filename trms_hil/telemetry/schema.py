@@ -269,7 +269,12 @@ LOOP_SCHEMA = TelemetrySchema(
         _f("ndi_v2", "V", "NDI/decoupling output, tail channel"),
         _f("period_s", "s", "measured cycle-to-cycle period"),
         _f("compute_s", "s", "decode-to-encode compute time"),
-        _f("latency_s", "s", "sensor-to-actuator echo latency (NaN if unknown)"),
+        _f(
+            "latency_s",
+            "s",
+            "sensor-to-actuator latency: age of the measurement used when the actuator frame "
+            "was encoded (NaN if unknown)",
+        ),
         _i("state", "int8", "state machine: 0 DISARMED, 1 ARMED, 2 RUNNING, 3 FAILSAFE"),
         _i("sensor_seq", "int64", "sequence number of the sensor frame used"),
         _i("rx_frames", "int64", "frames received (cumulative)"),

@@ -15,30 +15,10 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from enum import IntEnum
 
+from trms_hil.core.types import FailsafeReason, State
 
-class State(IntEnum):
-    """Service state; the integer is what telemetry records."""
-
-    DISARMED = 0
-    ARMED = 1
-    RUNNING = 2
-    FAILSAFE = 3
-
-
-class FailsafeReason(IntEnum):
-    """Why the service went to FAILSAFE (recorded in telemetry as an int)."""
-
-    NONE = 0
-    SENSOR_TIMEOUT = 1
-    NON_FINITE = 2
-    OUT_OF_RANGE = 3
-    ANGLE_LIMIT = 4
-    RIG_FAULT = 5
-    LINK_ERROR = 6
-    MOTOR_CUT = 7
-    OPERATOR = 8
+__all__ = ["FailsafeReason", "SafetyLimits", "SafetyMonitor", "State", "StateMachine"]
 
 
 @dataclass(frozen=True)

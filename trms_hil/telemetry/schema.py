@@ -15,10 +15,11 @@ from __future__ import annotations
 import json
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
-from enum import IntEnum
 from typing import Any
 
 import numpy as np
+
+from trms_hil.core.types import State
 
 __all__ = [
     "EVENT_COLUMNS",
@@ -32,13 +33,8 @@ __all__ = [
 _DTYPES = ("float64", "float32", "int8", "int16", "int32", "int64", "uint8", "bool")
 
 
-class LoopStateCode(IntEnum):
-    """Codes of the ``state`` column (the service's state machine)."""
-
-    DISARMED = 0
-    ARMED = 1
-    RUNNING = 2
-    FAILSAFE = 3
+#: Codes of the ``state`` column: the service's state machine (trms_hil.core.types.State).
+LoopStateCode = State
 
 
 @dataclass(frozen=True)

@@ -29,7 +29,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--controller", metavar="FILE", help="artifact (default: shipped MOI)")
     parser.add_argument("--config", metavar="FILE", help="service config TOML")
     parser.add_argument("--realtime", action="store_true", help="run at wall-clock speed")
-    parser.add_argument("--viewer", metavar="MODE", help="spawn | web | connect URL (live Rerun)")
+    # the same words as trms_hil.telemetry.session.add_viewer_argument (not imported here:
+    # it pulls in numpy and pyarrow, and every command's arguments are built at start-up)
+    parser.add_argument("--viewer", nargs="+", metavar="MODE",
+                        help="live Rerun viewer: spawn | web | connect [URL] (127.0.0.1 only)")
     parser.add_argument("--no-rerun", action="store_true", help="do not write the .rrd")
     parser.add_argument("--gcs", metavar="URL", default="",
                         help="also serve a ground station, e.g. mavlink:udpout:127.0.0.1:14550")

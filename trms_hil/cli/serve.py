@@ -26,7 +26,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--arm", action="store_true", help="arm at start (no ground station)")
     parser.add_argument("--lockstep", action="store_true", help="lockstep with a virtual rig")
     parser.add_argument("--gcs", metavar="URL", help="ground-station URL ('' to disable)")
-    parser.add_argument("--viewer", metavar="MODE", help="spawn | web | connect URL")
+    # the same words as trms_hil.telemetry.session.add_viewer_argument (not imported here:
+    # it pulls in numpy and pyarrow, and every command's arguments are built at start-up)
+    parser.add_argument("--viewer", nargs="+", metavar="MODE",
+                        help="live Rerun viewer: spawn | web | connect [URL] (127.0.0.1 only)")
     parser.add_argument("--out", metavar="DIR", help="run directory (default runs/serve-TIME)")
     parser.add_argument("--json", action="store_true", help="print the summary as JSON")
 

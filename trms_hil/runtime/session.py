@@ -56,9 +56,8 @@ def run_session(
     metadata_extra: dict[str, Any] | None = None,
 ) -> RunSummary:
     """Run the service loop on ``link`` with telemetry into ``run_dir``."""
-    from trms_hil.telemetry.archive import ArchiveSink, run_metadata
-    from trms_hil.telemetry.recorder import Recorder
-    from trms_hil.telemetry.schema import LOOP_SCHEMA
+    from trms_hil.telemetry.archive import run_metadata
+    from trms_hil.telemetry.session import open_recorder
 
     controller, art = build_controller(controller_path, config)
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -70,16 +69,10 @@ def run_session(
         link=link.url,
         extra=metadata_extra,
     )
-    sinks: list[Any] = [ArchiveSink(run_dir, LOOP_SCHEMA, meta)]
-    if config.telemetry.rerun:
-        from trms_hil.telemetry.rerun_sink import RerunSink
-
-        sinks.append(RerunSink(run_dir, LOOP_SCHEMA, saturation_v=config.saturation_v,
-                               viewer=viewer))  # fmt: skip
     lockstep = config.loop.pacing == "lockstep"
-    # In lockstep the recorder is drained by its thread as usual; rows are never lost
-    # because the queue holds 65 s at 1 kHz and the writer keeps up (see bench telemetry).
-    recorder = Recorder(LOOP_SCHEMA, sinks, capacity=1 << 17 if lockstep else 1 << 16)
+    recorder = open_recorder(run_dir, metadata=meta, rerun=config.telemetry.rerun, viewer=viewer,
+                             saturation_v=config.saturation_v,
+                             capacity=1 << 17 if lockstep else 1 << 16)  # fmt: skip
     gains = [1.0, 1.0]
     loop = ServiceLoop(
         link,

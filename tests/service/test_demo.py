@@ -238,3 +238,35 @@ def test_sigterm_sends_safe_command_flushes_and_exits_0(tmp_path, servo_artifact
     rig_summary = json.loads(rout.strip().splitlines()[-1])
     # the last command the rig applied was the safe one, then it was disarmed
     assert rig_summary["stats"]["arm_commands"] >= 2
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("link", ["mavlink", "can"])
+def test_raw_traffic_logs_on_request(tmp_path, link, servo_artifact, short_scenario):
+    cfg = tmp_path / "service.toml"
+    cfg.write_text("[link]\nraw_log = true\n")
+    out = tmp_path / "run"
+    proc = subprocess.run(
+        [*CLI, "demo", "--link", link, "--controller", str(servo_artifact), "--scenario",
+         str(short_scenario), "--config", str(cfg), "--no-rerun", "--out", str(out), "--json"],
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    if link == "mavlink":
+        os.environ["MAVLINK20"] = "1"
+        from pymavlink import mavutil
+
+        from firmware_iface.mavlink import generated
+
+        log = mavutil.mavlink_connection(str(out / "traffic.tlog"), dialect="common")
+        log.mav = generated.trms.MAVLink(None)  # our dialect, pymavlink's own tlog reader
+        kinds: dict[str, int] = {}
+        while (m := log.recv_match()) is not None:
+            kinds[m.get_type()] = kinds.get(m.get_type(), 0) + 1
+        assert kinds.get("TRMS_SENSOR", 0) >= 800 and kinds.get("TRMS_ACTUATOR", 0) >= 800
+        assert kinds.get("COMMAND_LONG", 0) >= 1  # the arm command
+    else:
+        import can
+
+        msgs = list(can.LogReader(str(out / "traffic.log")))
+        assert len(msgs) >= 4 * 800  # 3 sensor frames + 1 actuator frame per period

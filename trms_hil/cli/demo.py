@@ -83,7 +83,8 @@ def run(args: argparse.Namespace) -> int:
             raise TrmsError("--link inproc runs in lockstep only")
         link = open_link("inproc", scenario=scenario)
     elif args.link == "mavlink":
-        link = open_link("mavlink:udpin:127.0.0.1:0")
+        opts = {"tlog": str(run_dir / "traffic.tlog")} if cfg.link.raw_log else {}
+        link = open_link("mavlink:udpin:127.0.0.1:0", **opts)
         port = link.endpoint.local_address[1]  # type: ignore[attr-defined]
         rig_proc = subprocess.Popen(
             _rig_cmd(f"mavlink:udpout:127.0.0.1:{port}", args.scenario, args.realtime),
@@ -93,7 +94,8 @@ def run(args: argparse.Namespace) -> int:
         from sim.rig import RigConfig, RigCore, RigRunner, open_rig_wire
 
         channel = f"trms-demo-{os.getpid()}"
-        link = open_link(f"can:virtual:{channel}")
+        opts = {"candump": str(run_dir / "traffic.log")} if cfg.link.raw_log else {}
+        link = open_link(f"can:virtual:{channel}", **opts)
         rcfg = RigConfig(pacing=pacing)
         wire = open_rig_wire(f"can:virtual:{channel}", rcfg)
         rig_runner = RigRunner(RigCore(scenario, rcfg, lockstep=not args.realtime), wire)

@@ -59,9 +59,10 @@ class CanLink(Link):
             raise LinkError(f"{url}: {exc}") from None
         self._log: Any = None
         if candump is not None:
-            from trms_hil.telemetry.rawlog import CandumpWriter
+            from trms_hil.telemetry.rawlog import BackgroundWriter, CandumpWriter
 
-            self._log = CandumpWriter(candump, parsed.device or "can0")
+            # the file I/O runs on its own thread; the loop only appends to a queue
+            self._log = BackgroundWriter(CandumpWriter(candump, parsed.device or "can0"))
 
     def _send_frame(self, frame: Frame) -> None:
         import can
@@ -74,7 +75,7 @@ class CanLink(Link):
             except can.CanError as exc:
                 raise OSError(str(exc)) from None
             if self._log is not None:
-                self._log.write(msg.arbitration_id, bytes(msg.data), time.time())
+                self._log.write(msg.arbitration_id, bytes(msg.data), t_unix_s=time.time())
 
     def _recv(self, timeout_s: float) -> list[Any]:
         import can
@@ -84,7 +85,7 @@ class CanLink(Link):
             msg = self.bus.recv(timeout_s)
             while msg is not None:
                 if self._log is not None:
-                    self._log.write(msg.arbitration_id, bytes(msg.data), msg.timestamp or time.time())
+                    self._log.write(msg.arbitration_id, bytes(msg.data), t_unix_s=msg.timestamp or time.time())
                 frame = self.codec.decode(msg)
                 if frame is not None:
                     out.append(frame)

@@ -65,16 +65,17 @@ class MavlinkLink(Link):
         self._stream = bool(getattr(self.endpoint, "is_stream", False))
         self._tlog: Any = None
         if tlog is not None:
-            from trms_hil.telemetry.rawlog import TlogWriter
+            from trms_hil.telemetry.rawlog import BackgroundWriter, TlogWriter
 
-            self._tlog = TlogWriter(tlog)
+            # the file I/O runs on its own thread; the loop only appends to a queue
+            self._tlog = BackgroundWriter(TlogWriter(tlog))
 
     def _send_frame(self, frame: Frame) -> None:
         data = self.codec.encode(frame)
         self.t_encoded = time.perf_counter()
         self.endpoint.send(data)
         if self._tlog is not None:
-            self._tlog.write(data, time.time())
+            self._tlog.write(data, t_unix_s=time.time())
 
     def _recv(self, timeout_s: float) -> list[Any]:
         out: list[Any] = []
@@ -82,7 +83,7 @@ class MavlinkLink(Link):
         data = self.endpoint.recv(timeout_s)
         while data:
             if self._tlog is not None:
-                self._tlog.write(data, time.time())
+                self._tlog.write(data, t_unix_s=time.time())
             out.extend(decode(data))
             data = self.endpoint.recv(0.0)
         return out

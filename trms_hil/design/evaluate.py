@@ -22,8 +22,9 @@ Metric names (all "smaller is better", each compared with ``value <= bound``)::
                                             (α >= 0.4 <=> inv <= 2.5)
 
 Steps are cut and measured by :func:`trms_hil.metrics.compute_metrics` (the same
-definitions as Table 5 of a run). A metric that is undefined (a step that never settles,
-a diverged run) evaluates to ``inf``.
+definitions as Table 5 of a run). A step that never settles gets the surrogate
+``segment length · (1 + |final error| / band)`` (longer than any real settling time, and
+graded so that the search has a slope); a diverged run evaluates to ``inf``.
 """
 
 from __future__ import annotations
@@ -125,11 +126,21 @@ def _metrics_dict(prefix: str, run: Any) -> dict[str, float]:
                 continue
             v = w.get(m, math.nan)
             out[f"{prefix}.{axis}.{m}"] = float(v)
-        # a step that never settles / rises is a violation, not a missing value
-        if am.n_unsettled:
-            out[f"{prefix}.{axis}.settling_time_s"] = math.inf
-        if am.n_no_rise:
-            out[f"{prefix}.{axis}.rise_time_s"] = math.inf
+        # A step that never settles (or rises) is a violation, not a missing value. It
+        # gets a finite, graded surrogate so that the search still sees a slope: the
+        # segment length scaled by how far outside the band the step ends.
+        if am.n_unsettled or am.n_no_rise:
+            worst_s = 0.0
+            for st in am.steps:
+                size = abs(st.final_rad - st.initial_rad) or 1.0
+                seg = st.t_end_s - st.t_start_s
+                miss = abs(st.steady_state_error_rad) / (0.02 * size)
+                if not math.isfinite(st.settling_time_s):
+                    worst_s = max(worst_s, seg * (1.0 + (miss if math.isfinite(miss) else 100.0)))
+            if am.n_unsettled:
+                out[f"{prefix}.{axis}.settling_time_s"] = worst_s if worst_s > 0 else math.inf
+            if am.n_no_rise:
+                out[f"{prefix}.{axis}.rise_time_s"] = worst_s if worst_s > 0 else math.inf
         out[f"{prefix}.{axis}.mean_settling_time_s"] = float(am.settling_time_s)
         out[f"{prefix}.{axis}.mean_overshoot_pct"] = float(am.overshoot_pct)
         out[f"{prefix}.{axis}.mean_rise_time_s"] = float(am.rise_time_s)

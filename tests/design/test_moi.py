@@ -1,0 +1,136 @@
+"""MOI spec, search and the shipped artifacts.
+
+The shipped artifacts are reproduced by re-designing from the spec stored in them at the
+recorded optimum (``spec.optimum``), which is what ``trms-hil design --no-search`` does
+with that spec; the search itself is tested on a small linear-only spec (cheap and
+seeded).
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import math
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pytest
+from design_specs import SMALL
+
+from trms_hil.control.artifact import load_artifact
+from trms_hil.core.errors import ConfigError
+from trms_hil.design.baselines import design_from_spec
+from trms_hil.design.moi import inequality_results, load_spec, objective_of, parse_spec, run_moi
+
+CONTROLLERS = Path(__file__).resolve().parents[2] / "trms_hil" / "controllers"
+KINDS = {"moi": "hinf_moi", "lsc": "hinf_lsc", "mixsyn": "hinf_mixsyn", "pid": "pid"}
+
+
+def test_shipped_specs_parse() -> None:
+    for name, kind in KINDS.items():
+        spec = load_spec(CONTROLLERS / f"{name}.toml")
+        assert spec.kind == kind
+        assert spec.inequalities and spec.variables
+
+
+@pytest.mark.parametrize("name", sorted(KINDS))
+def test_shipped_artifact_reproduces_from_its_spec(name: str) -> None:
+    art = load_artifact(CONTROLLERS / f"{name}.json", expected_Ts=0.01)
+    assert art.kind == KINDS[name]
+    optimum = art.spec["optimum"]
+    # the artifact's spec is the TOML beside it, plus the optimum the search found
+    with open(CONTROLLERS / f"{name}.toml", "rb") as fh:
+        toml_spec = tomllib.load(fh)
+    assert {k: v for k, v in art.spec.items() if k != "optimum"} == toml_spec
+    spec = parse_spec(copy.deepcopy(art.spec), f"{name}.json")
+    again, gamma = design_from_spec(spec, optimum)
+    for key in ("A", "B", "C", "D"):
+        a, b = getattr(art, key), getattr(again, key)
+        assert a.shape == b.shape
+        assert np.max(np.abs(a - b)) <= 1e-9 * max(1.0, float(np.max(np.abs(a)))), key
+    if art.gamma is not None:
+        assert gamma is not None and abs(gamma - art.gamma) <= 1e-9 * art.gamma
+    # achieved values are recorded with every inequality
+    names = {q["metric"] for q in art.achieved["inequalities"]}
+    assert names == {q.metric for q in spec.inequalities}
+
+
+def test_shipped_moi_meets_gamma_and_records_binding() -> None:
+    art = load_artifact(CONTROLLERS / "moi.json", expected_Ts=0.01)
+    assert art.gamma is not None and art.gamma < 1.0
+    assert art.structure == "ndi"
+    ach = art.achieved
+    assert isinstance(ach["binding"], list)
+    for q in ach["inequalities"]:
+        assert set(q) >= {"bound", "value", "ratio", "satisfied", "binding"}
+
+
+@pytest.mark.parametrize("method", ["de", "local"])
+def test_seeded_search_is_deterministic_and_improves(method: str) -> None:
+    data = copy.deepcopy(SMALL)
+    data["search"]["method"] = method
+    spec = parse_spec(data)
+    a = run_moi(spec)
+    b = run_moi(spec)
+    assert a.point == b.point and a.objective == b.objective
+    start = run_moi(parse_spec({**copy.deepcopy(SMALL), "search": {"method": "none"}}))
+    assert a.objective <= start.objective
+    assert a.evaluations <= 12
+    # the report covers every inequality and marks the worst as binding
+    worst = max(q.ratio for q in a.inequalities)
+    assert any(q.binding and q.ratio == worst for q in a.inequalities)
+    assert a.artifact.achieved["objective"] == pytest.approx(a.objective)
+
+
+def test_objective_is_worst_normalized_violation() -> None:
+    spec = parse_spec(copy.deepcopy(SMALL))
+    vals = {"gamma": 0.5, "linear.pitch.settling_time_s": 3.0, "linear.yaw.settling_time_s": 1.0}
+    assert objective_of(spec, vals) == pytest.approx(2.0)
+    res = inequality_results(spec, vals)
+    assert [q.satisfied for q in res] == [True, False, True]
+    assert [q.binding for q in res] == [False, True, False]
+    vals["gamma"] = math.inf
+    assert objective_of(spec, vals) >= 10
+
+
+@pytest.mark.parametrize(
+    ("patch", "match"),
+    [
+        ({"bogus": {}}, "unknown table"),
+        ({"design": {"kind": "lqr"}}, "unknown kind"),
+        ({"design": {"structure": "magic"}}, "structure"),
+        ({"inequality": [{"metric": "nonlinear.pitch.bogus", "bound": 1.0}]}, "unknown metric"),
+        ({"inequality": [{"metric": "gamma", "bound": -1.0}]}, "bound"),
+        ({"variable": [{"name": "x", "paths": ["Wp.0.nope.x"], "min": 1, "max": 2}]}, "path"),
+        ({"variable": [{"name": "x", "paths": ["Wp.0.Ms"], "min": 2, "max": 1}]}, "max must be"),
+        ({"search": {"method": "annealing"}}, "search.method"),
+        ({"evaluation": {"perturbation": 1.5}}, "perturbation"),
+    ],
+)
+def test_bad_specs_give_one_line_errors(patch: dict, match: str) -> None:
+    data = copy.deepcopy(SMALL)
+    for k, v in patch.items():
+        if isinstance(v, dict) and isinstance(data.get(k), dict):
+            data[k] = {**data[k], **v}
+        else:
+            data[k] = v
+    with pytest.raises(ConfigError, match=match) as exc:
+        parse_spec(data, "bad.toml")
+    assert "\n" not in str(exc.value)
+
+
+def test_load_spec_errors(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match="not found"):
+        load_spec(tmp_path / "missing.toml")
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[design\nkind = 1")
+    with pytest.raises(ConfigError, match="not valid TOML"):
+        load_spec(bad)
+
+
+def test_artifact_json_has_documented_key_order() -> None:
+    data = json.loads((CONTROLLERS / "moi.json").read_text())
+    keys = list(data)
+    assert keys[:9] == ["schema", "kind", "Ts", "A", "B", "C", "D", "design_plant", "gamma"]
+    assert data["plant_hash"] and data["versions"]["slycot"]

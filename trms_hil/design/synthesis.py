@@ -172,13 +172,20 @@ def _psd(X: np.ndarray) -> bool:
 
 @dataclass(frozen=True)
 class _Parts:
-    A: np.ndarray
-    B: np.ndarray
-    C: np.ndarray
-    B1: np.ndarray
-    C1: np.ndarray
-    D1dot: np.ndarray  # [D11 D12]
-    Ddot1: np.ndarray  # [D11; D21]
+    """The γ-independent pieces of the two Hamiltonians (built once per plant).
+
+    ``H(γ) = H0 − L·R(γ)⁻¹·Rr`` with ``R(γ) = R0 − γ²·E`` (E selects the w block), and
+    likewise ``J(γ) = J0 − Lt·Rt(γ)⁻¹·Rrt``.
+    """
+
+    H0: np.ndarray
+    L: np.ndarray
+    Rr: np.ndarray
+    R0: np.ndarray
+    J0: np.ndarray
+    Lt: np.ndarray
+    Rrt: np.ndarray
+    Rt0: np.ndarray
     m1: int
     p1: int
     d11_bound: float  # γ must exceed max(σ̄(U12⊥' D11), σ̄(D11 V21⊥))
@@ -199,15 +206,23 @@ def _d11_bound(D11: np.ndarray, D12: np.ndarray, D21: np.ndarray) -> float:
 
 def _parts(P: StateSpace, ny: int, nu: int) -> _Parts:
     nw, nz = P.ninputs - nu, P.noutputs - ny
+    A, B, C = P.A, P.B, P.C
+    n = A.shape[0]
+    B1, C1 = B[:, :nw], C[:nz]
+    D1dot, Ddot1 = P.D[:nz, :], P.D[:, :nw]
     D11, D12, D21 = P.D[:nz, :nw], P.D[:nz, nw:], P.D[nz:, :nw]
+    Z = np.zeros((n, n))
+    # X: H = [A 0; -C1'C1 -A'] - [B; -C1'D1.] R^-1 [D1.'C1  B']
+    # Y: J = [A' 0; -B1B1' -A] - [C'; -B1D.1'] Rt^-1 [D.1B1'  C]
     return _Parts(
-        A=P.A,
-        B=P.B,
-        C=P.C,
-        B1=P.B[:, :nw],
-        C1=P.C[:nz],
-        D1dot=P.D[:nz, :],
-        Ddot1=P.D[:, :nw],
+        H0=np.block([[A, Z], [-C1.T @ C1, -A.T]]),
+        L=np.vstack([B, -C1.T @ D1dot]),
+        Rr=np.hstack([D1dot.T @ C1, B.T]),
+        R0=D1dot.T @ D1dot,
+        J0=np.block([[A.T, Z], [-B1 @ B1.T, -A]]),
+        Lt=np.vstack([C.T, -B1 @ Ddot1.T]),
+        Rrt=np.hstack([Ddot1 @ B1.T, C]),
+        Rt0=Ddot1 @ Ddot1.T,
         m1=nw,
         p1=nz,
         d11_bound=_d11_bound(D11, D12, D21),
@@ -231,32 +246,23 @@ def _coupling(P: StateSpace, ny: int, nu: int, gamma: float, _p: _Parts | None) 
     p = _p if _p is not None else _parts(P, ny, nu)
     if gamma <= p.d11_bound:
         return None
-    A, B, C, B1, C1 = p.A, p.B, p.C, p.B1, p.C1
     g2 = gamma * gamma
-    n = A.shape[0]
-    # X: H = [A 0; -C1'C1 -A'] - [B; -C1'D1.] R^-1 [D1.'C1  B']
-    R = p.D1dot.T @ p.D1dot
+    R = p.R0.copy()
     R[: p.m1, : p.m1] -= g2 * np.eye(p.m1)
     try:
         Ri = np.linalg.inv(R)
     except np.linalg.LinAlgError:
         return None
-    L = np.vstack([B, -C1.T @ p.D1dot])
-    Rr = np.hstack([p.D1dot.T @ C1, B.T])
-    H = np.block([[A, np.zeros((n, n))], [-C1.T @ C1, -A.T]]) - L @ Ri @ Rr
-    X = _ric(H)
+    X = _ric(p.H0 - p.L @ (Ri @ p.Rr))
     if X is None or not _psd(X):
         return None
-    Rt = p.Ddot1 @ p.Ddot1.T
+    Rt = p.Rt0.copy()
     Rt[: p.p1, : p.p1] -= g2 * np.eye(p.p1)
     try:
         Rti = np.linalg.inv(Rt)
     except np.linalg.LinAlgError:
         return None
-    Lt = np.vstack([C.T, -B1 @ p.Ddot1.T])
-    Rrt = np.hstack([p.Ddot1 @ B1.T, C])
-    J = np.block([[A.T, np.zeros((n, n))], [-B1 @ B1.T, -A]]) - Lt @ Rti @ Rrt
-    Y = _ric(J)
+    Y = _ric(p.J0 - p.Lt @ (Rti @ p.Rrt))
     if Y is None or not _psd(Y):
         return None
     rho = float(np.max(np.abs(np.linalg.eigvals(X @ Y))))
@@ -378,7 +384,8 @@ def hinf_synthesize(
     ny, nu : int
         Number of measurements (last outputs) and controls (last inputs).
     gamma_min, gamma_max : float
-        Bisection bounds; ``gamma_max`` must be feasible.
+        Bracket; ``gamma_max`` must be feasible (tested first); if γ_opt < gamma_min
+        the bracket closes onto gamma_min.
     rtol : float
         Relative tolerance of the bisection (``gamma_hi / gamma_lo - 1 <= rtol``).
     backoff : float
@@ -423,36 +430,42 @@ def hinf_synthesize(
             )
         lo, hi = gamma_min, gamma_max
         lo_tested = 0.0
-        f_lo = test(gamma_min)
-        if f_lo is not None and f_lo < 0.0:
-            hi = gamma_min
-        else:
-            lo_tested = gamma_min
-            # Bisection on log γ; where the coupling value is defined at both ends, an
-            # Illinois (regula falsi) step on log ρ(XY)/γ² instead: same bracket
-            # guarantee, superlinear convergence.
-            side = 0
-            while hi / lo - 1.0 > rtol:
-                llo, lhi = math.log(lo), math.log(hi)
-                if f_lo is not None and f_hi is not None:
-                    lg = (llo * f_hi - lhi * f_lo) / (f_hi - f_lo)
-                    eps = 0.3 * math.log1p(rtol)
-                    lg = min(max(lg, llo + eps), lhi - eps)
-                else:
-                    lg = 0.5 * (llo + lhi)
-                g = math.exp(lg)
-                f = test(g)
-                if f is not None and f < 0.0:
-                    hi, f_hi = g, f
-                    if side == 1 and f_lo is not None:
-                        f_lo *= 0.5
-                    side = 1
-                else:
-                    lo = lo_tested = g
-                    f_lo = f
-                    if side == -1 and f_hi is not None:
-                        f_hi *= 0.5
-                    side = -1
+        f_lo: float | None = None
+        prev: tuple[float, float] | None = None  # an earlier feasible (log γ, f)
+        # Bisection on log γ between the bounds (gamma_min itself is never tested: if
+        # it is feasible the bracket closes onto it). Where the coupling value is
+        # defined at both ends, an Illinois (regula falsi) step on f = log ρ(XY)/γ²;
+        # while only feasible points have a value, a safeguarded secant extrapolation
+        # through the two latest of them. Same bracket guarantee, fewer tests.
+        side = 0
+        while hi / lo - 1.0 > rtol:
+            llo, lhi = math.log(lo), math.log(hi)
+            width = lhi - llo
+            if f_lo is not None and f_hi is not None:
+                lg = (llo * f_hi - lhi * f_lo) / (f_hi - f_lo)
+                eps = 0.3 * math.log1p(rtol)
+                lg = min(max(lg, llo + eps), lhi - eps)
+            elif prev is not None and f_hi is not None and prev[1] != f_hi:
+                lp, fp = prev
+                lg = lhi - f_hi * (lhi - lp) / (f_hi - fp)
+                lg = min(max(lg, llo + 0.25 * width), lhi - 0.1 * width)
+            else:
+                lg = 0.5 * (llo + lhi)
+            g = math.exp(lg)
+            f = test(g)
+            if f is not None and f < 0.0:
+                if f_hi is not None:
+                    prev = (lhi, f_hi)
+                hi, f_hi = g, f
+                if side == 1 and f_lo is not None:
+                    f_lo *= 0.5
+                side = 1
+            else:
+                lo = lo_tested = g
+                f_lo = f
+                if side == -1 and f_hi is not None:
+                    f_hi *= 0.5
+                side = -1
         g_use = hi * (1.0 + backoff)
         K, rcond = _sb10fd(Pb, ny, nu, g_use)
         if verify:

@@ -10,8 +10,6 @@ from trms_hil.control.artifact import save_artifact
 from trms_hil.control.lqi import lqi_artifact
 from trms_hil.control.ndi import ndi_design_model
 
-SHIPPED_MOI = Path(__file__).resolve().parents[2] / "trms_hil" / "controllers" / "moi.json"
-
 
 @pytest.fixture(scope="session")
 def servo_artifact(tmp_path_factory) -> Path:

@@ -270,3 +270,31 @@ def test_raw_traffic_logs_on_request(tmp_path, link, servo_artifact, short_scena
 
         msgs = list(can.LogReader(str(out / "traffic.log")))
         assert len(msgs) >= 4 * 800  # 3 sensor frames + 1 actuator frame per period
+
+
+@pytest.mark.slow
+def test_demo_with_the_shipped_moi_controller_meets_its_spec(tmp_path):
+    """The main job as `make demo` runs it (MAVLink, default scenario, shipped MOI): every
+    step of the archive meets the artifact's nonlinear-plant inequalities."""
+    from trms_hil.runtime.session import DEFAULT_CONTROLLER
+
+    spec = json.loads(DEFAULT_CONTROLLER.read_text())["spec"]["inequality"]
+    bounds = {
+        tuple(i["metric"].split(".")[1:]): i["bound"]
+        for i in spec
+        if i["metric"].startswith("nonlinear.")
+        and i["metric"].rsplit(".", 1)[1] in ("settling_time_s", "overshoot_pct", "rise_time_s")
+    }
+    assert len(bounds) >= 4
+    out = tmp_path / "run"
+    proc = subprocess.run([*CLI, "demo", "--no-rerun", "--out", str(out), "--json"],
+                          capture_output=True, text=True, timeout=180)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    metrics = json.loads(proc.stdout)["metrics"]
+    for (axis, name), bound in bounds.items():
+        worst = metrics[axis]["worst"][name]
+        assert worst is not None and worst <= bound, (axis, name, worst, bound)
+    # and the issue's target (the paper's Table 4, beaten): means from the archive
+    assert metrics["pitch"]["settling_time_s"] <= 2.0
+    assert metrics["yaw"]["settling_time_s"] <= 2.5
+    assert metrics["pitch"]["overshoot_pct"] <= 2.0 and metrics["yaw"]["overshoot_pct"] <= 2.0

@@ -659,6 +659,11 @@ class RigRunner:
     parent_alive : callable or None
         Checked about once per second; when it returns False the rig cuts its motors and
         exits (``--exit-with-parent``).
+    spin_s : float
+        Lockstep: after sending a sample, poll without blocking for this long before
+        sleeping in the transport's wait (0, the default, disables it; ``trms-hil sim``
+        uses 2 ms: a rig process has a core to itself, a rig thread would only fight the
+        host for the GIL).
     """
 
     def __init__(
@@ -669,6 +674,7 @@ class RigRunner:
         pacing: str | None = None,
         clock: Callable[[], float] = time.monotonic,
         parent_alive: Callable[[], bool] | None = None,
+        spin_s: float = 0.0,
     ) -> None:
         self.core = core
         self.wire = wire
@@ -678,6 +684,7 @@ class RigRunner:
         core.lockstep = self.pacing == "lockstep"
         self.clock = clock
         self.parent_alive = parent_alive
+        self.spin_s = spin_s
         self._stop = False
         self._next_hb = 0.0
         self._next_parent_check = 0.0
@@ -751,7 +758,10 @@ class RigRunner:
                 self.wire.send(frame)
                 core.stats.resent_frames += 1
                 last_sent = wall
-            frames = self.wire.poll(min(cfg.resend_s, cfg.heartbeat_period_s))
+            # poll without blocking for a moment after each answer (the host's next frame
+            # usually comes within ~100 µs; an idle-state wake-up costs more), then sleep
+            spinning = wall - last_sent < self.spin_s
+            frames = self.wire.poll(0.0 if spinning else min(cfg.resend_s, cfg.heartbeat_period_s))
             if not frames:
                 continue
             wall = self.clock()
@@ -789,6 +799,13 @@ class RigRunner:
                 t_s = k * period
                 if cfg.duration_s and t_s > cfg.duration_s + 1e-9:
                     return self._finish("duration", t_s)
+                # apply every command already waiting before judging the command timeout:
+                # after a stall of this process the host's frames are queued, not missing
+                for _ in range(1000):  # bounded: at most this many queued datagrams
+                    pending = self.wire.poll(0.0)
+                    if not pending:
+                        break
+                    self._apply(pending, t0)
                 frame = core.sample(t_s)
                 if frame is not None:
                     self.wire.send(frame)
@@ -809,14 +826,19 @@ class RigRunner:
             ):
                 core.lose_heartbeat(wall - t0)
             timeout = max(0.0, next_deadline - self.clock())
-            for f in self.wire.poll(timeout):
-                wall = self.clock()
-                t_s = max(core.t_plant_s, wall - t0)
-                if isinstance(f, ActuatorFrame):
-                    core.on_actuator(f, t_s)
-                else:
-                    self._handle_common(f, t_s, wall)
+            self._apply(self.wire.poll(timeout), t0)
         return self._finish("stopped", self.clock() - t0)
+
+    def _apply(self, frames: list[Any], t0: float) -> None:
+        """Real time: apply received frames at their arrival time on the rig clock."""
+        core = self.core
+        for f in frames:
+            wall = self.clock()
+            t_s = max(core.t_plant_s, wall - t0)
+            if isinstance(f, ActuatorFrame):
+                core.on_actuator(f, t_s)
+            else:
+                self._handle_common(f, t_s, wall)
 
 
 # ---------------------------------------------------------------------- assembly

@@ -64,7 +64,9 @@ def run(args: argparse.Namespace) -> int:
     cfg = dataclasses.replace(
         cfg,
         loop=LoopSection(rate_hz=scenario.rate_hz, pacing=pacing,
-                         lockstep_timeout_s=cfg.loop.lockstep_timeout_s),
+                         lockstep_timeout_s=cfg.loop.lockstep_timeout_s,
+                         # the CAN demo's rig is a thread here: no spinning against the GIL
+                         lockstep_spin_s=0.0 if args.link == "can" else cfg.loop.lockstep_spin_s),
         telemetry=dataclasses.replace(cfg.telemetry, rerun=not args.no_rerun),
         saturation_v=scenario.actuators.saturation_v,
     )  # fmt: skip

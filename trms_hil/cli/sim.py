@@ -132,7 +132,8 @@ def run(args: argparse.Namespace) -> int:
     parent_alive = (
         _parent_watch(args.exit_with_parent) if args.exit_with_parent is not None else None
     )
-    runner = RigRunner(core, wire, parent_alive=parent_alive)  # type: ignore[arg-type]
+    # a rig process polls briefly before sleeping (see RigRunner.spin_s)
+    runner = RigRunner(core, wire, parent_alive=parent_alive, spin_s=0.002)  # type: ignore[arg-type]
 
     def _stop(signum: int, frame: object) -> None:
         runner.stop()

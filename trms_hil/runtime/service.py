@@ -30,11 +30,14 @@ from trms_hil.runtime.state import SafetyLimits, State
 @dataclass(frozen=True)
 class LoopSection:
     """``[loop]``: rate_hz (Hz, 1..1000, default 100), pacing ("realtime" | "lockstep"),
-    lockstep_timeout_s (s, wall time to wait for the rig's answer, default 1.0)."""
+    lockstep_timeout_s (s, wall time to wait for the rig's answer, default 1.0),
+    lockstep_spin_s (s, poll without blocking this long before sleeping, default 0.002;
+    0 when the rig is a thread of this process, where spinning only fights for the GIL)."""
 
     rate_hz: float = 100.0
     pacing: str = "realtime"
     lockstep_timeout_s: float = 1.0
+    lockstep_spin_s: float = 0.002
 
 
 @dataclass(frozen=True)
@@ -125,6 +128,8 @@ def parse_service_config(data: dict[str, Any], where: str = "config") -> Service
         raise ConfigError(f"{where}.loop.pacing: must be realtime or lockstep, got {loop.pacing!r}")
     if not loop.lockstep_timeout_s > 0:
         raise ConfigError(f"{where}.loop.lockstep_timeout_s: must be > 0")
+    if not 0 <= loop.lockstep_spin_s <= 0.1:
+        raise ConfigError(f"{where}.loop.lockstep_spin_s: must be in [0, 0.1] s")
     safety = _section(SafetyLimits, data.get("safety"), f"{where}.safety")
     if safety.sensor_timeout_periods < 1:
         raise ConfigError(f"{where}.safety.sensor_timeout_periods: must be >= 1")
@@ -249,7 +254,8 @@ def run_service(
         # frame that echoes it with the next one; the rig's clock is the loop's clock.
         while not flag.event.is_set():
             if lockstep:
-                frames = _lockstep_read(link, config.loop.lockstep_timeout_s)
+                frames = _lockstep_read(link, config.loop.lockstep_timeout_s,
+                                        config.loop.lockstep_spin_s)  # fmt: skip
                 t_read = perf()
                 if frames is None:
                     now = perf()
@@ -322,17 +328,26 @@ def run_service(
     return summary
 
 
-def _lockstep_read(link: Link, timeout_s: float) -> list[Any] | None:
+#: Lockstep: poll without blocking for this long before sleeping in select(). The
+#: answer usually comes within ~100 µs; sleeping lets the core drop into an idle state
+#: whose wake-up costs more than the answer (measured: 9,000 vs 26,000 round trips/s).
+LOCKSTEP_SPIN_S = 0.002
+
+
+def _lockstep_read(link: Link, timeout_s: float, spin_s: float = LOCKSTEP_SPIN_S) -> list[Any] | None:
     """Wait for the rig's answer to our last actuator frame: a sensor frame, or a rig
     heartbeat flagged SENSOR_DROPOUT (the rig advanced but its sensor is silent).
     Returns None on timeout."""
-    deadline = time.perf_counter() + timeout_s
+    now = time.perf_counter()
+    deadline = now + timeout_s
+    spin_until = now + spin_s
     got: list[Any] = []
     while True:
-        remaining = deadline - time.perf_counter()
+        now = time.perf_counter()
+        remaining = deadline - now
         if remaining <= 0:
             return got or None
-        frames = link.recv(remaining)
+        frames = link.recv(0.0 if now < spin_until else remaining)
         got.extend(frames)
         for f in frames:
             if isinstance(f, SensorFrame):

@@ -8,7 +8,9 @@ lockstep_rtf_mavlink, lockstep_rtf_inproc : simulated seconds per wall second of
     default 80 s scenario (rig process over MAVLink UDP loopback / rig core in-process).
 rt1k_overruns, rt1k_jitter_p99_us : a real-time run at 1 kHz over UDP loopback
     (``RT1K_S`` seconds, default 30): deadline overruns, and the 99th percentile of
-    |period - 1 ms| from the archive's ``period_s``.
+    |period - 1 ms| from the archive's ``period_s``; ``rt1k_max_lateness_ms`` beside them.
+spin_gaps_over_1ms_per_s, spin_gap_max_ms : how often, and how long, a bare Python spin
+    loop is descheduled on this machine; the floor under the real-time figures.
 
 The controller is the reference LQI servo (trms_hil.control.lqi), discretized at the
 loop period; the loop cost does not depend on which artifact is loaded beyond its order.
@@ -44,8 +46,10 @@ def _demo(link: str, ctrl: Path, out: Path, extra: list[str] | None = None) -> d
     proc = subprocess.run(
         [*CLI, "demo", "--link", link, "--controller", str(ctrl), "--no-rerun", "--out",
          str(out), "--json", *(extra or [])],
-        capture_output=True, text=True, check=True,
+        capture_output=True, text=True,
     )  # fmt: skip
+    if proc.returncode not in (0, 1):  # 1: the run ended in FAILSAFE (reported, not fatal)
+        raise RuntimeError(f"demo failed: {proc.stderr.strip()[-500:]}")
     res = json.loads(proc.stdout)
     res["_wall"] = time.perf_counter() - t0
     return res
@@ -78,8 +82,9 @@ def run() -> dict:
             "[reference.pitch]\ntimes_s=[1.0]\nvalues_rad=[0.1]\n"
         )
         cfg = tmp / "rt1k_service.toml"
-        # 1 kHz: a 3 ms sensor timeout would measure the machine's scheduler, not the loop
-        cfg.write_text("[safety]\nsensor_timeout_periods = 50\n")
+        # 1 kHz: a 3 ms sensor timeout would end the run at the machine's first stall; keep
+        # it running and count overruns instead
+        cfg.write_text("[safety]\nsensor_timeout_periods = 1000\n")
         _demo("mavlink", ctrl1k, tmp / "rt1k",
               ["--realtime", "--scenario", str(sc), "--config", str(cfg)])  # fmt: skip
         summary = json.loads((tmp / "rt1k" / "summary.json").read_text())
@@ -88,4 +93,23 @@ def run() -> dict:
         out["rt1k_overruns"] = int(summary["counters"]["pacing"]["overruns"])
         out["rt1k_jitter_p99_us"] = round(float(np.percentile(np.abs(period - 1e-3), 99)) * 1e6, 1)
         out["rt1k_seconds"] = seconds
+        out["rt1k_max_lateness_ms"] = round(summary["counters"]["pacing"]["max_lateness_s"] * 1e3, 1)
+        out["rt1k_failsafe"] = summary["failsafe_reason"]
+    out.update(_machine_stalls(5.0))
     return out
+
+
+def _machine_stalls(seconds: float) -> dict:
+    """Context for the real-time figures: the gaps a bare Python spin loop sees on this
+    machine (a VM's preemptions show up here, whatever the service does)."""
+    t0 = last = time.perf_counter()
+    gaps = []
+    while last - t0 < seconds:
+        now = time.perf_counter()
+        if now - last > 1e-3:
+            gaps.append(now - last)
+        last = now
+    return {
+        "spin_gaps_over_1ms_per_s": round(len(gaps) / seconds, 1),
+        "spin_gap_max_ms": round(max(gaps, default=0.0) * 1e3, 1),
+    }

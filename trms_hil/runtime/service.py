@@ -7,6 +7,7 @@ telemetry, writes ``summary.json`` and returns a :class:`RunSummary`.
 
 from __future__ import annotations
 
+import gc
 import json
 import math
 import signal
@@ -242,6 +243,11 @@ def run_service(
     loop.set_overrun_source(lambda: pacer.stats.overruns)
     if arm:
         loop.request_arm()
+    # Everything allocated so far (libraries, controller, sinks) is long-lived: move it out
+    # of the cyclic collector's reach so that a full collection during the run does not
+    # walk it (measured: 118 ms stalls at 1 kHz without this).
+    gc.collect()
+    gc.freeze()
     wall0 = time.perf_counter()
     t_sim = 0.0
     exit_reason = "duration reached"

@@ -10,6 +10,9 @@ Keys (medians per frame unless stated):
 - ``udp_lockstep_roundtrips_per_s``: two processes over UDP loopback, the "rig" sends a
   sensor frame and waits for the actuator frame the "host" sends back (codecs on both
   sides, :mod:`firmware_iface.transport` endpoints); median of 5 batches.
+- ``udp_lockstep_roundtrips_per_s_polling``: the same with both ends polling without
+  blocking for 2 ms before sleeping (what the service and ``trms-hil sim`` do in lockstep):
+  on an idle machine a sleeping core's wake-up dominates the round trip.
 - ``rig_lockstep_steps_per_s``: the same against the real virtual rig process
   (``trms-hil sim --lockstep``: plant RK4, sensor model, codec), the host answering.
 - ``load_average_1m``: the machine's load while measuring (2 cores, shared).
@@ -26,7 +29,7 @@ from collections.abc import Callable
 from typing import Any
 
 HOST_SCRIPT = r"""
-import sys
+import sys, time
 from firmware_iface.frames import ActuatorFrame, ModeFlags, SensorFrame
 from firmware_iface.mavlink.codec import MavlinkCodec
 from firmware_iface.transport import UdpInEndpoint
@@ -34,10 +37,16 @@ ep = UdpInEndpoint("127.0.0.1", 0)
 print(ep.local_address[1], flush=True)
 codec = MavlinkCodec(255, 190, peer_system=1, target_system=1)
 seq = 0
+spin_s = float(sys.argv[1])
+last = time.perf_counter()
 while True:
-    data = ep.recv(2.0)
+    spinning = time.perf_counter() - last < spin_s
+    data = ep.recv(0.0 if spinning else 2.0)
     if not data:
+        if spinning:
+            continue
         break
+    last = time.perf_counter()
     for f in codec.decode(data):
         if type(f) is SensorFrame:
             ep.send(codec.encode_actuator(ActuatorFrame(seq, f.seq, 1.0, -1.0, ModeFlags.ARMED)))
@@ -84,12 +93,13 @@ def _codec_figures() -> dict[str, float]:
     }
 
 
-def _udp_roundtrips(n: int = 20_000, batches: int = 5) -> float:
+def _udp_roundtrips(n: int = 20_000, batches: int = 5, spin_s: float = 0.0) -> float:
     from firmware_iface.frames import ActuatorFrame, SensorFrame, StatusFlags
     from firmware_iface.mavlink.codec import MavlinkCodec
     from firmware_iface.transport import UdpOutEndpoint
 
-    proc = subprocess.Popen([sys.executable, "-c", HOST_SCRIPT], stdout=subprocess.PIPE, text=True)
+    proc = subprocess.Popen([sys.executable, "-c", HOST_SCRIPT, str(spin_s)],
+                            stdout=subprocess.PIPE, text=True)  # fmt: skip
     try:
         assert proc.stdout is not None
         port = int(proc.stdout.readline())
@@ -99,8 +109,12 @@ def _udp_roundtrips(n: int = 20_000, batches: int = 5) -> float:
 
         def one(seq: int) -> None:
             ep.send(codec.encode_sensor(SensorFrame(seq, seq * 10_000, *_tail(f))))
+            t_sent = time.perf_counter()
             while True:
-                data = ep.recv(2.0)
+                spinning = time.perf_counter() - t_sent < spin_s
+                data = ep.recv(0.0 if spinning else 2.0)
+                if not data and spinning:
+                    continue
                 if not data:
                     raise RuntimeError("host process went silent")
                 for g in codec.decode(data):
@@ -179,6 +193,8 @@ def run() -> dict[str, float]:
     with threadpool_limits(1):
         out: dict[str, float] = _codec_figures()
         out["udp_lockstep_roundtrips_per_s"] = _udp_roundtrips()
+        # both ends poll for 2 ms before sleeping, as the service and `trms-hil sim` do
+        out["udp_lockstep_roundtrips_per_s_polling"] = _udp_roundtrips(spin_s=0.002)
         out["rig_lockstep_steps_per_s"] = _rig_steps()
     # context: these machines are shared; figures drop when other jobs hold the cores
     out["load_average_1m"] = round(os.getloadavg()[0], 2)

@@ -121,3 +121,20 @@ def test_context_manager_closes():
     with open_link("inproc") as lk:
         assert not lk.closed
     assert lk.closed
+
+
+def test_tlog_frame_splitter_cuts_streams_into_frames():
+    """The .tlog gets one record per frame whatever the transport delivered at once."""
+    from firmware_iface.frames import SensorFrame, StatusFlags
+    from firmware_iface.mavlink.codec import MavlinkCodec
+    from trms_hil.links.mavlink import FrameSplitter
+
+    codec = MavlinkCodec(1, 1)
+    frames = [
+        codec.encode_sensor(SensorFrame(k, k * 10_000, 0.1, 0.2, 0.0, 0.0, 1.0, 2.0, StatusFlags.NONE))
+        for k in range(3)
+    ]
+    stream = b"\x00junk" + b"".join(frames)
+    sp = FrameSplitter()
+    got = sp.feed(stream[:20]) + sp.feed(stream[20:50]) + sp.feed(stream[50:])
+    assert got == frames

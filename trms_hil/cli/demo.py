@@ -54,7 +54,7 @@ def run(args: argparse.Namespace) -> int:
     from trms_hil.links.base import open_link
     from trms_hil.metrics import compute_metrics
     from trms_hil.runtime.service import LoopSection, load_service_config
-    from trms_hil.runtime.session import DEFAULT_CONTROLLER, run_session
+    from trms_hil.runtime.session import DEFAULT_CONTROLLER, choose_viewer, run_session
     from trms_hil.telemetry.archive import read_run
 
     wall0 = time.perf_counter()
@@ -67,14 +67,10 @@ def run(args: argparse.Namespace) -> int:
                          lockstep_timeout_s=cfg.loop.lockstep_timeout_s,
                          # the CAN demo's rig is a thread here: no spinning against the GIL
                          lockstep_spin_s=0.0 if args.link == "can" else cfg.loop.lockstep_spin_s),
-        telemetry=dataclasses.replace(cfg.telemetry, rerun=not args.no_rerun),
+        telemetry=dataclasses.replace(cfg.telemetry, rerun=cfg.telemetry.rerun and not args.no_rerun),
         saturation_v=scenario.actuators.saturation_v,
     )  # fmt: skip
-    viewer = None
-    if args.viewer:
-        from trms_hil.telemetry.rerun_sink import parse_viewer
-
-        viewer = parse_viewer(args.viewer)
+    viewer = choose_viewer(args.viewer, cfg.telemetry.viewer)
     controller = Path(args.controller) if args.controller else DEFAULT_CONTROLLER
     run_dir = Path(args.out) if args.out else Path("runs") / time.strftime("demo-%Y%m%d-%H%M%S")
     rig_proc: subprocess.Popen[str] | None = None

@@ -40,17 +40,13 @@ def run(args: argparse.Namespace) -> int:
     from sim.scenario import load_scenario
     from trms_hil.links.base import open_link
     from trms_hil.runtime.service import load_service_config
-    from trms_hil.runtime.session import run_session
+    from trms_hil.runtime.session import choose_viewer, run_session
 
     cfg = load_service_config(args.config)
     if args.lockstep:
         cfg = dataclasses.replace(cfg, loop=dataclasses.replace(cfg.loop, pacing="lockstep"))
     scenario = load_scenario(args.scenario)
-    viewer = None
-    if args.viewer:
-        from trms_hil.telemetry.rerun_sink import parse_viewer
-
-        viewer = parse_viewer(args.viewer)
+    viewer = choose_viewer(args.viewer, cfg.telemetry.viewer)
     run_dir = Path(args.out) if args.out else Path("runs") / time.strftime("serve-%Y%m%d-%H%M%S")
     options = {}
     if args.link.startswith("mavlink:") and cfg.link.signing_key:

@@ -23,6 +23,40 @@ DEFAULT_SYSTEM_ID = 200
 DEFAULT_RIG_SYSTEM_ID = 1
 
 
+class FrameSplitter:
+    """Cut a byte stream into whole MAVLink frames by their headers (for the .tlog only:
+    frames are logged as received; decoding and validation are the codec's job).
+
+    Bytes before a start marker are skipped; an incomplete frame waits for the next chunk.
+    """
+
+    def __init__(self) -> None:
+        self._buf = b""
+
+    def feed(self, chunk: bytes) -> list[bytes]:
+        buf = self._buf + bytes(chunk)
+        out: list[bytes] = []
+        i = 0
+        n = len(buf)
+        while i < n:
+            stx = buf[i]
+            if stx not in (0xFD, 0xFE):
+                i += 1
+                continue
+            if i + 3 > n:
+                break
+            if stx == 0xFD:
+                total = 12 + buf[i + 1] + (13 if buf[i + 2] & 0x01 else 0)
+            else:
+                total = 8 + buf[i + 1]
+            if i + total > n:
+                break
+            out.append(buf[i : i + total])
+            i += total
+        self._buf = buf[i:][-280:]  # never more than one frame's worth is kept
+        return out
+
+
 class MavlinkLink(Link):
     """MAVLink 2 link to a rig.
 
@@ -69,6 +103,14 @@ class MavlinkLink(Link):
 
             # the file I/O runs on its own thread; the loop only appends to a queue
             self._tlog = BackgroundWriter(TlogWriter(tlog))
+        self._rx_split = FrameSplitter()
+
+    def _log_rx(self, data: bytes) -> None:
+        """One .tlog record per received MAVLink frame (a datagram or a stream chunk may
+        carry several frames, or part of one)."""
+        t = time.time()
+        for raw in self._rx_split.feed(data):
+            self._tlog.write(raw, t_unix_s=t)
 
     def _send_frame(self, frame: Frame) -> None:
         data = self.codec.encode(frame)
@@ -83,7 +125,7 @@ class MavlinkLink(Link):
         data = self.endpoint.recv(timeout_s)
         while data:
             if self._tlog is not None:
-                self._tlog.write(data, t_unix_s=time.time())
+                self._log_rx(data)
             out.extend(decode(data))
             data = self.endpoint.recv(0.0)
         return out

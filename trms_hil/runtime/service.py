@@ -142,6 +142,12 @@ def parse_service_config(data: dict[str, Any], where: str = "config") -> Service
         raise ConfigError(f"{where}.gcs.system_id: must be in 1..254, got {gcs.system_id}")
     link = _section(LinkSection, data.get("link"), f"{where}.link")
     tel = _section(TelemetrySection, data.get("telemetry"), f"{where}.telemetry")
+    from trms_hil.telemetry.rerun_sink import parse_viewer
+
+    try:
+        parse_viewer(tel.viewer)
+    except ConfigError as exc:
+        raise ConfigError(f"{where}.telemetry.viewer: {exc}") from None
     act = data.get("actuators") or {}
     if not isinstance(act, dict) or set(act) - {"saturation_v"}:
         raise ConfigError(f"{where}.actuators: only saturation_v is allowed")

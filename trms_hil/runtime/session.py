@@ -14,7 +14,7 @@ from typing import Any
 
 from sim.model import TRMSParams
 from sim.scenario import Scenario
-from trms_hil.control.artifact import load_artifact
+from trms_hil.control.artifact import artifact_to_dict, load_artifact
 from trms_hil.control.controller import Controller
 from trms_hil.links.base import Link
 from trms_hil.runtime.loop import LoopConfig, ServiceLoop
@@ -28,6 +28,14 @@ def build_controller(path: str | Path, config: ServiceConfig) -> tuple[Controlle
     """Load and validate an artifact for the loop period; build the runtime controller."""
     art = load_artifact(path, expected_Ts=config.period_s)
     return Controller(art, TRMSParams(), saturation_v=config.saturation_v), art
+
+
+def choose_viewer(words: list[str] | None, configured: str) -> Any:
+    """The live Rerun viewer: the ``--viewer`` words, else ``[telemetry] viewer``
+    ("none": no viewer)."""
+    from trms_hil.telemetry.rerun_sink import parse_viewer
+
+    return parse_viewer(words if words else configured)
 
 
 def scaled_reference(
@@ -64,7 +72,7 @@ def run_session(
     meta = run_metadata(
         config=_jsonable(asdict(config)),
         scenario=_jsonable(asdict(scenario)),
-        controller={"path": str(controller_path), "kind": art.kind, "gamma": art.gamma},
+        controller={"path": str(controller_path), "artifact": artifact_to_dict(art)},
         seed=scenario.seed,
         link=link.url,
         extra=metadata_extra,

@@ -261,8 +261,8 @@ LOOP_SCHEMA = TelemetrySchema(
         _f("u2_cmd_v", "V", "tail rotor command before saturation"),
         _f("u1_v", "V", "main rotor command after saturation (what was sent)"),
         _f("u2_v", "V", "tail rotor command after saturation (what was sent)"),
-        _f("ndi_v1", "V", "NDI/decoupling output, main channel"),
-        _f("ndi_v2", "V", "NDI/decoupling output, tail channel"),
+        _f("ndi_v1", "V", "controller output v1: the NDI/decoupling input (u1_cmd_v is its output)"),
+        _f("ndi_v2", "V", "controller output v2: the NDI/decoupling input (u2_cmd_v is its output)"),
         _f("period_s", "s", "measured cycle-to-cycle period"),
         _f("compute_s", "s", "decode-to-encode compute time"),
         _f(

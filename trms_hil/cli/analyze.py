@@ -37,8 +37,8 @@ def run(args: argparse.Namespace) -> int:
     for m in res["margins"]:
         gm, pm = m["gain_margin_db"], m["phase_margin_deg"]
         print(
-            f"  {m['channel']:>9}: GM {'inf' if gm is None else f'{gm:.1f}'} dB, "
-            f"PM {'inf' if pm is None else f'{pm:.1f}'} deg, disk alpha {m['disk_alpha']:.3f} "
+            f"  {m['channel']:>9}: GM {'n/a' if gm is None else f'{gm:.1f}'} dB, "
+            f"PM {'n/a' if pm is None else f'{pm:.1f}'} deg, disk alpha {m['disk_alpha']:.3f} "
             f"(±{m['disk_gain_margin_db']:.1f} dB, ±{m['disk_phase_margin_deg']:.1f} deg)"
         )
     ls = res["linear_step"]

@@ -15,7 +15,7 @@ Format (schema 1), keys in this order::
     structure     "ndi" | "linear"
     u0            [u1, u2] trim voltage added for the "linear" structure (default [0, 0])
     antiwindup    {"method": "observer", "L": [[...]] | null, "q": 1.0, "r": 1.0}
-                  or {"method": "none"}; L null = computed at load (Riccati, see
+                  or {"method": "none"}; L null = computed when the runtime Controller is built (Riccati, see
                   trms_hil.control.statespace.antiwindup_gain)
     pid           optional, kind "pid": {"pitch": {kp, ki, kd, tf_s, tt_s,
                   setpoint_weight}, "yaw": {...}}; the runtime then runs the PID law (with
@@ -93,7 +93,8 @@ class AntiWindupSpec:
     """Anti-windup of the state-space controller.
 
     ``method`` "observer": ``x+ = (A-LC)x + (B-LD)e + L u_real`` with ``L`` given, or
-    computed at load from the Riccati equation with weights ``q``, ``r`` when ``L`` is
+    computed when the runtime ``Controller`` is built, from the Riccati equation with
+    weights ``q``, ``r``, when ``L`` is
     None. "none": plain update (the state ignores saturation).
     """
 

@@ -17,7 +17,8 @@ Spec layout::
                   min, max, scale = "log"|"linear", start
     [[inequality]] metric, bound, (name)
     [evaluation]  scenario, perturbed_plants, perturbation, perturbation_seed
-    [search]      method ("de"|"none"), seed, max_evaluations, popsize, target, workers
+    [search]      method ("de" | "local" | "none"), seed, max_evaluations, popsize, step
+                  (local), target, workers
     [optimum]     optional: variable values to design at when method = "none"
 """
 

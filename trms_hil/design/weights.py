@@ -85,7 +85,8 @@ class PerformanceWeight:
 
 @dataclass(frozen=True)
 class ControlWeight:
-    """Control-effort weight, bi-proper: constant or high-pass.
+    """Control-effort weight, bi-proper: constant, high-pass (``hf > lf``) or low-pass
+    (``hf < lf``; the shipped MOI's Wu is nearly flat with lf slightly above hf).
 
     ``Wu(s) = (hf·s + lf·wc) / (s + wc)``: ``lf`` at DC, ``hf`` above ``wc``. With
     ``wc_rad_s = 0`` (or ``lf == hf``) the weight is the constant ``hf``.

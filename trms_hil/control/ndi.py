@@ -318,18 +318,11 @@ class NDI:
         )
 
     # ------------------------------------------------------------ batched form
-    def voltages_batch(
-        self,
-        th: FloatArray,
-        thd: FloatArray,
-        phd: FloatArray,
-        t1: FloatArray,
-        t2: FloatArray,
-        v1: FloatArray,
-        v2: FloatArray,
-        limit: float = math.inf,
-    ) -> tuple[FloatArray, FloatArray]:
-        """:meth:`voltages` on arrays (same equations, numpy), returns ``(u1, u2)``."""
+    def _terms_batch(
+        self, th: FloatArray, thd: FloatArray, phd: FloatArray, t1: FloatArray, t2: FloatArray
+    ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
+        """The state-dependent terms of the inversion on arrays: thrust-map slopes dm1,
+        dm2, gyroscopic factor g, outputs eta1, eta2 and the drift f1 of eta1_dot."""
         p = self.params
         sn, cs = np.sin(th), np.cos(th)
         at1, at2 = np.abs(t1), np.abs(t2)
@@ -346,6 +339,22 @@ class NDI:
         eta1 = m1 * g - p.Mg * sn + hc * s2 * phd * phd
         eta2 = m2 - self.kR * m1
         f1 = m1 * gdot - p.Mg * cs * thd + 2.0 * hc * (c2 * thd * phd * phd + s2 * phd * phdd)
+        return dm1, dm2, g, eta1, eta2, f1
+
+    def voltages_batch(
+        self,
+        th: FloatArray,
+        thd: FloatArray,
+        phd: FloatArray,
+        t1: FloatArray,
+        t2: FloatArray,
+        v1: FloatArray,
+        v2: FloatArray,
+        limit: float = math.inf,
+    ) -> tuple[FloatArray, FloatArray]:
+        """:meth:`voltages` on arrays (same equations, numpy), returns ``(u1, u2)``."""
+        p = self.params
+        dm1, dm2, g, eta1, eta2, f1 = self._terms_batch(th, thd, phd, t1, t2)
         eta1_dot = (p.b1 * p.k1 * v1 - p.T10 * eta1) / p.T11
         eta2_dot = (p.b2 * p.k2 * v2 - p.T20 * eta2) / p.T21
         tau1_dot = (eta1_dot - f1) * _guarded_inverse_array(dm1 * g, self.eps1)
@@ -366,21 +375,7 @@ class NDI:
     ) -> tuple[FloatArray, FloatArray]:
         """:meth:`realized_v` on arrays."""
         p = self.params
-        sn, cs = np.sin(th), np.cos(th)
-        at1, at2 = np.abs(t1), np.abs(t2)
-        m1 = (p.a1 * at1 + p.b1) * t1
-        m2 = (p.a2 * at2 + p.b2) * t2
-        dm1 = 2.0 * p.a1 * at1 + p.b1
-        dm2 = 2.0 * p.a2 * at2 + p.b2
-        g = 1.0 - p.kgy * cs * phd
-        s2 = 2.0 * sn * cs
-        c2 = cs * cs - sn * sn
-        hc = 0.5 * p.c_cf
-        phdd = (m2 - p.B1_phi * phd - self.kR * m1) / p.I2
-        gdot = p.kgy * (sn * thd * phd - cs * phdd)
-        eta1 = m1 * g - p.Mg * sn + hc * s2 * phd * phd
-        eta2 = m2 - self.kR * m1
-        f1 = m1 * gdot - p.Mg * cs * thd + 2.0 * hc * (c2 * thd * phd * phd + s2 * phd * phdd)
+        dm1, dm2, g, eta1, eta2, f1 = self._terms_batch(th, thd, phd, t1, t2)
         tau1_dot = (p.k1 * u1 - p.T10 * t1) / p.T11
         tau2_dot = (p.k2 * u2 - p.T20 * t2) / p.T21
         eta1_dot = dm1 * g * tau1_dot + f1

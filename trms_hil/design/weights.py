@@ -84,7 +84,28 @@ class PerformanceWeight:
 
 
 @dataclass(frozen=True)
-class ControlWeight:
+class _BiproperWeight:
+    """``W(s) = (hf·s + lf·wc) / (s + wc)``: ``lf`` at DC, ``hf`` above ``wc``; the
+    constant ``hf`` when ``wc_rad_s = 0`` or ``lf == hf``. Shared by Wu and Wn."""
+
+    hf: float
+    lf: float
+    wc_rad_s: float
+
+    def __post_init__(self) -> None:
+        _pos("hf", self.hf)
+        _pos("lf", self.lf, allow_zero=True)
+        _pos("wc_rad_s", self.wc_rad_s, allow_zero=True)
+
+    def to_ss(self) -> StateSpace:
+        if self.wc_rad_s == 0.0 or self.lf == self.hf:
+            return StateSpace.gain([[self.hf]])
+        wc = self.wc_rad_s
+        return StateSpace.make([[-wc]], [[1.0]], [[(self.lf - self.hf) * wc]], [[self.hf]])
+
+
+@dataclass(frozen=True)
+class ControlWeight(_BiproperWeight):
     """Control-effort weight, bi-proper: constant, high-pass (``hf > lf``) or low-pass
     (``hf < lf``; the shipped MOI's Wu is nearly flat with lf slightly above hf).
 
@@ -105,20 +126,10 @@ class ControlWeight:
     lf: float = 0.1
     wc_rad_s: float = 0.0
 
-    def __post_init__(self) -> None:
-        _pos("hf", self.hf)
-        _pos("lf", self.lf, allow_zero=True)
-        _pos("wc_rad_s", self.wc_rad_s, allow_zero=True)
-
-    def to_ss(self) -> StateSpace:
-        if self.wc_rad_s == 0.0 or self.lf == self.hf:
-            return StateSpace.gain([[self.hf]])
-        wc = self.wc_rad_s
-        return StateSpace.make([[-wc]], [[1.0]], [[(self.lf - self.hf) * wc]], [[self.hf]])
 
 
 @dataclass(frozen=True)
-class NoiseWeight:
+class NoiseWeight(_BiproperWeight):
     """Sensor-noise shaping filter ``Wn(s) = (hf·s + lf·wc) / (s + wc)`` (high-pass).
 
     A constant Wn caps γ at Wp(0)·Wn(0) (integral action passes DC noise fully), so the
@@ -138,16 +149,6 @@ class NoiseWeight:
     lf: float = 1e-5
     wc_rad_s: float = 10.0
 
-    def __post_init__(self) -> None:
-        _pos("hf", self.hf)
-        _pos("lf", self.lf, allow_zero=True)
-        _pos("wc_rad_s", self.wc_rad_s, allow_zero=True)
-
-    def to_ss(self) -> StateSpace:
-        if self.wc_rad_s == 0.0 or self.lf == self.hf:
-            return StateSpace.gain([[self.hf]])
-        wc = self.wc_rad_s
-        return StateSpace.make([[-wc]], [[1.0]], [[(self.lf - self.hf) * wc]], [[self.hf]])
 
 
 @dataclass(frozen=True)

@@ -182,6 +182,10 @@ def test_failsafe_on_a_scheduled_sensor_dropout_realtime(tmp_path, servo_artifac
     timeout_periods = 20
     cfg = tmp_path / "service.toml"
     cfg.write_text(f"[safety]\nsensor_timeout_periods = {timeout_periods}\n")
+    # and the rig's own command timeout at 0.5 s: its 100 ms default would cut the motors
+    # at the first descheduling of either process on this VM, before the drop-out
+    rig_cfg = tmp_path / "rig.toml"
+    rig_cfg.write_text("[rig]\ncommand_timeout_s = 0.5\n")
     sc = tmp_path / "drop.toml"
     sc.write_text(
         "[scenario]\nname='drop'\nduration_s=4.0\nrate_hz=100.0\n"
@@ -191,7 +195,8 @@ def test_failsafe_on_a_scheduled_sensor_dropout_realtime(tmp_path, servo_artifac
     out = tmp_path / "run"
     proc = subprocess.run(
         [*CLI, "demo", "--realtime", "--controller", str(servo_artifact), "--scenario", str(sc),
-         "--config", str(cfg), "--no-rerun", "--out", str(out), "--json"],
+         "--config", str(cfg), "--rig-config", str(rig_cfg), "--no-rerun", "--out", str(out),
+         "--json"],
         capture_output=True, text=True, timeout=60,
     )  # fmt: skip
     assert proc.returncode == 1, proc.stderr[-2000:]  # the demo reports the failsafe
@@ -213,10 +218,15 @@ def test_failsafe_on_a_scheduled_sensor_dropout_realtime(tmp_path, servo_artifac
     assert resumed.size > 0
     t_resume = run["t_s"][i + resumed[0] + 1]
     assert abs((t_resume - t_last) - 0.5) < 0.15, why
-    # FAILSAFE (and 0 V) in the cycle that reaches the deadline: exactly timeout_periods
-    # cycles without a new frame after the last one, i.e. within one period of it
-    assert i - new[-1] == timeout_periods, why
-    assert run["t_s"][i] - t_last <= (timeout_periods + 1) * period + 0.05
+    # FAILSAFE (and 0 V) in the first cycle at or past the deadline t_last + timeout:
+    # at most timeout_periods cycles later (fewer if the pacer skipped deadlines), and
+    # within one period after the deadline, plus only what that cycle itself was late
+    # (its measured period beyond nominal: the VM descheduling the process)
+    t_fs = run["t_s"][i]
+    late = max(0.0, run["period_s"][i] - period)
+    assert 1 <= i - new[-1] <= timeout_periods, why
+    assert timeout_periods * period - 1e-6 <= t_fs - t_last, why
+    assert t_fs - t_last <= (timeout_periods + 1) * period + late + 0.002, (why, late)
     assert run["failsafe_reason"][i] == 1  # SENSOR_TIMEOUT
     assert any("FAILSAFE" in e.text for e in run.events)
 

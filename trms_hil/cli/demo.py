@@ -28,6 +28,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenario", default="default", metavar="NAME|FILE")
     parser.add_argument("--controller", metavar="FILE", help="artifact (default: shipped MOI)")
     parser.add_argument("--config", metavar="FILE", help="service config TOML")
+    parser.add_argument("--rig-config", metavar="FILE",
+                        help="virtual rig config TOML ([rig], [faults]; see trms-hil sim)")
     parser.add_argument("--realtime", action="store_true", help="run at wall-clock speed")
     # the same words as trms_hil.telemetry.session.add_viewer_argument (not imported here:
     # it pulls in numpy and pyarrow, and every command's arguments are built at start-up)
@@ -40,10 +42,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="print one JSON object")
 
 
-def _rig_cmd(link: str, scenario: str, realtime: bool) -> list[str]:
-    return [sys.executable, "-m", "trms_hil", "sim", "--link", link, "--scenario", scenario,
-            "--realtime" if realtime else "--lockstep", "--exit-with-parent", str(os.getpid()),
-            "--json"]  # fmt: skip
+def _rig_cmd(link: str, scenario: str, realtime: bool, rig_config: str | None) -> list[str]:
+    cmd = [sys.executable, "-m", "trms_hil", "sim", "--link", link, "--scenario", scenario,
+           "--realtime" if realtime else "--lockstep", "--exit-with-parent", str(os.getpid()),
+           "--json"]  # fmt: skip
+    return cmd + (["--config", rig_config] if rig_config else [])
 
 
 def run(args: argparse.Namespace) -> int:
@@ -79,13 +82,19 @@ def run(args: argparse.Namespace) -> int:
     if args.link == "inproc":
         if args.realtime:
             raise TrmsError("--link inproc runs in lockstep only")
-        link = open_link("inproc", scenario=scenario)
+        rig_opts = {}
+        if args.rig_config:
+            from sim.rig import load_rig_config
+
+            rig_opts["rig_config"] = load_rig_config(args.rig_config).replace(pacing="lockstep")
+        link = open_link("inproc", scenario=scenario, **rig_opts)
     elif args.link == "mavlink":
         opts = {"tlog": str(run_dir / "traffic.tlog")} if cfg.link.raw_log else {}
         link = open_link("mavlink:udpin:127.0.0.1:0", **opts)
         port = link.endpoint.local_address[1]  # type: ignore[attr-defined]
         rig_proc = subprocess.Popen(
-            _rig_cmd(f"mavlink:udpout:127.0.0.1:{port}", args.scenario, args.realtime),
+            _rig_cmd(f"mavlink:udpout:127.0.0.1:{port}", args.scenario, args.realtime,
+                     args.rig_config),
             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
         )  # fmt: skip
     else:
@@ -94,7 +103,10 @@ def run(args: argparse.Namespace) -> int:
         channel = f"trms-demo-{os.getpid()}"
         opts = {"candump": str(run_dir / "traffic.log")} if cfg.link.raw_log else {}
         link = open_link(f"can:virtual:{channel}", **opts)
-        rcfg = RigConfig(pacing=pacing)
+        from sim.rig import load_rig_config
+
+        base = load_rig_config(args.rig_config) if args.rig_config else RigConfig()
+        rcfg = base.replace(pacing=pacing)
         wire = open_rig_wire(f"can:virtual:{channel}", rcfg)
         rig_runner = RigRunner(RigCore(scenario, rcfg, lockstep=not args.realtime), wire)
         rig_thread = threading.Thread(target=rig_runner.run, name="virtual-rig", daemon=True)

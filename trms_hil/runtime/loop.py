@@ -135,6 +135,7 @@ class ServiceLoop:
         self._new_sensor = False
         self._gap_periods = 0
         self._periods_without_sensor = 0
+        self._t_fresh = 0.0
         self._fresh_streak = 0
         self._link_errors = 0
         self._seq = 0
@@ -225,9 +226,13 @@ class ServiceLoop:
             self._periods_without_sensor = self._gap_periods
             self._fresh_streak = self._fresh_streak + 1 if self._gap_periods == 0 else 0
             self._gap_periods = 0
+            self._t_fresh = t_rel
         else:
             self._fresh_streak = 0
-            self._periods_without_sensor += 1
+            # periods elapsed since the last fresh frame, by the clock: a late cycle (the
+            # pacer skipped deadlines) must not stretch the timeout
+            elapsed = int((t_rel - self._t_fresh) / cfg.period_s + 1e-6)
+            self._periods_without_sensor = max(self._periods_without_sensor + 1, elapsed)
             self.counters.missed_periods += 1
         self._new_sensor = False
 

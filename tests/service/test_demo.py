@@ -225,7 +225,9 @@ def test_failsafe_on_a_scheduled_sensor_dropout_realtime(tmp_path, servo_artifac
     t_fs = run["t_s"][i]
     late = max(0.0, run["period_s"][i] - period)
     assert 1 <= i - new[-1] <= timeout_periods, why
-    assert timeout_periods * period - 1e-6 <= t_fs - t_last, why
+    # not early either (cycle start times jitter by a fraction of a period around the
+    # deadlines, so 20 cycles can span 19.98 periods)
+    assert (timeout_periods - 0.5) * period <= t_fs - t_last, why
     assert t_fs - t_last <= (timeout_periods + 1) * period + late + 0.002, (why, late)
     assert run["failsafe_reason"][i] == 1  # SENSOR_TIMEOUT
     assert any("FAILSAFE" in e.text for e in run.events)

@@ -195,3 +195,19 @@ def test_link_error_trips_failsafe(servo_artifact):
     f = step(loop, link, 0.5)
     assert loop.sm.reason == FailsafeReason.LINK_ERROR
     assert (f.u1_v, f.u2_v) == (0.0, 0.0)
+
+
+def test_a_rig_clock_gap_does_not_shorten_the_next_timeout(servo_artifact):
+    """Real time: a frame after a rig overrun (its clock jumped 2 samples) is fresh; the
+    count of periods without a frame starts again from it."""
+    loop, link, _ = make_loop(servo_artifact)
+    t = run_until_running(loop, link)
+    last = loop.last_sensor
+    jump = dataclasses.replace(last, seq=last.seq + 1, rig_time_us=last.rig_time_us + 30_000)
+    step(loop, link, t, frames=[jump])  # 2 samples missing < 3-period timeout
+    assert loop.state == State.RUNNING
+    step(loop, link, t + 0.01, frames=[])
+    step(loop, link, t + 0.02, frames=[])
+    assert loop.state == State.RUNNING  # 2 periods since the fresh frame, not 2 + 2
+    step(loop, link, t + 0.03, frames=[])
+    assert loop.sm.reason == FailsafeReason.SENSOR_TIMEOUT

@@ -136,6 +136,7 @@ class ServiceLoop:
         self._gap_periods = 0
         self._periods_without_sensor = 0
         self._t_fresh = 0.0
+        self._cycles_since_fresh = 0
         self._fresh_streak = 0
         self._link_errors = 0
         self._seq = 0
@@ -222,17 +223,21 @@ class ServiceLoop:
         meas = self.last_sensor
         status = 0 if meas is None else int(meas.status)
         if self._new_sensor:
-            # a rig-time jump counts as the periods it skipped (lockstep drop-outs)
+            # In the arrival cycle, a jump of the rig's clock counts as the periods it
+            # skipped (lockstep drop-outs: the loop did not cycle meanwhile); from the
+            # next cycle on the sample is fresh and the count starts again.
             self._periods_without_sensor = self._gap_periods
             self._fresh_streak = self._fresh_streak + 1 if self._gap_periods == 0 else 0
             self._gap_periods = 0
             self._t_fresh = t_rel
+            self._cycles_since_fresh = 0
         else:
             self._fresh_streak = 0
-            # periods elapsed since the last fresh frame, by the clock: a late cycle (the
+            self._cycles_since_fresh += 1
+            # periods since the last fresh frame, by the clock as well: a late cycle (the
             # pacer skipped deadlines) must not stretch the timeout
             elapsed = int((t_rel - self._t_fresh) / cfg.period_s + 1e-6)
-            self._periods_without_sensor = max(self._periods_without_sensor + 1, elapsed)
+            self._periods_without_sensor = max(self._cycles_since_fresh, elapsed)
             self.counters.missed_periods += 1
         self._new_sensor = False
 

@@ -310,3 +310,18 @@ def test_demo_with_the_shipped_moi_controller_meets_its_spec(tmp_path):
     assert metrics["pitch"]["settling_time_s"] <= 2.0
     assert metrics["yaw"]["settling_time_s"] <= 2.5
     assert metrics["pitch"]["overshoot_pct"] <= 2.0 and metrics["yaw"]["overshoot_pct"] <= 2.0
+
+
+def test_serve_without_a_rig_exits_3_with_one_line(tmp_path, servo_artifact):
+    cfg = tmp_path / "service.toml"
+    cfg.write_text("[loop]\nstartup_timeout_s = 0.5\n")
+    proc = subprocess.run(
+        [*CLI, "serve", "--link", "mavlink:udpin:127.0.0.1:0", "--controller",
+         str(servo_artifact), "--config", str(cfg), "--gcs", "", "--out", str(tmp_path / "run")],
+        capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert proc.returncode == 3
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "no sensor frame from the rig" in lines[0]
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert summary["exit_reason"].startswith("link error")

@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from firmware_iface.frames import ArmCommand, Heartbeat, SensorFrame, StatusFlags
-from trms_hil.core.errors import ConfigError
+from trms_hil.core.errors import ConfigError, LinkError
 from trms_hil.links.base import Link
 from trms_hil.runtime.loop import ServiceLoop
 from trms_hil.runtime.pacing import LockstepPacer, RealTimePacer
@@ -33,12 +33,15 @@ class LoopSection:
     """``[loop]``: rate_hz (Hz, 1..1000, default 100), pacing ("realtime" | "lockstep"),
     lockstep_timeout_s (s, wall time to wait for the rig's answer, default 1.0),
     lockstep_spin_s (s, poll without blocking this long before sleeping, default 0.002;
-    0 when the rig is a thread of this process, where spinning only fights for the GIL)."""
+    0 when the rig is a thread of this process, where spinning only fights for the GIL),
+    startup_timeout_s (s, real time: how long to wait for the rig's first sensor frame,
+    which starts the loop's clock; default 30)."""
 
     rate_hz: float = 100.0
     pacing: str = "realtime"
     lockstep_timeout_s: float = 1.0
     lockstep_spin_s: float = 0.002
+    startup_timeout_s: float = 30.0
 
 
 @dataclass(frozen=True)
@@ -129,6 +132,8 @@ def parse_service_config(data: dict[str, Any], where: str = "config") -> Service
         raise ConfigError(f"{where}.loop.pacing: must be realtime or lockstep, got {loop.pacing!r}")
     if not loop.lockstep_timeout_s > 0:
         raise ConfigError(f"{where}.loop.lockstep_timeout_s: must be > 0")
+    if not loop.startup_timeout_s > 0:
+        raise ConfigError(f"{where}.loop.startup_timeout_s: must be > 0")
     if not 0 <= loop.lockstep_spin_s <= 0.1:
         raise ConfigError(f"{where}.loop.lockstep_spin_s: must be in [0, 0.1] s")
     safety = _section(SafetyLimits, data.get("safety"), f"{where}.safety")
@@ -258,8 +263,21 @@ def run_service(
     t_sim = 0.0
     exit_reason = "duration reached"
     silent_since: float | None = None
+    error: LinkError | None = None
     perf = time.perf_counter
     try:
+        if not lockstep:
+            # The loop's clock starts with the rig's sensor stream, so that time 0 (and the
+            # scenario's references and duration) line up with the rig's own clock.
+            first = _wait_for_sensor(link, config.loop.startup_timeout_s, flag.event, gcs)
+            if first is None:
+                if flag.event.is_set():
+                    raise _Stopped
+                raise LinkError(
+                    f"{link.url}: no sensor frame from the rig within "
+                    f"{config.loop.startup_timeout_s:g} s"
+                )
+            loop.ingest(first)
         t0 = pacer.start()
         loop.start(0.0)
         # Lockstep: the rig sends its first sample unprompted and answers every actuator
@@ -297,6 +315,11 @@ def run_service(
                 break
         else:
             exit_reason = flag.reason or "stopped"
+    except _Stopped:
+        exit_reason = flag.reason or "stopped"
+    except LinkError as exc:
+        error = exc
+        exit_reason = f"link error: {exc}"
     finally:
         # safe command and disarm, whatever happened
         try:
@@ -337,6 +360,8 @@ def run_service(
     )
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "summary.json").write_text(json.dumps(summary.to_json(), indent=2) + "\n")
+    if error is not None:
+        raise error
     return summary
 
 
@@ -344,6 +369,28 @@ def run_service(
 #: answer usually comes within ~100 µs; sleeping lets the core drop into an idle state
 #: whose wake-up costs more than the answer (measured: 9,000 vs 26,000 round trips/s).
 LOCKSTEP_SPIN_S = 0.002
+
+
+class _Stopped(Exception):
+    """Stopped (signal) before the rig was heard."""
+
+
+def _wait_for_sensor(
+    link: Link, timeout_s: float, stop: threading.Event, gcs: Any = None
+) -> list[Any] | None:
+    """Real time: wait for the rig's first sensor frame; returns everything received.
+    The ground station keeps being served meanwhile (heartbeats, parameters)."""
+    t_start = time.perf_counter()
+    deadline = t_start + timeout_s
+    got: list[Any] = []
+    while not stop.is_set() and time.perf_counter() < deadline:
+        if gcs is not None:
+            gcs.poll(time.perf_counter() - t_start)
+        frames = link.recv(0.05)
+        got.extend(frames)
+        if any(isinstance(f, SensorFrame) for f in frames):
+            return got
+    return None
 
 
 def _lockstep_read(link: Link, timeout_s: float, spin_s: float = LOCKSTEP_SPIN_S) -> list[Any] | None:

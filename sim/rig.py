@@ -763,6 +763,8 @@ class RigRunner:
             spinning = wall - last_sent < self.spin_s
             frames = self.wire.poll(0.0 if spinning else min(cfg.resend_s, cfg.heartbeat_period_s))
             if not frames:
+                if spinning:
+                    os.sched_yield()  # let the host run if it shares this core
                 continue
             wall = self.clock()
             last_heard = wall

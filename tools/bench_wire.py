@@ -29,7 +29,7 @@ from collections.abc import Callable
 from typing import Any
 
 HOST_SCRIPT = r"""
-import sys, time
+import os, sys, time
 from firmware_iface.frames import ActuatorFrame, ModeFlags, SensorFrame
 from firmware_iface.mavlink.codec import MavlinkCodec
 from firmware_iface.transport import UdpInEndpoint
@@ -44,6 +44,7 @@ while True:
     data = ep.recv(0.0 if spinning else 2.0)
     if not data:
         if spinning:
+            os.sched_yield()
             continue
         break
     last = time.perf_counter()
@@ -114,6 +115,7 @@ def _udp_roundtrips(n: int = 20_000, batches: int = 5, spin_s: float = 0.0) -> f
                 spinning = time.perf_counter() - t_sent < spin_s
                 data = ep.recv(0.0 if spinning else 2.0)
                 if not data and spinning:
+                    os.sched_yield()
                     continue
                 if not data:
                     raise RuntimeError("host process went silent")

@@ -10,6 +10,7 @@ from __future__ import annotations
 import gc
 import json
 import math
+import os
 import signal
 import threading
 import time
@@ -406,7 +407,10 @@ def _lockstep_read(link: Link, timeout_s: float, spin_s: float = LOCKSTEP_SPIN_S
         remaining = deadline - now
         if remaining <= 0:
             return got or None
-        frames = link.recv(0.0 if now < spin_until else remaining)
+        spinning = now < spin_until
+        frames = link.recv(0.0 if spinning else remaining)
+        if spinning and not frames:
+            os.sched_yield()  # let the rig run if it shares this core
         got.extend(frames)
         for f in frames:
             if isinstance(f, SensorFrame):

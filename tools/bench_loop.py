@@ -85,8 +85,11 @@ def run() -> dict:
         # 1 kHz: a 3 ms sensor timeout would end the run at the machine's first stall; keep
         # it running and count overruns instead
         cfg.write_text("[safety]\nsensor_timeout_periods = 1000\n")
+        rig_cfg = tmp / "rt1k_rig.toml"  # likewise the rig's 100 ms command timeout
+        rig_cfg.write_text("[rig]\ncommand_timeout_s = 1.0\n")
         _demo("mavlink", ctrl1k, tmp / "rt1k",
-              ["--realtime", "--scenario", str(sc), "--config", str(cfg)])  # fmt: skip
+              ["--realtime", "--scenario", str(sc), "--config", str(cfg),
+               "--rig-config", str(rig_cfg)])  # fmt: skip
         summary = json.loads((tmp / "rt1k" / "summary.json").read_text())
         run = read_run(tmp / "rt1k")
         period = run["period_s"][np.isfinite(run["period_s"])]

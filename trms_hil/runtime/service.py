@@ -15,7 +15,6 @@ import signal
 import threading
 import time
 import tomllib
-from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -25,7 +24,7 @@ from trms_hil.core.errors import ConfigError, LinkError
 from trms_hil.links.base import Link
 from trms_hil.runtime.loop import ServiceLoop
 from trms_hil.runtime.pacing import LockstepPacer, RealTimePacer
-from trms_hil.runtime.state import SafetyLimits, State
+from trms_hil.runtime.state import SafetyLimits
 
 
 # ------------------------------------------------------------------ configuration
@@ -222,7 +221,6 @@ def run_service(
     gcs: Any = None,
     stop: threading.Event | None = None,
     install_signals: bool = True,
-    on_cycle: Callable[[ServiceLoop], None] | None = None,
 ) -> RunSummary:
     """Run the loop on ``link`` until done; see the module docstring.
 
@@ -309,8 +307,6 @@ def run_service(
             loop.cycle(now_s, t_read)
             if gcs is not None:
                 gcs.poll(now_s)
-            if on_cycle is not None:
-                on_cycle(loop)
             t_sim = now_s
             if duration_s is not None and now_s >= duration_s - 1e-9:
                 break
@@ -417,11 +413,3 @@ def _lockstep_read(link: Link, timeout_s: float, spin_s: float = LOCKSTEP_SPIN_S
                 return got
             if isinstance(f, Heartbeat) and f.status & StatusFlags.SENSOR_DROPOUT:
                 return got
-
-
-def summary_state_ok(summary: RunSummary) -> bool:
-    """True if the run ended without a failsafe."""
-    return summary.failsafe_reason == "NONE" and summary.final_state in (
-        State.RUNNING.name,
-        State.DISARMED.name,
-    )

@@ -32,7 +32,6 @@ import dataclasses
 import hashlib
 import json
 import math
-import tomllib
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -42,6 +41,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from sim.errors import ConfigError
+from sim.tomlfile import read_toml
 
 __all__ = [
     "BatchPlant",
@@ -203,10 +203,7 @@ def load_params(path: str | Path) -> TRMSParams:
     one-line message naming the field.
     """
     path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path}: not valid TOML: {exc}") from None
+    data = read_toml(path, "parameter file")
     table = data.get("params")
     if not isinstance(table, dict):
         raise ConfigError(f"{path}: missing table [params]")

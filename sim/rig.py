@@ -28,7 +28,6 @@ from __future__ import annotations
 import math
 import os
 import time
-import tomllib
 from collections.abc import Callable
 from dataclasses import dataclass, field, fields
 from pathlib import Path
@@ -59,6 +58,7 @@ from sim.faults import ActuatorModel, WireFaults, WireFaultSpec
 from sim.model import Plant, TRMSParams
 from sim.scenario import Scenario
 from sim.sensors import SensorModel
+from sim.tomlfile import read_toml
 
 PACINGS = ("lockstep", "realtime")
 
@@ -213,13 +213,7 @@ def load_rig_config(path: str | os.PathLike[str]) -> RigConfig:
         Unreadable file, TOML syntax error or invalid content.
     """
     p = Path(path)
-    try:
-        data = tomllib.loads(p.read_text(encoding="utf-8"))
-    except OSError as exc:
-        raise ConfigError(f"{p}: cannot read ({exc.strerror})") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{p}: TOML syntax error: {exc}") from None
-    return parse_rig_config(data, str(p), p.parent)
+    return parse_rig_config(read_toml(p, "rig config"), str(p), p.parent)
 
 
 # ---------------------------------------------------------------------- the core

@@ -12,7 +12,6 @@ from __future__ import annotations
 import bisect
 import itertools
 import math
-import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -22,6 +21,7 @@ import numpy as np
 
 from sim.errors import ConfigError
 from sim.model import VARIANTS, TRMSParams
+from sim.tomlfile import read_toml
 
 __all__ = [
     "ActuatorSpec",
@@ -396,12 +396,4 @@ def load_scenario(name_or_path: str | Path = "default") -> Scenario:
             raise ConfigError(
                 f"unknown scenario {text!r}; shipped: {', '.join(available_scenarios())}"
             )
-    try:
-        raw = path.read_text()
-    except FileNotFoundError:
-        raise ConfigError(f"scenario file not found: {path}") from None
-    try:
-        data = tomllib.loads(raw)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path}: not valid TOML: {exc}") from None
-    return parse_scenario(data, where=str(path))
+    return parse_scenario(read_toml(path, "scenario file"), where=str(path))

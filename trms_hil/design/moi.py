@@ -27,7 +27,6 @@ from __future__ import annotations
 import math
 import sys
 import time
-import tomllib
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -35,6 +34,7 @@ from typing import Any
 
 import numpy as np
 
+from sim.tomlfile import read_toml
 from trms_hil.core.errors import ConfigError
 from trms_hil.design.evaluate import AXES, METRICS, EvalSettings
 from trms_hil.design.pipeline import DesignOptions
@@ -279,14 +279,7 @@ def parse_spec(data: dict[str, Any], source: str = "spec") -> MOISpec:
 
 def load_spec(path: str | Path) -> MOISpec:
     """Read and validate a TOML spec."""
-    p = Path(path)
-    try:
-        data = tomllib.loads(p.read_text())
-    except FileNotFoundError:
-        raise ConfigError(f"{p}: spec not found") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{p}: not valid TOML ({exc})") from None
-    return parse_spec(data, str(p))
+    return parse_spec(read_toml(path, "spec", ConfigError), str(path))
 
 
 # ------------------------------------------------------------------ evaluation

@@ -14,12 +14,12 @@ import os
 import signal
 import threading
 import time
-import tomllib
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
 from firmware_iface.frames import ArmCommand, Heartbeat, SensorFrame, StatusFlags
+from sim.tomlfile import read_toml
 from trms_hil.core.errors import ConfigError, LinkError
 from trms_hil.links.base import Link
 from trms_hil.runtime.loop import ServiceLoop
@@ -167,14 +167,7 @@ def load_service_config(path: str | Path | None) -> ServiceConfig:
     """Read a service TOML file (None: the defaults)."""
     if path is None:
         return ServiceConfig()
-    p = Path(path)
-    try:
-        data = tomllib.loads(p.read_text())
-    except FileNotFoundError:
-        raise ConfigError(f"config file not found: {p}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{p}: not valid TOML: {exc}") from None
-    return parse_service_config(data, str(p))
+    return parse_service_config(read_toml(path, "config file", ConfigError), str(path))
 
 
 # ------------------------------------------------------------------ running

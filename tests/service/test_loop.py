@@ -211,3 +211,18 @@ def test_a_rig_clock_gap_does_not_shorten_the_next_timeout(servo_artifact):
     assert loop.state == State.RUNNING  # 2 periods since the fresh frame, not 2 + 2
     step(loop, link, t + 0.03, frames=[])
     assert loop.sm.reason == FailsafeReason.SENSOR_TIMEOUT
+
+
+def test_config_for_scenario_keeps_the_rest_of_the_configuration():
+    from trms_hil.runtime.service import parse_service_config
+    from trms_hil.runtime.session import config_for_scenario
+
+    cfg = parse_service_config({"loop": {"startup_timeout_s": 5.0, "lockstep_timeout_s": 2.0},
+                                "safety": {"sensor_timeout_periods": 7}})  # fmt: skip
+    sc = load_scenario("default")
+    out = config_for_scenario(cfg, sc, pacing="lockstep", rerun=False, spin=False)
+    assert (out.loop.rate_hz, out.loop.pacing, out.loop.lockstep_spin_s) == (100.0, "lockstep", 0.0)
+    assert (out.loop.startup_timeout_s, out.loop.lockstep_timeout_s) == (5.0, 2.0)
+    assert out.safety.sensor_timeout_periods == 7
+    assert out.telemetry.rerun is False
+    assert out.saturation_v == sc.actuators.saturation_v

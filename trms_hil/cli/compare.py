@@ -32,13 +32,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    import dataclasses
     import subprocess
     import sys
 
     from sim.scenario import load_scenario
     from trms_hil.core.errors import TrmsError
-    from trms_hil.runtime.service import LoopSection, ServiceConfig
+    from trms_hil.runtime.service import ServiceConfig
     from trms_hil.runtime.session import DEFAULT_CONTROLLER
     from trms_hil.telemetry.archive import read_run
     from trms_hil.telemetry.report import write_report
@@ -57,13 +56,9 @@ def run(args: argparse.Namespace) -> int:
         run_dir = out / name
         if args.link == "inproc":
             from trms_hil.links.base import open_link
-            from trms_hil.runtime.session import run_session
+            from trms_hil.runtime.session import config_for_scenario, run_session
 
-            cfg = ServiceConfig(
-                loop=LoopSection(rate_hz=scenario.rate_hz, pacing="lockstep"),
-                saturation_v=scenario.actuators.saturation_v,
-            )
-            cfg = dataclasses.replace(cfg, telemetry=dataclasses.replace(cfg.telemetry, rerun=False))
+            cfg = config_for_scenario(ServiceConfig(), scenario, pacing="lockstep", rerun=False)
             with open_link("inproc", scenario=scenario) as link:
                 summary = run_session(link, controller_path=path, scenario=scenario, config=cfg,
                                       run_dir=run_dir, duration_s=scenario.duration_s,

@@ -50,29 +50,27 @@ def _rig_cmd(link: str, scenario: str, realtime: bool, rig_config: str | None) -
 
 
 def run(args: argparse.Namespace) -> int:
-    import dataclasses
 
     from sim.scenario import load_scenario
     from trms_hil.core.errors import TrmsError
     from trms_hil.links.base import open_link
     from trms_hil.metrics import compute_metrics
-    from trms_hil.runtime.service import LoopSection, load_service_config
-    from trms_hil.runtime.session import DEFAULT_CONTROLLER, choose_viewer, run_session
+    from trms_hil.runtime.service import load_service_config
+    from trms_hil.runtime.session import (
+        DEFAULT_CONTROLLER,
+        choose_viewer,
+        config_for_scenario,
+        run_session,
+    )
     from trms_hil.telemetry.archive import read_run
 
     wall0 = time.perf_counter()
     scenario = load_scenario(args.scenario)
     cfg = load_service_config(args.config)
     pacing = "realtime" if args.realtime else "lockstep"
-    cfg = dataclasses.replace(
-        cfg,
-        loop=LoopSection(rate_hz=scenario.rate_hz, pacing=pacing,
-                         lockstep_timeout_s=cfg.loop.lockstep_timeout_s,
-                         # the CAN demo's rig is a thread here: no spinning against the GIL
-                         lockstep_spin_s=0.0 if args.link == "can" else cfg.loop.lockstep_spin_s),
-        telemetry=dataclasses.replace(cfg.telemetry, rerun=cfg.telemetry.rerun and not args.no_rerun),
-        saturation_v=scenario.actuators.saturation_v,
-    )  # fmt: skip
+    # the CAN demo's rig is a thread of this process: no spinning against the GIL
+    cfg = config_for_scenario(cfg, scenario, pacing=pacing, rerun=not args.no_rerun,
+                              spin=args.link != "can")  # fmt: skip
     viewer = choose_viewer(args.viewer, cfg.telemetry.viewer)
     controller = Path(args.controller) if args.controller else DEFAULT_CONTROLLER
     run_dir = Path(args.out) if args.out else Path("runs") / time.strftime("demo-%Y%m%d-%H%M%S")

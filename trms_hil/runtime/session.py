@@ -6,6 +6,7 @@ gets only its own configuration section.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from collections.abc import Callable
 from dataclasses import asdict
@@ -28,6 +29,20 @@ def build_controller(path: str | Path, config: ServiceConfig) -> tuple[Controlle
     """Load and validate an artifact for the loop period; build the runtime controller."""
     art = load_artifact(path, expected_Ts=config.period_s)
     return Controller(art, TRMSParams(), saturation_v=config.saturation_v), art
+
+
+def config_for_scenario(
+    config: ServiceConfig, scenario: Scenario, *, pacing: str, rerun: bool = True,
+    spin: bool = True,
+) -> ServiceConfig:
+    """``config`` adapted to run ``scenario`` against the virtual rig: the scenario's rate
+    and saturation, the given pacing, ``.rrd`` only if both ask for it, and no lockstep
+    spinning when the rig is a thread of this process (``spin=False``)."""
+    loop = dataclasses.replace(config.loop, rate_hz=scenario.rate_hz, pacing=pacing,
+                               lockstep_spin_s=config.loop.lockstep_spin_s if spin else 0.0)  # fmt: skip
+    telemetry = dataclasses.replace(config.telemetry, rerun=config.telemetry.rerun and rerun)
+    return dataclasses.replace(config, loop=loop, telemetry=telemetry,
+                               saturation_v=scenario.actuators.saturation_v)  # fmt: skip
 
 
 def choose_viewer(words: list[str] | None, configured: str) -> Any:

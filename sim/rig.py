@@ -303,6 +303,10 @@ class RigCore:
         self.heartbeat_lost = False
         self._was_dropout = False
         self.stats = RigStats()
+        # lockstep harness (see :meth:`first_sample` and :meth:`answer`)
+        self.k = 0
+        self.current: SensorFrame | None = None
+        self.finished = False
 
     # -- state
     @property
@@ -411,6 +415,60 @@ class RigCore:
         self._was_dropout = False
         self.stats.sensor_frames += 1
         return frame
+
+    # -- lockstep harness
+    @property
+    def t_s(self) -> float:
+        """Lockstep rig time: the instant of the current sample, ``k·period_s``."""
+        return self.k * self.period_s
+
+    def _deliver_from(self, k: int) -> SensorFrame | None:
+        """Sample at ``k·T``; while a drop-out withholds the frame, advance by itself.
+
+        Sets :attr:`finished` (and returns None) when the next sample would lie past
+        ``config.duration_s`` (0: no limit).
+        """
+        duration = self.config.duration_s
+        while True:
+            t_s = k * self.period_s
+            if duration and t_s > duration + 1e-9:
+                self.finished = True
+                return None
+            self.k = k
+            frame = self.sample(t_s)
+            if frame is not None:
+                self.current = frame
+                return frame
+            k += 1
+
+    def first_sample(self) -> SensorFrame | None:
+        """Lockstep: the first sensor frame, at rig time 0 (or after a drop-out at 0).
+
+        The plant harness of every single run: the rig process, the inproc link and the
+        offline evaluation all drive a :class:`RigCore` by ``first_sample()`` then
+        ``answer(actuator)`` per control period, so initial condition (rest), sensors,
+        saturation, disturbances and drop-outs are the same everywhere.
+        """
+        self.finished = False
+        return self._deliver_from(0)
+
+    def answer(self, f: ActuatorFrame) -> SensorFrame | None:
+        """Lockstep: apply ``f`` at the current sample time and return the next sample.
+
+        ``f`` must echo the current sample's sequence number; otherwise it is stale
+        (counted in ``stale_actuator_frames``), nothing advances and None is returned (a
+        wire resends :attr:`current`). Otherwise the command is applied at :attr:`t_s`
+        (refused while disarmed, as :meth:`on_actuator` says), the plant advances one
+        period with it held (more while a drop-out withholds samples: the next frame's
+        ``rig_time_us`` jumps) and the new current sample is returned; None with
+        :attr:`finished` set when it would lie past ``config.duration_s``.
+        """
+        cur = self.current
+        if cur is None or self.finished or f.sensor_seq_echo != cur.seq:
+            self.stats.stale_actuator_frames += 1
+            return None
+        self.on_actuator(f, self.t_s)
+        return self._deliver_from(self.k + 1)
 
     # -- commands
     def on_actuator(self, f: ActuatorFrame, t_s: float) -> bool:
@@ -726,29 +784,27 @@ class RigRunner:
     def _run_lockstep(self) -> RigSummary:
         core = self.core
         cfg = core.config
-        period = core.period_s
-        duration = cfg.duration_s
         wall = self.clock()
         self._next_hb = wall
         self._last_host_hb = wall
-        t_s = 0.0
-        frame = core.sample(t_s)
+        frame = core.first_sample()
+        if frame is None:  # the whole run lies in a drop-out (or duration 0 < first period)
+            return self._finish("duration", core.t_s)
         last_heard: float | None = None
         started = wall
         last_sent = wall
-        if frame is not None:
-            self.wire.send(frame)
+        self.wire.send(frame)
         while not self._stop:
             wall = self.clock()
             reason = self._housekeeping(wall)
             if reason:
-                return self._finish(reason, t_s)
+                return self._finish(reason, core.t_s)
             if last_heard is None:
                 if wall - started > cfg.startup_timeout_s:
-                    return self._finish("startup_timeout", t_s)
+                    return self._finish("startup_timeout", core.t_s)
             elif wall - last_heard > cfg.idle_timeout_s:
-                return self._finish("idle", t_s)
-            if frame is not None and wall - last_sent > cfg.resend_s:
+                return self._finish("idle", core.t_s)
+            if wall - last_sent > cfg.resend_s:
                 self.wire.send(frame)
                 core.stats.resent_frames += 1
                 last_sent = wall
@@ -764,21 +820,17 @@ class RigRunner:
             last_heard = wall
             for f in frames:
                 if isinstance(f, ActuatorFrame):
-                    if frame is None or f.sensor_seq_echo != frame.seq:
-                        core.stats.stale_actuator_frames += 1
-                        continue
-                    core.on_actuator(f, t_s)
-                    frame = None
-                    while frame is None:
-                        t_s = (round(t_s / period) + 1) * period
-                        if duration and t_s > duration + 1e-9:
-                            return self._finish("duration", t_s - period)
-                        frame = core.sample(t_s)
+                    nxt = core.answer(f)
+                    if nxt is None:
+                        if core.finished:
+                            return self._finish("duration", core.t_s)
+                        continue  # stale: the resend timer repeats the current sample
+                    frame = nxt
                     self.wire.send(frame)
                     last_sent = wall
                 else:
-                    self._handle_common(f, t_s, wall)
-        return self._finish("stopped", t_s)
+                    self._handle_common(f, core.t_s, wall)
+        return self._finish("stopped", core.t_s)
 
     def _run_realtime(self) -> RigSummary:
         core = self.core

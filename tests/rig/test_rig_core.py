@@ -288,3 +288,54 @@ def test_wire_faults_are_seeded_and_counted() -> None:
     assert a.dropped == sum(r is None for r in ra) > 0
     assert a.corrupted == sum(r is not None and r != data for r in ra) > 0
     assert WireFaults(WireFaultSpec()).apply(data) == data
+
+
+# ---------------------------------------------------------------- lockstep harness
+def test_answer_equals_the_sample_and_hold_sequence_by_hand() -> None:
+    """``first_sample`` + ``answer`` is the same plant harness as applying each command at
+    k·T and sampling at (k+1)·T by hand (the sequence the rig process used to inline)."""
+    sc = scenario(sensors={"encoder_resolution_rad": ENC, "noise_std_rad": [0.001, 0.001]})
+    cmds = [(1.5 * math.sin(0.1 * k), 0.5) for k in range(60)]
+    a = RigCore(sc, RigConfig(start_armed=True))
+    by_hand = drive(a, cmds)
+    b = RigCore(sc, RigConfig(start_armed=True))
+    got = [b.first_sample()]
+    for k, (u1, u2) in enumerate(cmds):
+        got.append(b.answer(ActuatorFrame(k, got[-1].seq, u1, u2, ModeFlags.ARMED)))  # type: ignore[union-attr]
+    assert got == by_hand
+    assert b.t_s == pytest.approx(60 * T) and b.x == a.x
+
+
+def test_answer_refuses_a_frame_that_does_not_echo_the_current_sample() -> None:
+    core = RigCore(scenario(), RigConfig(start_armed=True))
+    first = core.first_sample()
+    assert first is not None
+    x_before = list(core.x)
+    assert core.answer(ActuatorFrame(0, first.seq + 5, 2.0, 0.0, ModeFlags.ARMED)) is None
+    assert core.stats.stale_actuator_frames == 1 and not core.finished
+    assert core.current is first and core.t_s == 0.0 and core.x == x_before
+    nxt = core.answer(ActuatorFrame(1, first.seq, 2.0, 0.0, ModeFlags.ARMED))
+    assert nxt is not None and nxt.seq == first.seq + 1 and nxt.rig_time_us == 10_000
+
+
+def test_answer_skips_withheld_samples_and_the_rig_clock_jumps() -> None:
+    core = RigCore(scenario(dropout=[{"start_s": 0.05, "end_s": 0.08}]), RigConfig())
+    f = core.first_sample()
+    times = []
+    for k in range(8):
+        assert f is not None
+        f = core.answer(ActuatorFrame(k, f.seq, 0.0, 0.0, ModeFlags.NONE))
+        times.append(f.rig_time_us if f is not None else None)
+    # samples at 0.05, 0.06, 0.07 are withheld: the frame after 0.04 s is stamped 0.08 s
+    assert times[:5] == [10_000, 20_000, 30_000, 40_000, 80_000]
+    assert core.stats.withheld_frames == 3
+
+
+def test_answer_stops_at_the_configured_duration() -> None:
+    core = RigCore(scenario(), RigConfig(duration_s=0.03))
+    f = core.first_sample()
+    n = 0
+    while f is not None:
+        f = core.answer(ActuatorFrame(n, f.seq, 0.0, 0.0, ModeFlags.NONE))
+        n += 1
+    assert core.finished and n == 4 and core.t_s == pytest.approx(0.03)

@@ -1,10 +1,12 @@
 """In-process link: the virtual rig's firmware core (sim.rig.RigCore) called directly.
 
-Lockstep only: every actuator frame answering the current sensor frame advances the rig by
-one period and queues the next sensor frame, exactly as the rig process does over a wire
-(drop-outs advance the rig by itself, so the next frame's ``rig_time_us`` jumps). No bytes
-are encoded: this link is the fastest way to run a scenario through the service loop. What
-it does not model: the wire (quantization to wire units, bad frames, latency).
+Lockstep only. The link drives the same plant harness as the rig process over a wire,
+:meth:`sim.rig.RigCore.first_sample` then :meth:`sim.rig.RigCore.answer` per actuator
+frame: every actuator frame answering the current sensor frame advances the rig by one
+period and queues the next sensor frame (drop-outs advance the rig by itself, so the next
+frame's ``rig_time_us`` jumps). No bytes are encoded: this link is the fastest way to run
+a scenario through the service loop, and the single-run path of the offline evaluation.
+What it does not model: the wire (quantization to wire units, bad frames, latency).
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ from collections import deque
 from typing import Any
 
 from firmware_iface.frames import ActuatorFrame, ArmCommand, Frame, Heartbeat
+from sim.model import TRMSParams
 from sim.rig import RigConfig, RigCore
 from sim.scenario import Scenario, load_scenario
 from trms_hil.core.errors import ConfigError
@@ -27,42 +30,48 @@ class InprocLink(Link):
     scenario : Scenario or str
         The rig's scenario (plant variant, sensors, disturbances, drop-outs ...).
     rig_config : RigConfig, optional
+    params : TRMSParams, optional
+        The rig's base plant parameters (default nominal; the scenario's perturbation
+        and plant section apply on top, as in the rig process).
     """
 
     lockstep_capable = True
 
-    def __init__(self, scenario: Scenario | str = "default", rig_config: RigConfig | None = None):
+    def __init__(
+        self,
+        scenario: Scenario | str = "default",
+        rig_config: RigConfig | None = None,
+        params: TRMSParams | None = None,
+    ) -> None:
         super().__init__("inproc")
         sc = load_scenario(scenario) if isinstance(scenario, str) else scenario
-        self.core = RigCore(sc, rig_config or RigConfig(pacing="lockstep"), lockstep=True)
+        self.core = RigCore(
+            sc, rig_config or RigConfig(pacing="lockstep"), params=params, lockstep=True
+        )
         self.period_s = self.core.period_s
-        self.t_s = 0.0
         self._queue: deque[Any] = deque()
-        self._current = self.core.sample(0.0)
-        if self._current is not None:
-            self._queue.append(self._current)
+        first = self.core.first_sample()
+        if first is not None:
+            self._queue.append(first)
+
+    @property
+    def t_s(self) -> float:
+        """The rig time of the current sample."""
+        return self.core.t_s
 
     def _send_frame(self, frame: Frame) -> None:
         core = self.core
         if isinstance(frame, ActuatorFrame):
-            cur = self._current
-            if cur is None or frame.sensor_seq_echo != cur.seq:
+            nxt = core.answer(frame)
+            if nxt is not None:
+                self._queue.append(nxt)
+            elif not core.finished and core.current is not None:
                 # the host missed the current sample: send it again (the rig process
                 # does the same after its resend timeout)
-                core.stats.stale_actuator_frames += 1
-                if cur is not None:
-                    core.stats.resent_frames += 1
-                    self._queue.append(cur)
-                return
-            core.on_actuator(frame, self.t_s)
-            nxt = None
-            while nxt is None:
-                self.t_s = (round(self.t_s / self.period_s) + 1) * self.period_s
-                nxt = core.sample(self.t_s)
-            self._current = nxt
-            self._queue.append(nxt)
+                core.stats.resent_frames += 1
+                self._queue.append(core.current)
         elif isinstance(frame, ArmCommand):
-            self._queue.append(core.on_arm(frame, self.t_s))
+            self._queue.append(core.on_arm(frame, core.t_s))
         elif isinstance(frame, Heartbeat):
             core.stats.host_heartbeats += 1
 
@@ -75,5 +84,5 @@ class InprocLink(Link):
 def open(url: str, **options: Any) -> InprocLink:
     if url != "inproc":
         raise ConfigError(f"inproc link takes no address, got {url!r}")
-    check_options("inproc", options, {"scenario", "rig_config"})
+    check_options("inproc", options, {"scenario", "rig_config", "params"})
     return InprocLink(**options)

@@ -10,6 +10,7 @@ field. The format is documented in ``docs/scenarios.md``.
 from __future__ import annotations
 
 import bisect
+import dataclasses
 import itertools
 import math
 from collections.abc import Mapping
@@ -20,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from sim.errors import ConfigError
-from sim.model import VARIANTS, TRMSParams
+from sim.model import VARIANTS, TRMSParams, load_params
 from sim.tomlfile import read_toml
 
 __all__ = [
@@ -29,10 +30,12 @@ __all__ = [
     "DisturbanceWindow",
     "Dropout",
     "PerturbationSpec",
+    "PlantSpec",
     "Reference",
     "Scenario",
     "SensorSpec",
     "available_scenarios",
+    "dump_scenario",
     "load_scenario",
     "parse_scenario",
 ]
@@ -209,6 +212,36 @@ class PerturbationSpec:
 
 
 @dataclass(frozen=True)
+class PlantSpec:
+    """The scenario's own plant (TOML table ``[plant]``).
+
+    Attributes
+    ----------
+    params : TRMSParams or None
+        The parameter file named by ``parameters`` (the format of ``trms-hil model params
+        --out``), read when the scenario is parsed; it replaces the base parameters
+        (nominal, or what the caller passes). None: the base parameters.
+    parameters_file : str
+        The file as written in the scenario (relative to the scenario file), for messages
+        and for writing the scenario back.
+    scale : tuple of (name, factor)
+        ``[plant.scale]``: per-parameter factors (finite, > 0) applied after the file, e.g.
+        ``k2 = 1.1``; any field of :class:`~sim.model.TRMSParams`.
+    """
+
+    params: TRMSParams | None = None
+    parameters_file: str = ""
+    scale: tuple[tuple[str, float], ...] = ()
+
+    def apply(self, base: TRMSParams) -> TRMSParams:
+        """The plant of this spec given the caller's ``base`` parameters."""
+        p = self.params if self.params is not None else base
+        if not self.scale:
+            return p
+        return p.replace(**{name: getattr(p, name) * k for name, k in self.scale})
+
+
+@dataclass(frozen=True)
 class Scenario:
     """One experiment: timing, references, sensor/actuator models, faults.
 
@@ -231,6 +264,7 @@ class Scenario:
     disturbances: tuple[DisturbanceWindow, ...] = ()
     dropouts: tuple[Dropout, ...] = ()
     perturbation: PerturbationSpec = PerturbationSpec()
+    plant: PlantSpec = PlantSpec()
     source: str = field(default="", compare=False)
 
     @property
@@ -265,12 +299,27 @@ class Scenario:
         return any(d.start_s <= t_s < d.end_s for d in self.dropouts)
 
     def plant_params(self, base: TRMSParams | None = None) -> TRMSParams:
-        """The plant's parameters: ``base`` (nominal by default), perturbed if requested."""
-        base = base if base is not None else TRMSParams()
+        """The plant's parameters.
+
+        ``base`` (nominal by default), replaced by the ``[plant]`` parameter file if the
+        scenario names one, times the ``[plant.scale]`` factors, then perturbed by
+        ``[perturbation]`` if requested.
+        """
+        p = self.plant.apply(base if base is not None else TRMSParams())
         if self.perturbation.relative == 0.0:
-            return base
+            return p
         rng = np.random.default_rng(self.perturbation.seed)
-        return base.perturbed(rng, self.perturbation.relative)
+        return p.perturbed(rng, self.perturbation.relative)
+
+    def for_plant(self, params: TRMSParams, seed: int | None = None) -> Scenario:
+        """This scenario on exactly ``params`` (no file, scale or perturbation on top), with
+        the sensor-noise ``seed`` if given: how a campaign plant is replayed."""
+        return dataclasses.replace(
+            self,
+            plant=PlantSpec(params=params),
+            perturbation=PerturbationSpec(),
+            seed=self.seed if seed is None else seed,
+        )
 
 
 # ------------------------------------------------------------------ parsing
@@ -301,8 +350,43 @@ def _pair(t: _Table, key: str, default: tuple[float, float], lo: float = 0.0) ->
     return (v[0], v[1])
 
 
-def parse_scenario(data: Mapping[str, Any], where: str = "scenario") -> Scenario:
-    """Validate a parsed TOML document and build the :class:`Scenario`."""
+def _plant(t: _Table, base_dir: Path | None) -> PlantSpec:
+    file = t.string("parameters", "")
+    params = None
+    if file:
+        path = Path(file)
+        if not path.is_absolute() and base_dir is not None:
+            path = base_dir / path
+        try:
+            params = load_params(path)
+        except ConfigError as exc:
+            raise ConfigError(f"{t.where}.parameters: {exc}") from None
+    st = t.table("scale")
+    names = {f.name for f in dataclasses.fields(TRMSParams)}
+    scale = []
+    for key in st.data:
+        if key not in names:
+            raise ConfigError(f"{st.where}: unknown parameter {key!r}")
+        k = st.number(key, 1.0, lo=0.0, lo_open=True)
+        scale.append((key, k))
+    st.done()
+    t.done()
+    spec = PlantSpec(params=params, parameters_file=file, scale=tuple(scale))
+    try:
+        spec.apply(TRMSParams())
+    except ConfigError as exc:
+        raise ConfigError(f"{st.where}: {exc}") from None
+    return spec
+
+
+def parse_scenario(
+    data: Mapping[str, Any], where: str = "scenario", base_dir: str | Path | None = None
+) -> Scenario:
+    """Validate a parsed TOML document and build the :class:`Scenario`.
+
+    ``base_dir`` is where a relative ``[plant] parameters`` file is looked up (the scenario
+    file's folder; default the current directory).
+    """
     root = _Table(data, where)
     sc = root.table("scenario")
     name = sc.string("name", "unnamed")
@@ -362,6 +446,7 @@ def parse_scenario(data: Mapping[str, Any], where: str = "scenario") -> Scenario
         seed=pe.integer("seed", 0, lo=0),
     )
     pe.done()
+    plant = _plant(root.table("plant"), Path(base_dir) if base_dir is not None else None)
     root.done()
     return Scenario(
         name=name,
@@ -377,6 +462,7 @@ def parse_scenario(data: Mapping[str, Any], where: str = "scenario") -> Scenario
         disturbances=tuple(disturbances),
         dropouts=tuple(dropouts),
         perturbation=perturbation,
+        plant=plant,
         source=where,
     )
 
@@ -396,4 +482,65 @@ def load_scenario(name_or_path: str | Path = "default") -> Scenario:
             raise ConfigError(
                 f"unknown scenario {text!r}; shipped: {', '.join(available_scenarios())}"
             )
-    return parse_scenario(read_toml(path, "scenario file"), where=str(path))
+    return parse_scenario(read_toml(path, "scenario file"), where=str(path), base_dir=path.parent)
+
+
+# ------------------------------------------------------------------ writing
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        if not math.isfinite(v):
+            raise ConfigError(f"cannot write the non-finite number {v!r} to a scenario file")
+        return repr(v)
+    if isinstance(v, str):
+        esc = v.replace("\\", "\\\\").replace('"', '\\"').replace("\n", "\\n")
+        return '"' + esc.replace("\t", "\\t").replace("\r", "\\r") + '"'
+    if isinstance(v, tuple | list):
+        return "[" + ", ".join(_toml_value(e) for e in v) + "]"
+    raise TypeError(f"no TOML form for {v!r}")
+
+
+def dump_scenario(sc: Scenario, parameters_file: str | None = None) -> str:
+    """The TOML text of ``sc`` (``parse_scenario`` of it gives ``sc`` back).
+
+    A plant given as parameters (``for_plant``) is written as ``[plant] parameters =
+    parameters_file``: the caller writes that file (``sim.model.save_params``) beside it.
+    """
+    lines = ["# Written by sim.scenario.dump_scenario", "[scenario]"]
+    for key in ("name", "description", "duration_s", "rate_hz", "seed", "plant_variant",
+                "substeps"):  # fmt: skip
+        lines.append(f"{key} = {_toml_value(getattr(sc, key))}")
+    for axis in ("pitch", "yaw"):
+        a = getattr(sc.reference, axis)
+        lines += [f"\n[reference.{axis}]", f"initial_rad = {_toml_value(a.initial_rad)}",
+                  f"times_s = {_toml_value(a.times_s)}", f"values_rad = {_toml_value(a.values_rad)}"]  # fmt: skip
+    s = sc.sensors
+    lines += ["\n[sensors]"] + [
+        f"{k} = {_toml_value(getattr(s, k))}"
+        for k in ("encoder_resolution_rad", "noise_std_rad", "rate_noise_std_rad_s",
+                  "rotor_speed_noise_std_rad_s", "delay_s")
+    ]
+    lines += ["\n[actuators]", f"saturation_v = {_toml_value(sc.actuators.saturation_v)}"]
+    for w in sc.disturbances:
+        lines += ["\n[[disturbance]]"] + [
+            f"{k} = {_toml_value(getattr(w, k))}" for k in ("kind", "start_s", "end_s", "pitch", "yaw")
+        ]
+    for d in sc.dropouts:
+        lines += ["\n[[dropout]]", f"start_s = {_toml_value(d.start_s)}", f"end_s = {_toml_value(d.end_s)}"]
+    pe = sc.perturbation
+    lines += ["\n[perturbation]", f"relative = {_toml_value(pe.relative)}", f"seed = {pe.seed}"]
+    pl = sc.plant
+    file = pl.parameters_file if parameters_file is None else parameters_file
+    if pl.params is not None and not file:
+        raise ConfigError("dump_scenario: a plant given as parameters needs parameters_file")
+    if pl.params is not None or pl.scale:
+        lines.append("\n[plant]")
+        if pl.params is not None:
+            lines.append(f"parameters = {_toml_value(file)}")
+        if pl.scale:
+            lines.append("\n[plant.scale]")
+            lines += [f"{k} = {_toml_value(v)}" for k, v in pl.scale]
+    return "\n".join(lines) + "\n"

@@ -102,3 +102,103 @@ def test_sensor_delay_in_whole_periods():
     sm = SensorModel(spec, np.random.default_rng(0), 0.01)
     outs = [sm.measure([float(k), 0, 0, 0, 0, 0]).pitch_rad for k in range(5)]
     assert outs == [0.0, 0.0, 0.0, 1.0, 2.0]
+
+
+# ------------------------------------------------------------------ [plant]
+def _with_plant(tmp_path, plant_toml: str, name: str = "s.toml"):
+    text = (SCENARIO_DIR / "default.toml").read_text() + "\n" + plant_toml
+    path = tmp_path / name
+    path.write_text(text)
+    return path
+
+
+def test_plant_parameter_file_relative_to_the_scenario(tmp_path):
+    from sim.model import TRMSParams, save_params
+
+    sub = tmp_path / "rig"
+    sub.mkdir()
+    mine = TRMSParams().replace(k1=1.3, I1=0.07)
+    save_params(mine, sub / "mine.toml")
+    path = _with_plant(sub, '[plant]\nparameters = "mine.toml"\n')
+    sc = load_scenario(path)
+    assert sc.plant_params() == mine
+    # the file replaces whatever base the caller passes (it *is* the plant)
+    assert sc.plant_params(TRMSParams().replace(k2=0.5)) == mine
+
+
+def test_plant_scale_multiplies_after_the_file_and_before_the_perturbation(tmp_path):
+    from sim.model import TRMSParams
+
+    path = _with_plant(tmp_path, "[plant.scale]\nk2 = 1.1\nI1 = 0.9\n")
+    sc = load_scenario(path)
+    nominal = TRMSParams()
+    p = sc.plant_params()
+    assert p.k2 == pytest.approx(nominal.k2 * 1.1, rel=1e-15)
+    assert p.I1 == pytest.approx(nominal.I1 * 0.9, rel=1e-15)
+    assert p.replace(k2=nominal.k2, I1=nominal.I1) == nominal
+    text = path.read_text() + "\n[perturbation]\nrelative = 0.1\nseed = 3\n"
+    path.write_text(text)
+    q = load_scenario(path).plant_params()
+    expected = p.perturbed(np.random.default_rng(3), 0.1)
+    assert q == expected
+
+
+@pytest.mark.parametrize(
+    ("plant", "needle"),
+    [
+        ("[plant.scale]\nkk2 = 1.1\n", "unknown parameter 'kk2'"),
+        ("[plant.scale]\nk2 = nan\n", "plant.scale.k2: not a finite number"),
+        ("[plant.scale]\nk2 = inf\n", "plant.scale.k2: not a finite number"),
+        ("[plant.scale]\nk2 = 0.0\n", "plant.scale.k2: must be > 0"),
+        ("[plant.scale]\nk2 = -1.1\n", "plant.scale.k2: must be > 0"),
+        ('[plant.scale]\nk2 = "big"\n', "plant.scale.k2: expected a number"),
+        ('[plant]\nparameters = "missing.toml"\n', "plant.parameters: parameter file not found"),
+        ('[plant]\nparams = "x.toml"\n', "unknown field 'params'"),
+    ],
+)
+def test_bad_plant_section_is_one_line(tmp_path, plant, needle):
+    path = _with_plant(tmp_path, plant)
+    with pytest.raises(ConfigError) as err:
+        load_scenario(path)
+    msg = str(err.value)
+    assert needle in msg and "\n" not in msg
+    assert str(path) in msg
+
+
+def test_bad_parameter_file_is_one_line(tmp_path):
+    (tmp_path / "p.toml").write_text("[params]\nI1 = nan\n")
+    path = _with_plant(tmp_path, '[plant]\nparameters = "p.toml"\n')
+    with pytest.raises(ConfigError) as err:
+        load_scenario(path)
+    assert "plant.parameters" in str(err.value) and "\n" not in str(err.value)
+
+
+@pytest.mark.parametrize("name", ["default", "paper_disturbances", "perturbed", "dropout"])
+def test_dump_and_parse_round_trip(tmp_path, name):
+    from sim.model import TRMSParams, save_params
+    from sim.scenario import dump_scenario
+
+    sc = load_scenario(name)
+    back = parse_scenario(tomllib.loads(dump_scenario(sc)))
+    assert back == sc
+    plant = TRMSParams().perturbed(np.random.default_rng(9), 0.1)
+    replay = sc.for_plant(plant, seed=17)
+    save_params(plant, tmp_path / "plant.toml")
+    (tmp_path / "replay.toml").write_text(dump_scenario(replay, "plant.toml"))
+    again = load_scenario(tmp_path / "replay.toml")
+    assert again.plant_params() == plant and again.seed == 17
+    assert again.plant_params(TRMSParams().replace(k1=2.0)) == plant
+
+
+def test_bad_plant_scale_through_demo_and_sim_is_one_line_exit_2(tmp_path, capsys):
+    from trms_hil.cli import main
+
+    path = _with_plant(tmp_path, "[plant.scale]\nk2 = -1.0\n")
+    for argv in (
+        ["demo", "--link", "inproc", "--scenario", str(path), "--out", str(tmp_path / "run")],
+        ["sim", "--link", "mavlink:udpout:127.0.0.1:9", "--scenario", str(path)],
+    ):
+        assert main(argv) == 2
+        err = capsys.readouterr().err.strip()
+        assert err.count("\n") == 0 and "plant.scale.k2: must be > 0" in err
+    assert not (tmp_path / "run").exists()

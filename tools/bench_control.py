@@ -48,11 +48,11 @@ def run() -> dict:
     from sim.model import TRMSParams, trim
     from sim.scenario import load_scenario
     from sim.sensors import Measurement
-    from trms_hil.control.closedloop import compare_ndi_coupling, simulate, simulate_batch
     from trms_hil.control.controller import Controller
-    from trms_hil.control.lqi import lqi_artifact
     from trms_hil.control.ndi import linear_design_model, ndi_design_model
     from trms_hil.control.statespace import DiscreteStateSpace, spectral_radius
+    from trms_hil.design.lqi import lqi_artifact
+    from trms_hil.engine.closedloop import compare_ndi_coupling, simulate, simulate_batch
 
     out: dict = {}
     rng = np.random.default_rng(0)
@@ -115,7 +115,7 @@ def run() -> dict:
         cmp.without_ndi.yaw_during_pitch_rad, 5
     )
     lin_art = lqi_artifact(linear_design_model(p), 0.01, structure="linear")
-    from trms_hil.control.closedloop import coupling_peaks
+    from trms_hil.engine.closedloop import coupling_peaks
 
     res = simulate(Controller(lin_art, p), sc)
     cl = coupling_peaks(res.t_s, res.ref, res.y_true)

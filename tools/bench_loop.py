@@ -12,7 +12,7 @@ rt1k_overruns, rt1k_jitter_p99_us : a real-time run at 1 kHz over UDP loopback
 spin_gaps_over_1ms_per_s, spin_gap_max_ms : how often, and how long, a bare Python spin
     loop is descheduled on this machine; the floor under the real-time figures.
 
-The controller is the reference LQI servo (trms_hil.control.lqi), discretized at the
+The controller is the reference LQI servo (trms_hil.design.lqi), discretized at the
 loop period; the loop cost does not depend on which artifact is loaded beyond its order.
 """
 
@@ -33,8 +33,8 @@ CLI = [sys.executable, "-m", "trms_hil"]
 
 def _artifact(dirpath: Path, Ts: float) -> Path:
     from trms_hil.control.artifact import save_artifact
-    from trms_hil.control.lqi import lqi_artifact
     from trms_hil.control.ndi import ndi_design_model
+    from trms_hil.design.lqi import lqi_artifact
 
     path = dirpath / f"servo_{Ts}.json"
     save_artifact(lqi_artifact(ndi_design_model(), Ts), path)

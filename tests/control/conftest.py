@@ -6,8 +6,8 @@ import pytest
 
 from sim.model import TRMSParams
 from trms_hil.control.artifact import ControllerArtifact
-from trms_hil.control.lqi import lqi_artifact
 from trms_hil.control.ndi import linear_design_model, ndi_design_model
+from trms_hil.design.lqi import lqi_artifact
 
 
 @pytest.fixture(scope="session")

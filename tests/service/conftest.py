@@ -7,14 +7,14 @@ from pathlib import Path
 import pytest
 
 from trms_hil.control.artifact import save_artifact
-from trms_hil.control.lqi import lqi_artifact
 from trms_hil.control.ndi import ndi_design_model
+from trms_hil.design.lqi import lqi_artifact
 
 
 @pytest.fixture(scope="session")
 def servo_artifact(tmp_path_factory) -> Path:
     """A stabilizing servo for the loop tests (the reference LQI servo of
-    trms_hil.control.lqi on the NDI design model, discretized at 10 ms): the loop tests
+    trms_hil.design.lqi on the NDI design model, discretized at 10 ms): the loop tests
     check the service's behaviour, not the MOI design."""
     path = tmp_path_factory.mktemp("ctrl") / "servo.json"
     save_artifact(lqi_artifact(ndi_design_model(), 0.01), path)

@@ -4,7 +4,7 @@ Format (schema 1), keys in this order::
 
     schema        1
     kind          "hinf_moi" | "hinf_lsc" | "hinf_mixsyn" | "pid"
-                  | "lqi" (the reference servo of trms_hil.control.lqi, tests only)
+                  | "lqi" (the reference servo of trms_hil.design.lqi, tests only)
     Ts            sampling period [s]
     A, B, C, D    discrete controller, e = [r_pitch, r_yaw, y_pitch, y_yaw] -> [u1, u2]
                   (all signs included; for "ndi" structure the output is the NDI's

@@ -12,7 +12,7 @@ discretize   Tustin (prewarped) / ZOH, discrete closed-loop check
 pipeline     weights -> verified discrete controller -> artifact (control.artifact)
 baselines    Glover-McFarlane loop shaping, S/KS mixed sensitivity, PID; spec dispatcher
 evaluate     metrics of an artifact: linear loop, nominal nonlinear scenario, perturbed
-             plants (control.closedloop), control noise, disk margin
+             plants (engine.closedloop), control noise, disk margin
 moi          TOML spec, minimax of normalized violations (seeded DE or local ES,
              parallel processes), report of every inequality
 analysis     γ, closed-loop poles, loop-at-a-time and disk margins, singular-value plots

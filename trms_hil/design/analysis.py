@@ -163,7 +163,7 @@ def plot_artifact(art: Any, out_dir: str | Path) -> list[str]:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from trms_hil.control.closedloop import linear_step_response
+    from trms_hil.engine.closedloop import linear_step_response
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

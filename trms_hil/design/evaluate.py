@@ -6,11 +6,11 @@ Metric names (all "smaller is better", each compared with ``value <= bound``)::
     linear.<axis>.<metric>                  discrete linear closed loop (design plant),
                                             a 0.2 rad pitch / 0.4 rad yaw step, no saturation
     nonlinear.<axis>.<metric>               worst step of the scenario on the nominal
-                                            nonlinear plant (control.closedloop.simulate:
+                                            nonlinear plant (engine.closedloop.simulate:
                                             noisy, quantized sensors, ±2.5 V saturation)
     perturbed.<axis>.<metric>               worst over K perturbed plants (±rel on every
                                             physical parameter, seeded) and their steps
-                                            (control.closedloop.simulate per plant, same
+                                            (engine.closedloop.simulate per plant, same
                                             sensors; or simulate_batch, exact sensors)
     <axis> in pitch, yaw; <metric> in rise_time_s, settling_time_s, overshoot_pct,
     u_peak_v (control peak of the axis's input), coupling_peak_rad (deviation of the
@@ -172,7 +172,7 @@ def _with_noise(prefix: str, out: dict[str, float], t_s: Any, ref: Any, u: Any) 
 
 def linear_metrics(artifact: Any, duration_s: float = 10.0) -> dict[str, float]:
     """Step metrics of the discrete linear closed loop (controller + its design plant)."""
-    from trms_hil.control.closedloop import linear_step_response
+    from trms_hil.engine.closedloop import linear_step_response
     from trms_hil.metrics import compute_metrics
 
     Ts = artifact.Ts
@@ -213,8 +213,8 @@ def nonlinear_metrics(
 ) -> dict[str, float]:
     """Worst-step metrics of the scenario on the nonlinear plant (closedloop.simulate)."""
     from sim.model import TRMSParams
-    from trms_hil.control.closedloop import simulate
     from trms_hil.control.controller import Controller
+    from trms_hil.engine.closedloop import simulate
     from trms_hil.metrics import compute_metrics
 
     sc = _scenario(scenario)
@@ -276,7 +276,7 @@ def perturbed_metrics(
 ) -> dict[str, float]:
     """Worst over K perturbed plants of the worst-step metrics.
 
-    ``method="simulate"``: :func:`trms_hil.control.closedloop.simulate` per plant (the
+    ``method="simulate"``: :func:`trms_hil.engine.closedloop.simulate` per plant (the
     scenario's sensors and noise; faster than the batch for K <= 8 here);
     ``"batch"``: ``simulate_batch`` (exact sensors, one vectorized run).
     """
@@ -286,15 +286,15 @@ def perturbed_metrics(
     plist = perturbed_params(k, rel, seed, corners)
     runs: list[tuple[Any, Any, Any, Any, bool]] = []
     if method == "batch":
-        from trms_hil.control.closedloop import simulate_batch
+        from trms_hil.engine.closedloop import simulate_batch
 
         res = simulate_batch(artifact, sc, plist, duration_s=duration_s)
         for i in range(k):
             runs.append((res.t_s, res.ref, res.y_true[i], res.u[i], bool(res.diverged[i])))
     else:
         from sim.model import TRMSParams
-        from trms_hil.control.closedloop import simulate
         from trms_hil.control.controller import Controller
+        from trms_hil.engine.closedloop import simulate
 
         ctl = Controller(artifact, TRMSParams(), saturation_v=sc.actuators.saturation_v)
         for p in plist:

@@ -9,15 +9,15 @@ import pytest
 from sim.model import TRMSParams
 from sim.scenario import load_scenario, parse_scenario
 from trms_hil.control.artifact import ControllerArtifact
-from trms_hil.control.closedloop import (
+from trms_hil.control.controller import Controller
+from trms_hil.core.errors import ConfigError
+from trms_hil.engine.closedloop import (
     compare_ndi_coupling,
     coupling_peaks,
     linear_step_response,
     simulate,
     simulate_batch,
 )
-from trms_hil.control.controller import Controller
-from trms_hil.core.errors import ConfigError
 
 
 def _scenario(duration_s: float, pitch=(), yaw=(), **sections):
@@ -135,8 +135,8 @@ def test_ndi_reduces_coupling_on_the_nonlinear_plant(
 @pytest.fixture(scope="module")
 def fast_servo(params: TRMSParams) -> ControllerArtifact:
     """An aggressive LQ servo with reference feedforward: it saturates on large steps."""
-    from trms_hil.control.lqi import lqi_artifact
     from trms_hil.control.ndi import ndi_design_model
+    from trms_hil.design.lqi import lqi_artifact
 
     return lqi_artifact(
         ndi_design_model(params),

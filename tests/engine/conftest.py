@@ -1,0 +1,21 @@
+"""Fixtures of the engine tests: nominal parameters and the reference LQI servo."""
+
+from __future__ import annotations
+
+import pytest
+
+from sim.model import TRMSParams
+from trms_hil.control.artifact import ControllerArtifact
+from trms_hil.control.ndi import ndi_design_model
+from trms_hil.design.lqi import lqi_artifact
+
+
+@pytest.fixture(scope="session")
+def params() -> TRMSParams:
+    return TRMSParams()
+
+
+@pytest.fixture(scope="session")
+def lqi_ndi(params: TRMSParams) -> ControllerArtifact:
+    """LQI servo designed on the NDI design model at 100 Hz (trms_hil.design.lqi)."""
+    return lqi_artifact(ndi_design_model(params), 0.01)

@@ -114,8 +114,11 @@ def test_property_equals_step_info_noisy(zeta, wn, r0, size, sign, noise, seed):
         return
     info = ct.step_info(z, T, final_output=1.0)
     assert s.rise_time_s == pytest.approx(info["RiseTime"], abs=1e-12)
-    if math.isnan(info["SettlingTime"]):
-        assert math.isnan(s.settling_time_s)
+    # step_info: settled if the last sample is in the band; ours: the whole tail (last
+    # 10 % of the window) must be. The same instant whenever step_info's is before the tail.
+    tail_start = T[len(T) - math.ceil(0.1 * len(T))]
+    if math.isnan(info["SettlingTime"]) or info["SettlingTime"] > tail_start:
+        assert math.isnan(s.settling_time_s) and not s.settled
     else:
         assert s.settling_time_s == pytest.approx(info["SettlingTime"], abs=1e-12)
     assert s.overshoot_pct == pytest.approx(info["Overshoot"], abs=1e-9)

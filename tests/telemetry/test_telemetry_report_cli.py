@@ -11,7 +11,7 @@ import pytest
 from telemetry_helpers import scenario_run, write_run
 
 from trms_hil.cli import main
-from trms_hil.metrics import metrics_from_columns
+from trms_hil.metrics import fmt_sig, metrics_from_columns
 from trms_hil.telemetry.archive import TELEMETRY_FILE, read_run
 from trms_hil.telemetry.export import EXPORT_HEAD, export_csv, load_columns, read_csv
 from trms_hil.telemetry.report import (
@@ -90,7 +90,7 @@ def test_metrics_cli_exit_codes(tmp_path: Path, capsys):
     assert "not an Arrow IPC stream" in capsys.readouterr().err
     (tmp_path / "bad.txt").write_text("hello")
     assert main(["metrics", str(tmp_path / "bad.txt")]) == 2
-    assert "unknown file type" in capsys.readouterr().err
+    assert "missing column t_s or t (time) (the file has hello;" in capsys.readouterr().err
     assert main(["export", str(tmp_path / "missing"), "--csv", str(tmp_path / "o.csv")]) == 2
 
 
@@ -164,12 +164,16 @@ def test_report_tables_and_figures(tmp_path: Path):
     assert os_ == sorted(os_, reverse=True)
     assert ours["moi"]["paper_counterpart"] == "moi" and ours["pid"]["paper_counterpart"] is None
     md = files.markdown.read_text()
-    assert "| Settling time θ [s] |" in md and "Proposed H∞ MOI (paper)" in md
+    assert "| Settling time θ [s] |" in md and "Proposed H∞ MOI (paper, rig)" in md
     assert "13.16" in md and "19.97" in md and "moi (ours)" in md
-    row = next(line for line in md.splitlines() if line.startswith("| Settling time θ"))
+    table5 = md[md.index("## Table 5") :]
+    row = next(line for line in table5.splitlines() if line.startswith("| Settling time θ"))
     cells = [c.strip() for c in row.strip("|").split("|")]
     assert len(cells) == 1 + 4 + len(PAPER_TABLE5)
-    assert float(cells[4]) == pytest.approx(ours["moi"]["settling_pitch_s"], abs=0.01)
+    # three significant digits in text, full floats in JSON
+    assert cells[4] == fmt_sig(ours["moi"]["settling_pitch_s"])
+    assert float(cells[4]) == pytest.approx(ours["moi"]["settling_pitch_s"], rel=5e-3)
+    assert ours["moi"]["settling_pitch_s"] == data["controllers"]["moi"]["pitch"]["settling_time_s"]
 
 
 def test_report_from_controller_results_without_plots(tmp_path: Path):

@@ -54,7 +54,7 @@ def run(args: argparse.Namespace) -> int:
     from sim.scenario import load_scenario
     from trms_hil.core.errors import TrmsError
     from trms_hil.links.base import open_link
-    from trms_hil.metrics import compute_metrics
+    from trms_hil.metrics import format_table, metrics_from_run
     from trms_hil.runtime.service import load_service_config
     from trms_hil.runtime.session import (
         DEFAULT_CONTROLLER,
@@ -147,10 +147,10 @@ def run(args: argparse.Namespace) -> int:
         except json.JSONDecodeError:
             rig_summary = None
     run = read_run(run_dir)
-    metrics = compute_metrics(
-        run["t_s"], run["ref_pitch_rad"], run["pitch_rad"], run["ref_yaw_rad"],
-        run["yaw_rad"], run["u1_v"], run["u2_v"],
-    )  # fmt: skip
+    try:  # RUNNING windows only; the scenario's duration is the run's intended end
+        metrics = metrics_from_run(run)
+    except (KeyError, ValueError) as exc:
+        raise TrmsError(f"{run_dir}: no metrics: {exc}") from None
     mjson = metrics.to_json()
     (run_dir / "metrics.json").write_text(json.dumps(mjson, indent=2) + "\n")
     wall = time.perf_counter() - wall0
@@ -162,29 +162,16 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(result))
     else:
-        _print_table(scenario.name, args.link, controller, summary, mjson, wall)
+        _print_table(scenario.name, args.link, controller, summary, wall)
+        print(format_table(metrics, source="simulation"))
+        if summary.failsafe_reason != "NONE":
+            print(f"  FAILSAFE: {summary.failsafe_reason}")
     return 0 if summary.failsafe_reason == "NONE" else 1
 
 
-def _print_table(scenario: str, link: str, controller: Path, summary, m: dict, wall: float) -> None:
+def _print_table(scenario: str, link: str, controller: Path, summary, wall: float) -> None:
     print(f"trms-hil demo: scenario {scenario!r}, link {link}, controller {controller.name}")
     print(f"  run directory  {summary.run_dir}")
     print(f"  {summary.cycles} cycles, {summary.sim_s:.2f} s simulated in {wall:.2f} s wall "
           f"({summary.sim_s / max(wall, 1e-9):.0f}x real time), final state {summary.final_state}")  # fmt: skip
     print()
-    print("Table 5 (measured from the archive; mean over the steps, worst in brackets)")
-    print(f"  {'axis':6} {'settling [s]':>18} {'rise [s]':>16} {'overshoot [%]':>18}")
-    for axis in ("pitch", "yaw"):
-        a = m[axis]
-        w = a.get("worst", {})
-        print(f"  {axis:6} {_f(a['settling_time_s']):>8} ({_f(w.get('settling_time_s'))}) "
-              f"{_f(a['rise_time_s']):>8} ({_f(w.get('rise_time_s'))}) "
-              f"{_f(a['overshoot_pct']):>8} ({_f(w.get('overshoot_pct'))})")  # fmt: skip
-    print("  paper, experiment (Table 5): settling 13.16/12.43 s, rise 4.17/3.23 s, overshoot 2.10/2.59 %")
-    print("  paper, simulation (Table 4): settling 2.0/2.5 s, zero overshoot")
-    if summary.failsafe_reason != "NONE":
-        print(f"  FAILSAFE: {summary.failsafe_reason}")
-
-
-def _f(v) -> str:
-    return "n/a" if v is None else f"{v:.2f}"

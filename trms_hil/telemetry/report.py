@@ -32,7 +32,17 @@ from typing import Any
 
 import numpy as np
 
-from trms_hil.metrics import MetricsParams, RunMetrics, metrics_from_columns
+from trms_hil.metrics import (
+    PAPER_TABLE4,
+    PAPER_TABLE5,
+    RIG_CAVEAT,
+    MetricsParams,
+    RunMetrics,
+    exclusion_lines,
+    fmt_sig,
+    metrics_from_columns,
+    metrics_from_run,
+)
 from trms_hil.telemetry.archive import Run
 
 __all__ = [
@@ -45,46 +55,6 @@ __all__ = [
     "report_markdown",
     "write_report",
 ]
-
-#: Table 4 (simulation): settling time pitch, yaw [s] and the overshoot remark.
-PAPER_TABLE4: dict[str, dict[str, Any]] = {
-    "loop_shaping": {"label": "H∞ LSC", "settling_s": (3.5, 4.0), "overshoot": "minor"},
-    "mixed_sensitivity": {
-        "label": "H∞ mixed sensitivity",
-        "settling_s": (3.2, 3.6),
-        "overshoot": "minor",
-    },
-    "moi": {"label": "H∞ mixed optimization (MOI)", "settling_s": (2.0, 2.5), "overshoot": "zero"},
-}
-
-#: Table 5 (experiment): (pitch, yaw) settling [s], rise [s], overshoot [%].
-PAPER_TABLE5: dict[str, dict[str, Any]] = {
-    "moi": {
-        "label": "Proposed H∞ MOI",
-        "settling_s": (13.16, 12.43),
-        "rise_s": (4.17, 3.23),
-        "overshoot_pct": (2.10, 2.59),
-    },
-    "fractional_pid": {
-        "label": "Fractional-order PID [45]",
-        "settling_s": (19.97, 17.77),
-        "rise_s": (5.87, 8.79),
-        "overshoot_pct": (38.03, 37.65),
-    },
-    "model_free": {
-        "label": "Model-free control [46]",
-        "settling_s": (15.45, 12.17),
-        "rise_s": (3.51, 1.97),
-        "overshoot_pct": (34.62, 31.85),
-    },
-    "ilc": {
-        "label": "Iterative learning control [47]",
-        "settling_s": (18.76, 16.25),
-        "rise_s": (8.36, 5.23),
-        "overshoot_pct": (20.13, 17.69),
-    },
-}
-
 
 def paper_key(name: str) -> str | None:
     """Which paper controller a name of ours corresponds to (None: no counterpart).
@@ -125,8 +95,8 @@ class ControllerResult:
 
     @classmethod
     def from_run(cls, name: str, run: Run, params: MetricsParams | None = None) -> ControllerResult:
-        """From a :class:`~trms_hil.telemetry.archive.Run`."""
-        return cls.from_columns(name, run.columns, params)
+        """From a :class:`~trms_hil.telemetry.archive.Run` (RUNNING windows only)."""
+        return cls(name, metrics_from_run(run, params), dict(run.columns))
 
     def signal(self, *names: str) -> np.ndarray | None:
         """The first present of ``names`` (archive or export naming)."""
@@ -162,7 +132,7 @@ def _as_results(
 
 
 def _num(x: float | None) -> float | None:
-    return None if x is None or not math.isfinite(x) else round(float(x), 4)
+    return None if x is None or not math.isfinite(x) else float(x)
 
 
 def _ours(r: ControllerResult) -> dict[str, float | None]:
@@ -178,6 +148,8 @@ def _ours(r: ControllerResult) -> dict[str, float | None]:
         "n_steps_yaw": len(y.steps),
         "n_unsettled_pitch": p.n_unsettled,
         "n_unsettled_yaw": y.n_unsettled,
+        "n_excluded_pitch": len(p.excluded),
+        "n_excluded_yaw": len(y.excluded),
     }
 
 
@@ -233,18 +205,25 @@ def report_json(
     }
 
 
-def _cell(v: Any, fmt: str = "{:.2f}") -> str:
-    if v is None:
-        return "—"
+def _cell(v: Any) -> str:
     if isinstance(v, str):
         return v
-    return fmt.format(v)
+    return fmt_sig(v)
 
 
 def _md_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
     lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
     lines += ["| " + " | ".join(r) + " |" for r in rows]
     return "\n".join(lines)
+
+
+def _with_flags(value: float | None, n_unsettled: int = 0, n_excluded: int = 0) -> str:
+    flags = []
+    if n_unsettled:
+        flags.append(f"{n_unsettled} not settled")
+    if n_excluded:
+        flags.append(f"{n_excluded} excluded")
+    return _cell(value) + (f" ({', '.join(flags)})" if flags else "")
 
 
 def report_markdown(
@@ -254,70 +233,86 @@ def report_markdown(
     params: MetricsParams | None = None,
     title: str = "TRMS controller comparison",
 ) -> str:
-    """Tables 4 and 5 side by side as Markdown."""
-    data = report_json(results, scenario=scenario, params=params)
+    """Tables 4 and 5 side by side as Markdown (settling, rise, overshoot; 3 digits)."""
+    res = _as_results(results, params)
+    data = report_json({r.name: r for r in res}, scenario=scenario)
     ours = data["table5"]["ours"]
     names = list(ours)
+
+    def settling(n: str, axis: str) -> str:
+        o = ours[n]
+        return _with_flags(o[f"settling_{axis}_s"], o[f"n_unsettled_{axis}"],
+                           o[f"n_excluded_{axis}"])  # fmt: skip
+
     t4p = data["table4"]["paper"]
     header4 = (
         [""] + [f"{n} (ours)" for n in names] + [f"{v['label']} (paper)" for v in t4p.values()]
     )
     rows4 = [
-        ["Settling time pitch [s]"]
-        + [_cell(ours[n]["settling_pitch_s"]) for n in names]
+        ["Settling time θ [s]"]
+        + [settling(n, "pitch") for n in names]
         + [_cell(v["settling_pitch_s"]) for v in t4p.values()],
-        ["Settling time yaw [s]"]
-        + [_cell(ours[n]["settling_yaw_s"]) for n in names]
+        ["Settling time φ [s]"]
+        + [settling(n, "yaw") for n in names]
         + [_cell(v["settling_yaw_s"]) for v in t4p.values()],
-        ["Overshoot pitch / yaw [%]"]
-        + [
-            f"{_cell(ours[n]['overshoot_pitch_pct'])} / {_cell(ours[n]['overshoot_yaw_pct'])}"
-            for n in names
-        ]
-        + [f"{v['overshoot']} overshoot" for v in t4p.values()],
+        ["Overshoot θ [%]"]
+        + [_cell(ours[n]["overshoot_pitch_pct"]) for n in names]
+        + [str(v["overshoot"]) for v in t4p.values()],
+        ["Overshoot φ [%]"]
+        + [_cell(ours[n]["overshoot_yaw_pct"]) for n in names]
+        + [str(v["overshoot"]) for v in t4p.values()],
     ]
     t5p = data["table5"]["paper"]
     header5 = (
-        [""] + [f"{n} (ours)" for n in names] + [f"{v['label']} (paper)" for v in t5p.values()]
+        [""] + [f"{n} (ours)" for n in names] + [f"{v['label']} (paper, rig)" for v in t5p.values()]
     )
-    metrics5 = [
-        ("Settling time θ [s]", "settling_pitch_s"),
-        ("Settling time φ [s]", "settling_yaw_s"),
+    rows5 = [
+        ["Settling time θ [s]"]
+        + [settling(n, "pitch") for n in names]
+        + [f"{v['settling_pitch_s']:g}" for v in t5p.values()],
+        ["Settling time φ [s]"]
+        + [settling(n, "yaw") for n in names]
+        + [f"{v['settling_yaw_s']:g}" for v in t5p.values()],
+    ]
+    for label, key in (
         ("Rise time θ [s]", "rise_pitch_s"),
         ("Rise time φ [s]", "rise_yaw_s"),
         ("Overshoot θ [%]", "overshoot_pitch_pct"),
         ("Overshoot φ [%]", "overshoot_yaw_pct"),
-    ]
-    rows5 = [
-        [label] + [_cell(ours[n][key]) for n in names] + [_cell(v[key]) for v in t5p.values()]
-        for label, key in metrics5
-    ]
-    unsettled = [
-        f"{n}: {o['n_unsettled_pitch']} pitch / {o['n_unsettled_yaw']} yaw step(s) not settled"
-        for n, o in ours.items()
-        if o["n_unsettled_pitch"] or o["n_unsettled_yaw"]
-    ]
+    ):
+        rows5.append(
+            [label] + [_cell(ours[n][key]) for n in names] + [f"{v[key]:g}" for v in t5p.values()]
+        )
+    details = []
+    for r in res:
+        lines = exclusion_lines(r.metrics)
+        if lines:
+            details.append(f"- {r.name}:")
+            details += [f"  - {ln.strip()}" for ln in lines]
     parts = [
         f"# {title}",
         "",
         *([f"Scenario: {scenario}", ""] if scenario else []),
-        "Our columns are measured on the recorded runs (means over the scenario's steps; rise "
-        "10-90 % of the step, settling into the 2 % band of the step size, overshoot in % of "
-        "the step size; see `trms_hil.metrics`). The paper's columns are its reported "
-        "figures (Table 4: simulation; Table 5: experiment on the rig).",
+        "Our columns are measured on the recorded runs of the simulated rig: means over the "
+        "steps measured while RUNNING (rise 10-90 % of the step, settling into the 2 % band of "
+        "the step size and staying there over the window's last 10 %, overshoot in % of the "
+        "step size; see `trms_hil.metrics`), three significant digits. The paper's columns are "
+        "its reported figures as printed.",
         "",
-        "## Table 4: control strategies (settling times; paper: simulation)",
+        "## Table 4: control strategies (the paper's simulation; comparable with ours)",
         "",
         _md_table(header4, rows4),
         "",
-        "## Table 5: response time specifications (paper: experiment)",
+        "## Table 5: response time specifications",
+        "",
+        f"The paper's columns here are {RIG_CAVEAT}; ours are simulated.",
         "",
         _md_table(header5, rows5),
         "",
     ]
-    if unsettled:
-        parts += ["Not settled within their segment (excluded from the means):", ""]
-        parts += [f"- {u}" for u in unsettled] + [""]
+    if details:
+        parts += ["Steps not settled or not measured (excluded from the means):", ""]
+        parts += [*details, ""]
     return "\n".join(parts) + "\n"
 
 

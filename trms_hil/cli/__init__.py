@@ -28,6 +28,8 @@ COMMANDS: tuple[tuple[str, str, str], ...] = (
     ("export", "export", "export a run archive to CSV or Parquet"),
     ("compare", "compare", "all controllers on one scenario, one table"),
     ("model", "model", "the plant model: linearize, simulate"),
+    ("doctor", "doctor", "check this machine for real-time runs: latency, ports, viewer"),
+    ("log", "log", "raw traffic logs: decode a .tlog or candump .log"),
 )
 
 
@@ -83,6 +85,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     except KeyboardInterrupt:
         return 130
+    except BrokenPipeError:  # `trms-hil ... | head`: the reader left; no traceback
+        import os
+
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141
 
 
 def _one_line(exc: BaseException) -> str:

@@ -36,15 +36,17 @@ def run(args: argparse.Namespace) -> int:
     import sys
 
     from sim.scenario import load_scenario
-    from trms_hil.core.errors import TrmsError
+    from trms_hil.cli.paths import check_output_dir
+    from trms_hil.core.errors import LinkError, TrmsError
     from trms_hil.runtime.service import ServiceConfig
     from trms_hil.runtime.session import DEFAULT_CONTROLLER
     from trms_hil.telemetry.archive import read_run
     from trms_hil.telemetry.report import write_report
 
     t0 = time.perf_counter()
-    scenario = load_scenario(args.scenario)
     out = Path(args.out) if args.out else Path("runs") / time.strftime("compare-%Y%m%d-%H%M%S")
+    check_output_dir(out, "--out")
+    scenario = load_scenario(args.scenario)
     folder = DEFAULT_CONTROLLER.parent
     available = [(name, folder / f) for name, f in CONTROLLERS if (folder / f).exists()]
     missing = [f for _, f in CONTROLLERS if not (folder / f).exists()]
@@ -70,6 +72,10 @@ def run(args: argparse.Namespace) -> int:
                  "--scenario", args.scenario, "--no-rerun", "--out", str(run_dir), "--json"],
                 capture_output=True, text=True,
             )  # fmt: skip
+            if proc.returncode in (2, 3):  # bad input / rig unreachable: the demo said why
+                err = proc.stderr.strip().splitlines()
+                exc = LinkError if proc.returncode == 3 else TrmsError
+                raise exc(f"{name}: {err[-1] if err else f'demo exit {proc.returncode}'}")
             failsafes[name] = "NONE" if proc.returncode == 0 else f"exit {proc.returncode}"
         runs[name] = read_run(run_dir)
     files = write_report(runs, out, scenario=scenario.name, plots=not args.no_plots,

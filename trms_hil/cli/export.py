@@ -20,15 +20,25 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    """Export the run."""
+    """Export the run (exit 2 with one line for bad input)."""
+    from trms_hil.cli.paths import check_output_file
+    from trms_hil.core.errors import TrmsError
     from trms_hil.telemetry.archive import read_run
     from trms_hil.telemetry.export import export_csv, export_parquet
 
+    option, target = ("--csv", args.csv) if args.csv else ("--parquet", args.parquet)
+    out = check_output_file(target, option)
     r = read_run(args.run_dir)
-    if args.csv:
-        rows, path, fmt = export_csv(r, args.csv), args.csv, "csv"
-    else:
-        rows, path, fmt = export_parquet(r, args.parquet), args.parquet, "parquet"
+    if r.n_rows == 0:
+        why = f" ({'; '.join(r.notes)})" if r.notes else ""
+        raise TrmsError(f"{args.run_dir}: no rows to export{why}")
+    try:
+        if args.csv:
+            rows, path, fmt = export_csv(r, out), out, "csv"
+        else:
+            rows, path, fmt = export_parquet(r, out), out, "parquet"
+    except OSError as exc:
+        raise TrmsError(f"{option} {out}: cannot write ({exc.strerror or exc})") from None
     if args.json:
         print(
             json.dumps({"format": fmt, "path": str(path), "rows": rows, "truncated": r.truncated})

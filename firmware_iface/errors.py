@@ -30,3 +30,9 @@ class TransportError(WireError):
 
 class NoPeerError(TransportError):
     """A ``udpin`` endpoint was asked to send before it heard any peer."""
+
+
+class LinkError(TransportError):
+    """A link could not be opened, or was used after it was closed (exit code 3)."""
+
+    exit_code = 3

@@ -79,8 +79,9 @@ class SensorFrame:
         Rates in rad/s, |x| <= 32.767.
     main_rotor_rad_s, tail_rotor_rad_s : float
         Rotor speeds in rad/s, |x| <= 1023.5.
-    status : StatusFlags
-        Rig status bits.
+    status : int
+        Rig status bits (:class:`StatusFlags` values; decoded as a plain int, so that
+        arbitrary bit patterns cost no memory and no enum construction).
     """
 
     seq: int
@@ -91,7 +92,7 @@ class SensorFrame:
     yaw_rate_rad_s: float
     main_rotor_rad_s: float
     tail_rotor_rad_s: float
-    status: StatusFlags
+    status: int
 
 
 @dataclass(frozen=True, slots=True)
@@ -106,15 +107,15 @@ class ActuatorFrame:
         ``seq`` of the sensor frame this command answers (latency measurement).
     u1_v, u2_v : float
         Main and tail motor voltages in V, |u| <= 8.191 (the rig saturates at ±2.5 V).
-    flags : ModeFlags
-        Host mode bits.
+    flags : int
+        Host mode bits (:class:`ModeFlags` values, a plain int).
     """
 
     seq: int
     sensor_seq_echo: int
     u1_v: float
     u2_v: float
-    flags: ModeFlags
+    flags: int
 
 
 @dataclass(frozen=True, slots=True)
@@ -131,8 +132,8 @@ class Heartbeat:
         Coarse state.
     armed : bool
         Whether the sender considers the rig armed.
-    status : StatusFlags
-        Rig status bits (the host sends its own view or NONE).
+    status : int
+        Rig status bits (:class:`StatusFlags` values, a plain int; the host sends 0).
     """
 
     system_id: int
@@ -140,7 +141,7 @@ class Heartbeat:
     role: NodeRole
     state: NodeState
     armed: bool
-    status: StatusFlags = StatusFlags.NONE
+    status: int = 0
 
 
 @dataclass(frozen=True, slots=True)

@@ -156,6 +156,14 @@ def parse_link_url(url: str) -> LinkUrl:
 
 
 _DONTWAIT = getattr(socket, "MSG_DONTWAIT", 0)
+_SCRATCH: list[bytearray] = []
+
+
+def _scratch() -> bytearray:
+    """A reusable buffer for discarded datagrams (allocated once per process)."""
+    if not _SCRATCH:
+        _SCRATCH.append(bytearray(_MAX_DATAGRAM))
+    return _SCRATCH[0]
 
 
 def _wait_readable(sock: socket.socket, timeout_s: float | None) -> bool:
@@ -231,33 +239,75 @@ def _family(host: str) -> socket.AddressFamily:
 
 
 class UdpInEndpoint(_SocketEndpoint):
-    """``udpin``: bind to (host, port) and answer the last peer heard.
+    """``udpin``: bind to (host, port) and answer the peer.
 
     Parameters
     ----------
     host, port : str, int
         Address to bind (port 0: the OS picks one, see ``local_address``).
     drop_without_peer : bool
-        If True, ``send`` before any peer was heard drops the data and counts it in
+        If True, ``send`` before a peer is known drops the data and counts it in
         ``dropped_no_peer``; if False (default) it raises :class:`NoPeerError`.
+    auto_peer : bool
+        True (default): the peer is whoever sent the last datagram. False: the owner sets
+        it with :meth:`lock_peer` (what a :class:`~firmware_iface.link.Link` does once it
+        has validated a frame, so that garbage from a stranger cannot redirect replies).
+
+    Notes
+    -----
+    :meth:`lock_peer` also *connects* the socket to the peer: from then on the kernel
+    delivers only that address's datagrams (a flood from any other port never reaches
+    this process). :meth:`unlock_peer` re-binds a fresh socket to the same local address.
     """
 
-    def __init__(self, host: str, port: int, *, drop_without_peer: bool = False) -> None:
+    def __init__(
+        self, host: str, port: int, *, drop_without_peer: bool = False, auto_peer: bool = True
+    ) -> None:
         super().__init__()
+        self._sock = self._bind(host, port)
+        self._bound = self._sock.getsockname()[:2]
+        self._host = host
+        self.peer: tuple[Any, ...] | None = None
+        self.locked = False
+        self.auto_peer = auto_peer
+        self.drop_without_peer = drop_without_peer
+        self.dropped_no_peer = 0
+        self.send_errors = 0
+
+    @staticmethod
+    def _bind(host: str, port: int) -> socket.socket:
         sock = socket.socket(_family(host), socket.SOCK_DGRAM)
         try:
             sock.bind((host, port))
         except OSError as exc:
             sock.close()
             raise TransportError(f"udpin {host}:{port}: cannot bind ({exc.strerror})") from None
-        self._sock = sock
-        self.peer: tuple[Any, ...] | None = None
-        self.drop_without_peer = drop_without_peer
-        self.dropped_no_peer = 0
-        self.send_errors = 0
+        return sock
+
+    def lock_peer(self, addr: tuple[Any, ...]) -> None:
+        """Answer only ``addr`` and have the kernel drop every other sender's datagrams."""
+        sock = self._s()
+        try:
+            sock.connect(addr)
+        except OSError as exc:
+            raise TransportError(f"udpin: cannot lock to {addr} ({exc.strerror})") from None
+        self.peer = addr
+        self.locked = True
+
+    def unlock_peer(self) -> None:
+        """Forget the peer and listen to everyone again (a fresh socket, same address)."""
+        if not self.locked:
+            self.peer = None
+            return
+        old = self._s()
+        old.close()
+        self._sock = None
+        self._sock = self._bind(self._host, self._bound[1])
+        self.peer = None
+        self.locked = False
 
     def send(self, data: bytes) -> None:
-        """Send one datagram to the last peer heard."""
+        """Send one datagram to the peer."""
         sock = self._s()
         if self.peer is None:
             if self.drop_without_peer:
@@ -265,19 +315,41 @@ class UdpInEndpoint(_SocketEndpoint):
                 return
             raise NoPeerError("udpin endpoint cannot send before it has heard a peer")
         try:
-            sock.sendto(data, self.peer)
+            if self.locked:
+                sock.send(data)
+            else:
+                sock.sendto(data, self.peer)
         except OSError:
             self.send_errors += 1
 
     def recv(self, timeout_s: float | None) -> bytes:
-        """Return one datagram (and remember its sender as the peer), or b"" on timeout."""
+        """Return one datagram, or b"" on timeout (``auto_peer``: its sender becomes the
+        peer)."""
+        return self.recv_from(timeout_s)[0]
+
+    def recv_from(self, timeout_s: float | None) -> tuple[bytes, Any]:
+        """Return one datagram and its sender's address, or (b"", None) on timeout."""
         sock = self._s()
         try:
             data, addr = _rx(sock, timeout_s, sock.recvfrom)
         except (TimeoutError, BlockingIOError, ConnectionRefusedError):
-            return b""
-        self.peer = addr
-        return data
+            return b"", None
+        if self.auto_peer and not self.locked:
+            self.peer = addr
+        return data, addr
+
+    def discard(self, limit: int) -> int:
+        """Read and drop up to ``limit`` queued datagrams without waiting; return how many."""
+        sock = self._s()
+        n = 0
+        buf = _scratch()
+        try:
+            while n < limit:
+                sock.recv_into(buf, 0, _DONTWAIT)
+                n += 1
+        except (BlockingIOError, InterruptedError, ConnectionRefusedError):
+            pass
+        return n
 
 
 class UdpOutEndpoint(_SocketEndpoint):
@@ -318,6 +390,21 @@ class UdpOutEndpoint(_SocketEndpoint):
         except ConnectionRefusedError:
             self.peer_unreachable += 1
             return b""
+
+    def discard(self, limit: int) -> int:
+        """Read and drop up to ``limit`` queued datagrams without waiting; return how many."""
+        sock = self._s()
+        n = 0
+        buf = _scratch()
+        try:
+            while n < limit:
+                sock.recv_into(buf, 0, _DONTWAIT)
+                n += 1
+        except (BlockingIOError, InterruptedError):
+            pass
+        except ConnectionRefusedError:
+            self.peer_unreachable += 1
+        return n
 
 
 class TcpClientEndpoint(_SocketEndpoint):

@@ -13,6 +13,7 @@ module holds what happens on the actuator side and on the wire:
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -134,18 +135,33 @@ class WireFaults:
         self.dropped = 0
         self.corrupted = 0
 
-    def apply(self, data: bytes) -> bytes | None:
-        """Return ``data`` unchanged, with one bit flipped, or None (dropped)."""
+    def apply(self, item: Any, now: float = 0.0) -> list[Any]:
+        """What to send for one outgoing item: ``[item]``, ``[item with one bit flipped]``
+        or ``[]`` (dropped). Items are encoded bytes (MAVLink) or ``can.Message`` objects
+        (their data is flipped in a copy)."""
         s = self.spec
-        if not s.active or not data:
-            return data
+        if not s.active:
+            return [item]
+        data = item if isinstance(item, bytes | bytearray) else bytes(item.data)
+        if not data:
+            return [item]
         if s.drop_probability and self.rng.random() < s.drop_probability:
             self.dropped += 1
-            return None
+            return []
         if s.corrupt_probability and self.rng.random() < s.corrupt_probability:
             bit = int(self.rng.integers(0, len(data) * 8))
             b = bytearray(data)
             b[bit >> 3] ^= 1 << (bit & 7)
             self.corrupted += 1
-            return bytes(b)
-        return data
+            if isinstance(item, bytes | bytearray):
+                return [bytes(b)]
+            import copy
+
+            m = copy.copy(item)
+            m.data = b
+            return [m]
+        return [item]
+
+    def due(self, now: float) -> list[Any]:
+        """Items held back for later (none: this filter never delays)."""
+        return []

@@ -7,8 +7,9 @@ Two layers:
   cuts the motors when no command came for ``command_timeout_s`` (MOTOR_CUT_TIMEOUT),
   refuses non-zero commands while disarmed (COMMAND_REFUSED), arms/disarms by command and
   withholds sensor frames during the scenario's drop-outs.
-- :class:`RigRunner` binds a core to a wire (:class:`MavlinkRigWire` or
-  :class:`CanRigWire`) and a pacing:
+- :class:`RigRunner` binds a core to the rig's end of a link (the shared
+  :mod:`firmware_iface.link` MAVLink and CAN backends in the ``rig`` role, which lock to
+  one host, bound the input per cycle and keep the host's stream in order) and a pacing:
 
   * ``realtime``: its own monotonic clock with absolute deadlines ``t0 + k·T`` (a late
     sample is counted as an overrun and missed deadlines are skipped, never bunched);
@@ -31,11 +32,10 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 
-from firmware_iface.errors import NoPeerError, TransportError
 from firmware_iface.frames import (
     ARM_DISARM_COMMAND,
     AckResult,
@@ -48,6 +48,7 @@ from firmware_iface.frames import (
     SensorFrame,
     StatusFlags,
 )
+from firmware_iface.link import Link
 from firmware_iface.units import (
     ANGLE_MAX_RAD,
     RATE_MAX_RAD_S,
@@ -137,6 +138,12 @@ class RigConfig:
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0.0):
                 raise ConfigError(f"rig.{name}: {v!r} must be >= 0 seconds")
+
+    @property
+    def host_timeout_s(self) -> float:
+        """Silence of the host after which the rig forgets it (its peer lock): the
+        heartbeat timeout, or 3 s when that is off."""
+        return self.heartbeat_timeout_s if self.heartbeat_timeout_s > 0 else 3.0
 
     def replace(self, **changes: Any) -> RigConfig:
         """A copy with some fields changed (validated again)."""
@@ -552,114 +559,6 @@ class RigCore:
         )
 
 
-# ---------------------------------------------------------------------- wires
-class RigWire(Protocol):
-    """What the runner needs from a wire."""
-
-    def send(self, frame: SensorFrame | Heartbeat | CommandAck) -> None: ...
-
-    def poll(self, timeout_s: float) -> list[Any]: ...
-
-    def counters(self) -> dict[str, int]: ...
-
-    def close(self) -> None: ...
-
-
-class MavlinkRigWire:
-    """The rig's MAVLink side: a :class:`MavlinkCodec` on a byte endpoint.
-
-    A ``udpin`` endpoint cannot send before the host was heard: such frames are dropped
-    and counted (``no_peer_drops``).
-    """
-
-    def __init__(self, endpoint: Any, codec: Any, faults: WireFaults | None = None) -> None:
-        self.endpoint = endpoint
-        self.codec = codec
-        self.faults = faults
-        self.no_peer_drops = 0
-        self.send_errors = 0
-
-    def send(self, frame: SensorFrame | Heartbeat | CommandAck) -> None:
-        data: bytes | None = self.codec.encode(frame)
-        if self.faults is not None:
-            data = self.faults.apply(data)  # type: ignore[arg-type]
-            if data is None:
-                return
-        try:
-            self.endpoint.send(data)
-        except NoPeerError:
-            self.no_peer_drops += 1
-        except TransportError:
-            self.send_errors += 1
-
-    def poll(self, timeout_s: float) -> list[Any]:
-        try:
-            data = self.endpoint.recv(max(0.0, timeout_s))
-        except TransportError:
-            return []
-        if not data:
-            return []
-        if self.endpoint.is_stream:
-            return self.codec.feed(data)
-        return self.codec.decode(data)
-
-    def counters(self) -> dict[str, int]:
-        d = self.codec.counters.as_dict()
-        d["no_peer_drops"] = self.no_peer_drops
-        d["send_errors"] = self.send_errors
-        return d
-
-    def close(self) -> None:
-        self.endpoint.close()
-
-
-class CanRigWire:
-    """The rig's CAN side: a :class:`CanCodec` on a python-can bus."""
-
-    def __init__(self, bus: Any, codec: Any, faults: WireFaults | None = None) -> None:
-        self.bus = bus
-        self.codec = codec
-        self.faults = faults
-        self.send_errors = 0
-
-    def send(self, frame: SensorFrame | Heartbeat | CommandAck) -> None:
-        import can
-
-        for msg in self.codec.encode(frame):
-            if self.faults is not None:
-                data = self.faults.apply(bytes(msg.data))
-                if data is None:
-                    continue
-                msg.data = bytearray(data)
-            try:
-                self.bus.send(msg)
-            except (can.CanError, OSError):
-                self.send_errors += 1
-
-    def poll(self, timeout_s: float) -> list[Any]:
-        import can
-
-        out = []
-        try:
-            msg = self.bus.recv(max(0.0, timeout_s))
-            while msg is not None:
-                f = self.codec.decode(msg)
-                if f is not None:
-                    out.append(f)
-                msg = self.bus.recv(0.0)
-        except (can.CanError, OSError):
-            self.send_errors += 1
-        return out
-
-    def counters(self) -> dict[str, int]:
-        d = self.codec.counters.as_dict()
-        d["send_errors"] = self.send_errors
-        return d
-
-    def close(self) -> None:
-        self.bus.shutdown()
-
-
 # ---------------------------------------------------------------------- the runner
 @dataclass(frozen=True)
 class RigSummary:
@@ -675,7 +574,7 @@ class RigSummary:
     stats : dict
         :class:`RigStats` fields.
     wire : dict
-        Codec counters and transport drops.
+        Link counters (peer lock, read budget, sequence) and codec counters.
     final_state : list of float
         Plant state at exit.
     """
@@ -698,12 +597,14 @@ class RigSummary:
 
 
 class RigRunner:
-    """Runs a :class:`RigCore` on a :class:`RigWire` with lockstep or real-time pacing.
+    """Runs a :class:`RigCore` on a rig-role :class:`~firmware_iface.link.Link` with lockstep
+    or real-time pacing.
 
     Parameters
     ----------
     core : RigCore
-    wire : RigWire
+    link : firmware_iface.link.Link
+        The rig's end of the wire (:func:`open_rig_link`); closed by the caller.
     pacing : str
         ``"lockstep"`` or ``"realtime"`` (default: the core's config).
     clock : callable
@@ -721,7 +622,7 @@ class RigRunner:
     def __init__(
         self,
         core: RigCore,
-        wire: RigWire,
+        link: Link,
         *,
         pacing: str | None = None,
         clock: Callable[[], float] = time.monotonic,
@@ -729,7 +630,7 @@ class RigRunner:
         spin_s: float = 0.0,
     ) -> None:
         self.core = core
-        self.wire = wire
+        self.link = link
         self.pacing = pacing or core.config.pacing
         if self.pacing not in PACINGS:
             raise ConfigError(f"pacing {self.pacing!r} not one of {', '.join(PACINGS)}")
@@ -740,14 +641,19 @@ class RigRunner:
         self._stop = False
         self._next_hb = 0.0
         self._next_parent_check = 0.0
+        self._epoch = link.peer_lock.epoch
+        self._relocked = False
 
     def stop(self) -> None:
         """Ask :meth:`run` to return (safe from a signal handler)."""
         self._stop = True
 
     def _housekeeping(self, wall: float) -> str | None:
-        if wall >= self._next_hb:
-            self.wire.send(self.core.heartbeat())
+        epoch = self.link.peer_lock.epoch
+        if wall >= self._next_hb or epoch != self._epoch:  # at once to a newly locked host
+            self._relocked = epoch != self._epoch
+            self._epoch = epoch
+            self.link.send(self.core.heartbeat())
             self._next_hb = wall + self.core.config.heartbeat_period_s
         if self.parent_alive is not None and wall >= self._next_parent_check:
             self._next_parent_check = wall + 1.0
@@ -758,7 +664,7 @@ class RigRunner:
     def _handle_common(self, f: Any, t_s: float, wall: float) -> None:
         core = self.core
         if isinstance(f, ArmCommand):
-            self.wire.send(core.on_arm(f, t_s))
+            self.link.send(core.on_arm(f, t_s))
         elif isinstance(f, Heartbeat) and f.role is NodeRole.HOST:
             core.stats.host_heartbeats += 1
             self._last_host_hb = wall
@@ -766,12 +672,12 @@ class RigRunner:
     def _finish(self, reason: str, t_s: float) -> RigSummary:
         core = self.core
         core.cut_motors(t_s)
-        self.wire.send(core.heartbeat())
+        self.link.send(core.heartbeat())
         return RigSummary(
             reason,
             core.t_plant_s,
             dict(core.stats.__dict__),
-            self.wire.counters(),
+            {**self.link.all_counters(), **self.link.codec_counters()},
             list(core.x),
         )
 
@@ -787,13 +693,15 @@ class RigRunner:
         wall = self.clock()
         self._next_hb = wall
         self._last_host_hb = wall
+        # the heartbeat first: a host locks to the rig on it, then takes its frames
+        self._housekeeping(wall)
         frame = core.first_sample()
         if frame is None:  # the whole run lies in a drop-out (or duration 0 < first period)
             return self._finish("duration", core.t_s)
         last_heard: float | None = None
         started = wall
         last_sent = wall
-        self.wire.send(frame)
+        self.link.send(frame)
         while not self._stop:
             wall = self.clock()
             reason = self._housekeeping(wall)
@@ -804,14 +712,15 @@ class RigRunner:
                     return self._finish("startup_timeout", core.t_s)
             elif wall - last_heard > cfg.idle_timeout_s:
                 return self._finish("idle", core.t_s)
-            if wall - last_sent > cfg.resend_s:
-                self.wire.send(frame)
+            if wall - last_sent > cfg.resend_s or self._relocked:
+                self._relocked = False
+                self.link.send(frame)
                 core.stats.resent_frames += 1
                 last_sent = wall
             # poll without blocking for a moment after each answer (the host's next frame
             # usually comes within ~100 µs; an idle-state wake-up costs more), then sleep
             spinning = wall - last_sent < self.spin_s
-            frames = self.wire.poll(0.0 if spinning else min(cfg.resend_s, cfg.heartbeat_period_s))
+            frames = self.link.recv(0.0 if spinning else min(cfg.resend_s, cfg.heartbeat_period_s))
             if not frames:
                 if spinning:
                     os.sched_yield()  # let the host run if it shares this core
@@ -826,7 +735,7 @@ class RigRunner:
                             return self._finish("duration", core.t_s)
                         continue  # stale: the resend timer repeats the current sample
                     frame = nxt
-                    self.wire.send(frame)
+                    self.link.send(frame)
                     last_sent = wall
                 else:
                     self._handle_common(f, core.t_s, wall)
@@ -841,6 +750,7 @@ class RigRunner:
         self._last_host_hb = t0
         k = 0
         next_deadline = t0
+        self._housekeeping(t0)  # the heartbeat before the first sample
         while not self._stop:
             wall = self.clock()
             if wall >= next_deadline:
@@ -850,13 +760,13 @@ class RigRunner:
                 # apply every command already waiting before judging the command timeout:
                 # after a stall of this process the host's frames are queued, not missing
                 for _ in range(1000):  # bounded: at most this many queued datagrams
-                    pending = self.wire.poll(0.0)
+                    pending = self.link.recv(0.0)
                     if not pending:
                         break
                     self._apply(pending, t0)
                 frame = core.sample(t_s)
                 if frame is not None:
-                    self.wire.send(frame)
+                    self.link.send(frame)
                 k += 1
                 behind = int((wall - t0) / period) + 1
                 if behind > k:
@@ -874,7 +784,7 @@ class RigRunner:
             ):
                 core.lose_heartbeat(wall - t0)
             timeout = max(0.0, next_deadline - self.clock())
-            self._apply(self.wire.poll(timeout), t0)
+            self._apply(self.link.recv(timeout), t0)
         return self._finish("stopped", self.clock() - t0)
 
     def _apply(self, frames: list[Any], t0: float) -> None:
@@ -890,47 +800,44 @@ class RigRunner:
 
 
 # ---------------------------------------------------------------------- assembly
-def open_rig_wire(link: str, config: RigConfig) -> RigWire:
-    """Open the rig's side of ``link`` (a MAVLink or CAN link URL) for ``config``.
+def open_rig_link(url: str, config: RigConfig, **options: Any) -> Link:
+    """Open the rig's side of ``url`` (a MAVLink or CAN link URL) for ``config``: the
+    shared :mod:`firmware_iface.link` backends in the ``rig`` role, with the config's ids,
+    host lock, signing key and wire faults.
 
     Raises
     ------
     firmware_iface.errors.WireError
         Bad URL, key file or transport.
     """
-    from firmware_iface.transport import open_can_bus, open_endpoint, parse_link_url
+    from firmware_iface.link import open_link
+    from firmware_iface.transport import parse_link_url
 
-    url = parse_link_url(link)
+    parsed = parse_link_url(url)
     faults = WireFaults(config.faults) if config.faults.active else None
-    if url.protocol == "can":
-        from firmware_iface.can.codec import CanCodec
+    opts: dict[str, Any] = {"tx_filter": faults, "peer_timeout_s": config.host_timeout_s}
+    if parsed.protocol == "can":
+        opts.update(node_id=config.system_id, peer_node=config.host_system,
+                    component_id=config.component_id)  # fmt: skip
+    else:
+        from firmware_iface.mavlink.signing import SigningConfig
 
-        bus = open_can_bus(url)
-        return CanRigWire(bus, CanCodec(config.system_id, peer_node=config.host_system), faults)
-    from firmware_iface.mavlink.codec import MavlinkCodec
-    from firmware_iface.mavlink.signing import SigningConfig
-
-    signing = SigningConfig.from_file(config.signing_key_file) if config.signing_key_file else None
-    codec = MavlinkCodec(
-        config.system_id,
-        config.component_id,
-        peer_system=config.host_system,
-        signing=signing,
-    )
-    kw = {"drop_without_peer": True} if url.transport == "udpin" else {}
-    endpoint = open_endpoint(url, **kw)
-    return MavlinkRigWire(endpoint, codec, faults)
+        signing = (
+            SigningConfig.from_file(config.signing_key_file) if config.signing_key_file else None
+        )
+        opts.update(system_id=config.system_id, component_id=config.component_id,
+                    peer_system=config.host_system, signing=signing)  # fmt: skip
+    opts.update(options)
+    return open_link(url, "rig", **opts)
 
 
 __all__ = [
-    "CanRigWire",
-    "MavlinkRigWire",
     "RigConfig",
     "RigCore",
     "RigRunner",
     "RigStats",
     "RigSummary",
     "load_rig_config",
-    "open_rig_wire",
+    "open_rig_link",
     "parse_rig_config",
 ]

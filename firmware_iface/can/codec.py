@@ -30,11 +30,9 @@ from firmware_iface.frames import (
     CommandAck,
     Frame,
     Heartbeat,
-    ModeFlags,
     NodeRole,
     NodeState,
     SensorFrame,
-    StatusFlags,
 )
 from firmware_iface.units import (
     ANGLE_MAX_RAD,
@@ -341,7 +339,7 @@ class CanCodec:
             b["yaw_rate"] / 1e3,
             b["main_rotor"] / 2.0,
             b["tail_rotor"] / 2.0,
-            StatusFlags(cc["status"]),
+            cc["status"],
         )
 
     def _actuator(self, raw: dict[str, int]) -> ActuatorFrame | None:
@@ -357,7 +355,7 @@ class CanCodec:
         self._last_act_seq = seq
         self._last_echo = echo
         c.frames_ok += 1
-        return ActuatorFrame(seq, echo, raw["u1"] / 1e3, raw["u2"] / 1e3, ModeFlags(raw["flags"]))
+        return ActuatorFrame(seq, echo, raw["u1"] / 1e3, raw["u2"] / 1e3, raw["flags"])
 
     def _heartbeat(self, fid: int, raw: dict[str, int]) -> Heartbeat | None:
         c = self.counters
@@ -374,7 +372,7 @@ class CanCodec:
             NodeRole.RIG if fid == ID_HEARTBEAT_RIG else NodeRole.HOST,
             NodeState(raw["state"]),
             bool(raw["armed"]),
-            StatusFlags(raw["status"]),
+            raw["status"],
         )
 
     def _arm(self, raw: dict[str, int]) -> ArmCommand | None:

@@ -30,11 +30,9 @@ from firmware_iface.frames import (
     CommandAck,
     Frame,
     Heartbeat,
-    ModeFlags,
     NodeRole,
     NodeState,
     SensorFrame,
-    StatusFlags,
 )
 from firmware_iface.mavlink import generated
 from firmware_iface.mavlink.signing import SIGNATURE_LEN, SigningConfig, SigningState
@@ -66,6 +64,8 @@ except ImportError:  # pragma: no cover - exercised only without fastcrc
 MAV = generated.trms
 STX_V2 = 0xFD
 HEADER_LEN = 10
+#: Longest MAVLink 2 frame: header, 255 payload bytes, CRC, signature.
+MAX_FRAME_LEN = HEADER_LEN + 255 + 2 + 13
 IFLAG_SIGNED = 0x01
 MSG_ID_SENSOR = MAV.MAVLINK_MSG_ID_TRMS_SENSOR
 MSG_ID_ACTUATOR = MAV.MAVLINK_MSG_ID_TRMS_ACTUATOR
@@ -99,24 +99,6 @@ _STATE_TO_MAV = {
     NodeState.CRITICAL: MAV.MAV_STATE_CRITICAL,
 }
 _MAV_TO_STATE = {v: k for k, v in _STATE_TO_MAV.items()}
-
-_status_cache: dict[int, StatusFlags] = {}
-_mode_cache: dict[int, ModeFlags] = {}
-
-
-def _status(v: int) -> StatusFlags:
-    f = _status_cache.get(v)
-    if f is None:
-        f = _status_cache[v] = StatusFlags(v)
-    return f
-
-
-def _mode(v: int) -> ModeFlags:
-    f = _mode_cache.get(v)
-    if f is None:
-        f = _mode_cache[v] = ModeFlags(v)
-    return f
-
 
 Decoded = Frame | Any  # a frame, or a generated pymavlink MAVLink_message for other messages
 
@@ -328,28 +310,36 @@ class MavlinkCodec:
         raise WireError(f"cannot encode {type(frame).__name__}")
 
     # ------------------------------------------------------------------ decoding
-    def decode(self, buf: bytes | bytearray | memoryview) -> list[Decoded]:
+    def decode(
+        self, buf: bytes | bytearray | memoryview, src: list[int] | None = None
+    ) -> list[Decoded]:
         """Decode every frame in one whole datagram.
 
         A frame cut off by the end of the buffer is counted as ``truncated``. Never raises
-        on input bytes.
+        on input bytes. If ``src`` is given, the source of every returned frame is appended
+        to it as ``system_id << 8 | component_id`` (same order as the frames).
         """
         out: list[Decoded] = []
-        self._scan(bytes(buf), out, stream=False)
+        self._scan(bytes(buf), out, False, src)
         return out
 
-    def feed(self, chunk: bytes | bytearray | memoryview) -> list[Decoded]:
+    def feed(
+        self, chunk: bytes | bytearray | memoryview, src: list[int] | None = None
+    ) -> list[Decoded]:
         """Decode a chunk of a byte stream (TCP, serial).
 
-        An incomplete frame at the end is kept and completed by the next chunk.
+        An incomplete frame at the end is kept (at most one frame's worth) and completed by
+        the next chunk. ``src`` as in :meth:`decode`.
         """
         out: list[Decoded] = []
         data = self._pending + bytes(chunk) if self._pending else bytes(chunk)
-        end = self._scan(data, out, stream=True)
-        self._pending = data[end:]
+        end = self._scan(data, out, True, src)
+        self._pending = data[end:][-MAX_FRAME_LEN:]
         return out
 
-    def _scan(self, buf: bytes, out: list[Decoded], stream: bool) -> int:
+    def _scan(
+        self, buf: bytes, out: list[Decoded], stream: bool, src: list[int] | None = None
+    ) -> int:
         """Decode frames in ``buf``; return the index where an incomplete tail starts."""
         n = len(buf)
         i = 0
@@ -419,6 +409,7 @@ class MavlinkCodec:
             if self.peer_system is not None and sysid != self.peer_system:
                 c.wrong_system += 1
                 continue
+            n_out = len(out)
             if msgid == MSG_ID_SENSOR:
                 if plen == _SENSOR_LEN:
                     t = _SENSOR.unpack_from(buf, start + HEADER_LEN)
@@ -446,10 +437,12 @@ class MavlinkCodec:
                             t[5] / 1e6,
                             t[6] / 1e3,
                             t[7] / 1e3,
-                            _status(t[8]),
+                            t[8],
                         )
                     )
                     c.frames_ok += 1
+                    if src is not None:
+                        src.append(sysid << 8 | compid)
                 else:
                     c.out_of_range += 1
                 continue
@@ -466,12 +459,16 @@ class MavlinkCodec:
                     c.wrong_system += 1
                     continue
                 if -_VOLT_MAX <= a[2] <= _VOLT_MAX and -_VOLT_MAX <= a[3] <= _VOLT_MAX:
-                    out.append(ActuatorFrame(a[0], a[1], a[2] / 1e3, a[3] / 1e3, _mode(a[6])))
+                    out.append(ActuatorFrame(a[0], a[1], a[2] / 1e3, a[3] / 1e3, a[6]))
                     c.frames_ok += 1
+                    if src is not None:
+                        src.append(sysid << 8 | compid)
                 else:
                     c.out_of_range += 1
                 continue
             self._decode_other(buf[start:total_end], out)
+            if src is not None and len(out) > n_out:
+                src.append(sysid << 8 | compid)
         return n
 
     def _decode_other(self, frame: bytes, out: list[Decoded]) -> None:
@@ -497,7 +494,7 @@ class MavlinkCodec:
                             role,
                             _MAV_TO_STATE.get(msg.system_status, NodeState.CRITICAL),
                             bool(msg.base_mode & MAV.MAV_MODE_FLAG_SAFETY_ARMED),
-                            _status(msg.custom_mode),
+                            int(msg.custom_mode),
                         )
                     )
                     c.frames_ok += 1

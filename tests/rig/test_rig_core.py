@@ -54,8 +54,8 @@ def test_disarmed_rig_refuses_nonzero_commands() -> None:
     assert not core.armed
     assert core.on_actuator(act(0, 2.0, 1.0), 0.0) is False
     f = core.sample(T)
-    assert f is not None and StatusFlags.COMMAND_REFUSED in f.status
-    assert StatusFlags.ARMED not in f.status
+    assert f is not None and f.status & StatusFlags.COMMAND_REFUSED
+    assert not f.status & StatusFlags.ARMED
     assert core.applied_u_v == (0.0, 0.0)
     for k in range(1, 50):
         core.on_actuator(act(k, 2.0, 1.0), k * T)
@@ -65,7 +65,7 @@ def test_disarmed_rig_refuses_nonzero_commands() -> None:
     # a zero command while disarmed is not a refusal
     core.on_actuator(act(50, 0.0, 0.0), 50 * T)
     f = core.sample(51 * T)
-    assert f is not None and StatusFlags.COMMAND_REFUSED not in f.status
+    assert f is not None and not f.status & StatusFlags.COMMAND_REFUSED
 
 
 def test_arm_disarm_by_command() -> None:
@@ -75,7 +75,7 @@ def test_arm_disarm_by_command() -> None:
     assert core.armed and core.heartbeat().state is NodeState.ACTIVE
     assert core.on_actuator(act(0, 1.0), 0.0)
     f = core.sample(T)
-    assert f is not None and StatusFlags.ARMED in f.status
+    assert f is not None and f.status & StatusFlags.ARMED
     core.on_arm(ArmCommand(False), T)
     assert not core.armed and core.applied_u_v == (0.0, 0.0)
     assert core.heartbeat().state is NodeState.STANDBY
@@ -85,10 +85,10 @@ def test_motor_cut_after_command_timeout() -> None:
     core = RigCore(scenario(), RigConfig(start_armed=True, command_timeout_s=0.1))
     core.on_actuator(act(0, 1.5), 0.0)
     f = core.sample(0.1)
-    assert f is not None and StatusFlags.MOTOR_CUT_TIMEOUT not in f.status
+    assert f is not None and not f.status & StatusFlags.MOTOR_CUT_TIMEOUT
     assert core.applied_u_v == (1.5, 0.0)
     f = core.sample(0.11)
-    assert f is not None and StatusFlags.MOTOR_CUT_TIMEOUT in f.status
+    assert f is not None and f.status & StatusFlags.MOTOR_CUT_TIMEOUT
     assert core.applied_u_v == (0.0, 0.0)
     assert core.stats.motor_cuts == 1
     # the plant decays from the cut on: the main rotor state falls
@@ -98,7 +98,7 @@ def test_motor_cut_after_command_timeout() -> None:
     # a new command restores the motors and clears the bit
     core.on_actuator(act(1, 1.5), 0.5)
     f = core.sample(0.51)
-    assert f is not None and StatusFlags.MOTOR_CUT_TIMEOUT not in f.status
+    assert f is not None and not f.status & StatusFlags.MOTOR_CUT_TIMEOUT
 
 
 def test_stale_actuator_frames_ignored() -> None:
@@ -137,8 +137,8 @@ def test_saturation_clips_and_flags() -> None:
     fh = drive(hi, [(6.0, -4.0)] * 50)
     fl = drive(lim, [(2.5, -2.5)] * 50)
     assert hi.x == lim.x
-    assert fh[-1] is not None and StatusFlags.SATURATED in fh[-1].status
-    assert fl[-1] is not None and StatusFlags.SATURATED not in fl[-1].status
+    assert fh[-1] is not None and fh[-1].status & StatusFlags.SATURATED
+    assert fl[-1] is not None and not fl[-1].status & StatusFlags.SATURATED
     assert saturate(math.nan, 1.0, 2.5).clipped and saturate(math.nan, 1.0, 2.5).u1_v == 0.0
 
 
@@ -148,8 +148,8 @@ def test_dropout_withholds_frames_and_flags_the_next() -> None:
     times = [k * T for k, f in enumerate(out) if f is None]
     assert times == pytest.approx([0.5 + i * T for i in range(10)])
     after = out[60]
-    assert after is not None and StatusFlags.SENSOR_DROPOUT in after.status
-    assert out[61] is not None and StatusFlags.SENSOR_DROPOUT not in out[61].status
+    assert after is not None and after.status & StatusFlags.SENSOR_DROPOUT
+    assert out[61] is not None and not out[61].status & StatusFlags.SENSOR_DROPOUT
     assert type(after.pitch_rate_rad_s) is float
     # sequence numbers stay contiguous over the gap: only sent frames are numbered
     seqs = [f.seq for f in out if f is not None]
@@ -210,14 +210,14 @@ def test_out_of_range_state_latches_fault_and_clamps() -> None:
     core.sample(0.0)
     core.x[2] = 9.0  # yaw beyond what the wire (±8.388607 rad) can carry
     f = core.sample(T)
-    assert f is not None and StatusFlags.FAULT in f.status
+    assert f is not None and f.status & StatusFlags.FAULT
     assert f.yaw_rad == 8.388607
     assert not core.armed
     assert core.on_arm(ArmCommand(True), T).result is AckResult.DENIED
     core.x[2] = 0.0
     assert core.on_arm(ArmCommand(True), 2 * T).result is AckResult.ACCEPTED
     f = core.sample(3 * T)
-    assert f is not None and StatusFlags.FAULT not in f.status
+    assert f is not None and not f.status & StatusFlags.FAULT
 
 
 def test_plant_advances_to_command_arrival_in_real_time() -> None:
@@ -285,9 +285,9 @@ def test_wire_faults_are_seeded_and_counted() -> None:
     ra = [a.apply(data) for _ in range(200)]
     rb = [b.apply(data) for _ in range(200)]
     assert ra == rb
-    assert a.dropped == sum(r is None for r in ra) > 0
-    assert a.corrupted == sum(r is not None and r != data for r in ra) > 0
-    assert WireFaults(WireFaultSpec()).apply(data) == data
+    assert a.dropped == sum(r == [] for r in ra) > 0
+    assert a.corrupted == sum(r != [] and r != [data] for r in ra) > 0
+    assert WireFaults(WireFaultSpec()).apply(data) == [data]
 
 
 # ---------------------------------------------------------------- lockstep harness

@@ -28,16 +28,22 @@ from firmware_iface.frames import (
     CommandAck,
     Heartbeat,
     ModeFlags,
+    NodeRole,
+    NodeState,
     SensorFrame,
     StatusFlags,
 )
 from firmware_iface.mavlink.codec import MavlinkCodec
 from firmware_iface.mavlink.signing import SigningConfig, write_key
 from firmware_iface.transport import UdpInEndpoint, open_can_bus
-from sim.rig import CanRigWire, RigConfig, RigCore, RigRunner
+from sim.rig import RigConfig, RigCore, RigRunner, open_rig_link
 from sim.scenario import load_scenario
 
 HOST_SYS = 255
+
+
+def host_heartbeat(system_id: int = HOST_SYS) -> Heartbeat:
+    return Heartbeat(system_id, 190, NodeRole.HOST, NodeState.STANDBY, False)
 
 
 def rig_cmd(link: str, *extra: str) -> list[str]:
@@ -53,10 +59,14 @@ class UdpHost:
         self.codec = MavlinkCodec(HOST_SYS, 190, peer_system=1, target_system=1, signing=signing)
         self.seq = 0
         self.last_seq = -1
+        self.greeted = False
 
     def recv_frames(self, timeout_s: float = 10.0) -> list[Any]:
         data = self.ep.recv(timeout_s)
         assert data, "the rig went silent"
+        if not self.greeted:  # a rig listens only to a host that announced itself
+            self.ep.send(self.codec.encode_heartbeat(host_heartbeat(self.codec.system_id)))
+            self.greeted = True
         return self.codec.decode(data)
 
     def next_sensor(self, timeout_s: float = 10.0) -> tuple[SensorFrame, list[Any]]:
@@ -122,8 +132,8 @@ def test_udp_lockstep_across_processes_is_deterministic() -> None:
     assert a == b  # same seed, same commands: identical frames, whatever the timing
     assert [f.seq for f in a] == list(range(301))
     assert a[-1].rig_time_us == 300 * 10_000  # exactly one period per actuator frame
-    assert all(StatusFlags.LOCKSTEP in f.status for f in a)
-    assert StatusFlags.ARMED in a[-1].status
+    assert all(f.status & StatusFlags.LOCKSTEP for f in a)
+    assert a[-1].status & StatusFlags.ARMED
     assert any(isinstance(f, CommandAck) and f.result is AckResult.ACCEPTED for f in others)
     assert any(isinstance(f, Heartbeat) for f in others)
     assert a[-1].main_rotor_rad_s > 0.0 and a[-1].pitch_rad != 0.0
@@ -158,12 +168,12 @@ def test_realtime_rig_cuts_motors_when_commands_stop() -> None:
         if proc.poll() is None:
             proc.kill()
             proc.wait()
-    assert any(StatusFlags.MOTOR_CUT_TIMEOUT in s for s in statuses)
-    assert StatusFlags.LOCKSTEP not in statuses[-1]
+    assert any(s & StatusFlags.MOTOR_CUT_TIMEOUT for s in statuses)
+    assert not statuses[-1] & StatusFlags.LOCKSTEP
     assert summary["exit_reason"] == "duration"
     assert summary["stats"]["motor_cuts"] >= 1
     # once cut and never commanded again, the cut bit stays set to the end
-    assert StatusFlags.MOTOR_CUT_TIMEOUT in statuses[-1]
+    assert statuses[-1] & StatusFlags.MOTOR_CUT_TIMEOUT
 
 
 def test_signing_refuses_unsigned_host(tmp_path: Path) -> None:
@@ -293,7 +303,8 @@ def can_host_loop(bus: Any, codec: CanCodec, steps: int) -> list[SensorFrame]:
         assert m is not None, "the rig went silent"
         f = codec.decode(m)
         if isinstance(f, SensorFrame) and not (frames and f.seq <= frames[-1].seq):
-            if not frames:  # the rig is up: arm it
+            if not frames:  # the rig is up: announce ourselves and arm it
+                bus.send(codec.encode_heartbeat(host_heartbeat()))
                 bus.send(codec.encode_arm(ArmCommand(True, 1, 1)))
             frames.append(f)
             if len(frames) <= steps:
@@ -321,7 +332,7 @@ def test_can_slcan_across_processes(null_modem: PtyNullModem) -> None:
             proc.wait()
     assert [f.seq for f in frames] == list(range(61))
     assert frames[-1].rig_time_us == 600_000
-    assert StatusFlags.ARMED in frames[-1].status and frames[-1].main_rotor_rad_s > 0
+    assert frames[-1].status & StatusFlags.ARMED and frames[-1].main_rotor_rad_s > 0
     assert summary["exit_reason"] == "idle" and summary["stats"]["actuator_frames"] == 60
 
 
@@ -333,7 +344,7 @@ def test_can_virtual_bus_in_process_matches_pure_core() -> None:
     cfg = RigConfig(pacing="lockstep", idle_timeout_s=0.3)
     runner = RigRunner(
         RigCore(scenario, cfg, lockstep=True),
-        CanRigWire(open_can_bus("virtual", channel), CanCodec(1)),
+        open_rig_link(f"can:virtual:{channel}", cfg),
     )
     result: dict[str, Any] = {}
     thread = threading.Thread(target=lambda: result.update(s=runner.run()), daemon=True)
@@ -344,7 +355,7 @@ def test_can_virtual_bus_in_process_matches_pure_core() -> None:
     finally:
         thread.join(timeout=10)
         bus.shutdown()
-        runner.wire.close()
+        runner.link.close()
     assert result["s"].exit_reason == "idle"
     # the same run without any wire
     core = RigCore(scenario, cfg, lockstep=True)
@@ -371,13 +382,13 @@ def test_lockstep_runner_exits_idle_with_injected_clock() -> None:
     cfg = RigConfig(pacing="lockstep", startup_timeout_s=2.0, resend_s=0.01)
     runner = RigRunner(
         RigCore(load_scenario("default"), cfg, lockstep=True),
-        CanRigWire(open_can_bus("virtual", channel), CanCodec(1)),
+        open_rig_link(f"can:virtual:{channel}", cfg),
         clock=clock,
     )
     try:
         summary = runner.run()
     finally:
-        runner.wire.close()
+        runner.link.close()
     assert summary.exit_reason == "startup_timeout"
     assert summary.stats["resent_frames"] >= 1
     assert summary.rig_time_s == 0.0
@@ -416,7 +427,7 @@ def test_realtime_runner_disarms_when_host_heartbeat_stops() -> None:
     host_bus = open_can_bus("virtual", channel)
     runner = RigRunner(
         RigCore(load_scenario("default"), cfg, lockstep=False),
-        CanRigWire(open_can_bus("virtual", channel), CanCodec(1)),
+        open_rig_link(f"can:virtual:{channel}", cfg),
         clock=clock,
     )
     host = CanCodec(HOST_SYS)
@@ -432,13 +443,13 @@ def test_realtime_runner_disarms_when_host_heartbeat_stops() -> None:
                 frames.append(f)
     finally:
         host_bus.shutdown()
-        runner.wire.close()
+        runner.link.close()
     assert summary.exit_reason == "duration"
     assert summary.stats["host_heartbeats"] == 1
     sensors = [f for f in frames if isinstance(f, SensorFrame)]
-    assert StatusFlags.ARMED in sensors[0].status
-    lost = [f for f in sensors if StatusFlags.HEARTBEAT_LOST in f.status]
-    assert lost and all(StatusFlags.ARMED not in f.status for f in lost)
+    assert sensors[0].status & StatusFlags.ARMED
+    lost = [f for f in sensors if f.status & StatusFlags.HEARTBEAT_LOST]
+    assert lost and all(not f.status & StatusFlags.ARMED for f in lost)
     assert lost[0].rig_time_us >= 1_000_000  # not before the timeout (rig time)
     beats = [f for f in frames if isinstance(f, Heartbeat)]
     assert beats[-1].state is NodeState.CRITICAL and not beats[-1].armed
@@ -455,6 +466,7 @@ def _stream_lockstep(send: Any, recv: Any, steps: int) -> list[SensorFrame]:
         for f in codec.feed(chunk):
             if isinstance(f, SensorFrame) and not (frames and f.seq <= frames[-1].seq):
                 if not frames:
+                    send(codec.encode_heartbeat(host_heartbeat()))
                     send(codec.encode_arm(ArmCommand(True, 1, 1)))
                 frames.append(f)
                 if len(frames) <= steps:
@@ -483,7 +495,7 @@ def test_mavlink_over_tcp_across_processes() -> None:
                 proc.kill()
                 proc.wait()
     assert [f.seq for f in frames] == list(range(51))
-    assert StatusFlags.ARMED in frames[-1].status
+    assert frames[-1].status & StatusFlags.ARMED
     assert summary["stats"]["actuator_frames"] == 50
 
 

@@ -77,7 +77,7 @@ def test_runs_the_scenario_and_tracks(servo_artifact):
     assert loop.state == State.RUNNING
     row = rec.rows[-1]
     assert row[1] == 0.2 and abs(row[3] - 0.2) < 0.02  # ref_pitch, pitch
-    assert loop.counters.stale_frames == 0
+    assert link.seq_counters.duplicates + link.seq_counters.stale == 0
 
 
 def test_bumpless_start_at_rest(servo_artifact):
@@ -105,7 +105,7 @@ def test_sensor_timeout_latches_failsafe_and_safe_command_every_period(servo_art
     for _ in range(30):  # the pitch step gives non-zero commands
         f = step(loop, link, t)
         t += 0.01
-    link.recv(0.0)  # the rig's answer is lost from now on
+    link._queue.clear()  # the rig's answer is lost on the wire, before the link sees it
     outs = []
     for _ in range(5):
         outs.append((loop.state, step(loop, link, t, frames=[])))
@@ -162,13 +162,23 @@ def test_bad_measurements_trip_failsafe(servo_artifact, kw, reason):
     assert (f.u1_v, f.u2_v) == (0.0, 0.0)
 
 
-def test_stale_and_duplicate_frames_are_counted_and_dropped(servo_artifact):
+def test_a_second_sender_is_a_failsafe_with_its_reason(servo_artifact):
+    """Finding: a second sender with a higher sequence number and a fake pitch of 0.6 rad
+    became "the rig". Its frames are the link's to drop; a conflict is a FAILSAFE."""
     loop, link, _ = make_loop(servo_artifact)
     run_until_running(loop, link)
-    last = loop.last_sensor
-    step(loop, link, 0.5, frames=[last, dataclasses.replace(last, seq=last.seq - 1)])
-    assert loop.counters.stale_frames == 2
-    assert loop.last_sensor is last
+    link.counters.peer_conflicts += 1  # what the link counts for such a frame
+    f = step(loop, link, 0.5)
+    assert loop.sm.reason == FailsafeReason.PEER_CONFLICT
+    assert (f.u1_v, f.u2_v) == (0.0, 0.0)
+
+
+def test_a_resynchronised_rig_stream_is_a_failsafe(servo_artifact):
+    loop, link, _ = make_loop(servo_artifact)
+    run_until_running(loop, link)
+    link.seq_counters.resyncs += 1  # the rig restarted its sequence (a reboot)
+    step(loop, link, 0.5)
+    assert loop.sm.reason == FailsafeReason.RIG_RESYNC
 
 
 def test_lockstep_rig_time_jump_counts_as_missed_periods(servo_artifact):

@@ -96,7 +96,7 @@ def run(args: argparse.Namespace) -> int:
             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
         )  # fmt: skip
     else:
-        from sim.rig import RigConfig, RigCore, RigRunner, open_rig_wire
+        from sim.rig import RigConfig, RigCore, RigRunner, open_rig_link
 
         channel = f"trms-demo-{os.getpid()}"
         opts = {"candump": str(run_dir / "traffic.log")} if cfg.link.raw_log else {}
@@ -105,8 +105,8 @@ def run(args: argparse.Namespace) -> int:
 
         base = load_rig_config(args.rig_config) if args.rig_config else RigConfig()
         rcfg = base.replace(pacing=pacing)
-        wire = open_rig_wire(f"can:virtual:{channel}", rcfg)
-        rig_runner = RigRunner(RigCore(scenario, rcfg, lockstep=not args.realtime), wire)
+        rig_link = open_rig_link(f"can:virtual:{channel}", rcfg)
+        rig_runner = RigRunner(RigCore(scenario, rcfg, lockstep=not args.realtime), rig_link)
         rig_thread = threading.Thread(target=rig_runner.run, name="virtual-rig", daemon=True)
         rig_thread.start()
     try:
@@ -127,7 +127,7 @@ def run(args: argparse.Namespace) -> int:
             rig_runner.stop()
             if rig_thread is not None:
                 rig_thread.join(timeout=5)
-            rig_runner.wire.close()
+            rig_runner.link.close()
     rig_summary = None
     if rig_proc is not None:
         # The service has sent the safe command and disarmed the rig; stop the rig now

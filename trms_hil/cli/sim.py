@@ -107,7 +107,7 @@ def run(args: argparse.Namespace) -> int:
 
     from threadpoolctl import threadpool_limits
 
-    from sim.rig import RigConfig, RigCore, RigRunner, load_rig_config, open_rig_wire
+    from sim.rig import RigConfig, RigCore, RigRunner, load_rig_config, open_rig_link
     from sim.scenario import load_scenario
 
     config = load_rig_config(args.config) if args.config else RigConfig()
@@ -127,13 +127,13 @@ def run(args: argparse.Namespace) -> int:
     if changes:
         config = config.replace(**changes)
     scenario = load_scenario(args.scenario)
-    wire = open_rig_wire(args.link, config)
+    link = open_rig_link(args.link, config)
     core = RigCore(scenario, config, lockstep=config.pacing == "lockstep")
     parent_alive = (
         _parent_watch(args.exit_with_parent) if args.exit_with_parent is not None else None
     )
     # a rig process polls briefly before sleeping (see RigRunner.spin_s)
-    runner = RigRunner(core, wire, parent_alive=parent_alive, spin_s=0.002)  # type: ignore[arg-type]
+    runner = RigRunner(core, link, parent_alive=parent_alive, spin_s=0.002)  # type: ignore[arg-type]
 
     def _stop(signum: int, frame: object) -> None:
         runner.stop()
@@ -144,7 +144,7 @@ def run(args: argparse.Namespace) -> int:
         with threadpool_limits(1):
             summary = runner.run()
     finally:
-        wire.close()
+        link.close()
     if args.json:
         print(json.dumps(summary.as_dict()))
     else:

@@ -6,7 +6,10 @@ Every error meant for a user carries a one-line message; the command line prints
 
 from __future__ import annotations
 
+from firmware_iface.errors import LinkError
 from sim.errors import ConfigError as _SimConfigError
+
+__all__ = ["ArtifactError", "ConfigError", "LinkError", "TrmsError"]
 
 
 class TrmsError(Exception):
@@ -23,7 +26,5 @@ class ArtifactError(ConfigError):
     """A controller artifact is unreadable, of an unknown schema, or unsafe to run."""
 
 
-class LinkError(TrmsError):
-    """A link could not be opened or failed while running."""
-
-    exit_code = 3
+# LinkError (a link could not be opened or failed while running; exit code 3) is the wire
+# layer's own, firmware_iface.errors.LinkError, re-exported here: the links raise it.

@@ -30,3 +30,5 @@ class FailsafeReason(IntEnum):
     LINK_ERROR = 6
     MOTOR_CUT = 7
     OPERATOR = 8
+    PEER_CONFLICT = 9
+    RIG_RESYNC = 10

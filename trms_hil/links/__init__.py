@@ -1,4 +1,8 @@
-"""Links between the service and a rig: one small protocol, backends chosen by URL.
+"""Links between the service and a rig.
+
+The Link protocol and the MAVLink and CAN backends (host and rig roles, peer locking,
+read budget, sequence tracking) are :mod:`firmware_iface.link`; this package opens them
+for the service and adds the in-process virtual rig::
 
     mavlink:udpin:HOST:PORT   mavlink:udpout:HOST:PORT   mavlink:tcp:HOST:PORT
     mavlink:serial:/dev/ttyUSB0:921600

@@ -1,121 +1,35 @@
-"""The Link protocol (in the spirit of python-can's BusABC).
+"""Opening a link for the service (the host role).
 
-A backend implements two primitives, :meth:`Link._send_frame` and :meth:`Link._recv`,
-plus optionally :meth:`Link._close`. The base class gives idempotent :meth:`close`, the
-context manager and the counters. Bad input never raises out of :meth:`recv`: the
-backend's codec counts and drops it.
+The Link protocol and its MAVLink and CAN backends live in :mod:`firmware_iface.link`
+(shared with the virtual rig and firmware); this module adds the service's in-process
+backend (``inproc``) and the service's options: file paths for the raw traffic logs and
+the signing key, turned into the objects the backends take.
 """
 
 from __future__ import annotations
 
 import importlib
-import time
-from abc import ABC, abstractmethod
-from dataclasses import asdict, dataclass
+from pathlib import Path
 from typing import Any
 
-from firmware_iface.errors import TransportError
-from firmware_iface.frames import Frame
+from firmware_iface.errors import WireError
+from firmware_iface.link import Link, LinkCounters, Role
+from firmware_iface.link import open_link as _open_wire_link
 from trms_hil.core.errors import ConfigError, LinkError
 
-#: scheme -> module implementing ``open(url_rest, **options) -> Link``
+__all__ = ["BACKENDS", "Link", "LinkCounters", "Role", "check_options", "open_link"]
+
+#: scheme -> module (firmware_iface's backends, and the in-process rig)
 BACKENDS = {
-    "mavlink": "trms_hil.links.mavlink",
-    "can": "trms_hil.links.can",
+    "mavlink": "firmware_iface.link.mavlink",
+    "can": "firmware_iface.link.can",
     "inproc": "trms_hil.links.inproc",
 }
 
-
-@dataclass
-class LinkCounters:
-    """Frames through a link, as the service sees them."""
-
-    tx_frames: int = 0
-    rx_frames: int = 0
-    send_errors: int = 0
-    recv_errors: int = 0
-
-    def to_json(self) -> dict[str, int]:
-        return asdict(self)
-
-
-class Link(ABC):
-    """One end of the service-rig connection, exchanging :mod:`firmware_iface.frames`."""
-
-    #: True if the peer advances only when it receives an actuator frame (lockstep).
-    lockstep_capable: bool = False
-    #: The backend's decoder, if it has one with ``counters`` (firmware_iface codecs).
-    codec: Any = None
-
-    def __init__(self, url: str) -> None:
-        self.url = url
-        self.counters = LinkCounters()
-        self._closed = False
-        #: perf_counter time at which the last frame was encoded, just before the
-        #: transmit syscall (backends set it; the loop's compute time ends there)
-        self.t_encoded = 0.0
-
-    # ---- primitives a backend implements
-    @abstractmethod
-    def _send_frame(self, frame: Frame) -> None:
-        """Encode and transmit one frame."""
-
-    @abstractmethod
-    def _recv(self, timeout_s: float) -> list[Any]:
-        """Wait up to ``timeout_s`` for input; return every frame decoded (maybe none)."""
-
-    def _close(self) -> None:  # noqa: B027 - optional hook
-        """Release resources (called once)."""
-
-    def bad_frames(self) -> int:
-        """Input frames counted as bad and dropped by the codec."""
-        return 0 if self.codec is None else int(self.codec.counters.dropped)
-
-    def codec_counters(self) -> dict[str, int]:
-        """The codec's detailed counters (backend specific)."""
-        return {} if self.codec is None else dict(asdict(self.codec.counters))
-
-    # ---- public API
-    def send(self, frame: Frame) -> bool:
-        """Send ``frame``; returns False (and counts) if the transport refused it."""
-        if self._closed:
-            raise LinkError(f"link {self.url} is closed")
-        self.t_encoded = time.perf_counter()
-        try:
-            self._send_frame(frame)
-        except (OSError, TransportError):
-            self.counters.send_errors += 1
-            return False
-        self.counters.tx_frames += 1
-        return True
-
-    def recv(self, timeout_s: float = 0.0) -> list[Any]:
-        """Frames that arrived within ``timeout_s`` (0: only what is already there)."""
-        if self._closed:
-            raise LinkError(f"link {self.url} is closed")
-        try:
-            frames = self._recv(timeout_s)
-        except (OSError, TransportError):
-            self.counters.recv_errors += 1
-            return []
-        self.counters.rx_frames += len(frames)
-        return frames
-
-    def close(self) -> None:
-        """Close the link; safe to call more than once."""
-        if not self._closed:
-            self._closed = True
-            self._close()
-
-    @property
-    def closed(self) -> bool:
-        return self._closed
-
-    def __enter__(self) -> Link:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
+_MAVLINK_OPTIONS = {"system_id", "component_id", "rig_system_id", "signing_key", "tlog",
+                    "budget", "peer_timeout_s", "track_sequence"}  # fmt: skip
+_CAN_OPTIONS = {"node_id", "rig_node_id", "candump", "bus_options", "budget", "peer_timeout_s",
+                "track_sequence"}  # fmt: skip
 
 
 def check_options(backend: str, options: dict[str, Any], known: set[str]) -> None:
@@ -126,19 +40,64 @@ def check_options(backend: str, options: dict[str, Any], known: set[str]) -> Non
 
 
 def open_link(url: str, **options: Any) -> Link:
-    """Open a link by URL; the backend module is imported only now.
+    """Open the service's (host) end of a link by URL; backends are imported only now.
+
+    Options: MAVLink ``system_id``, ``component_id``, ``rig_system_id`` (the rig's system
+    id, default 1), ``signing_key`` (key file path), ``tlog`` (path of a .tlog of all
+    traffic); CAN ``node_id``, ``rig_node_id``, ``candump`` (path), ``bus_options``; both
+    ``budget``, ``peer_timeout_s``, ``track_sequence``. ``inproc``: ``scenario``,
+    ``rig_config``, ``params``.
 
     Raises
     ------
     ConfigError
-        Unknown scheme or malformed URL.
+        Unknown scheme or option.
+    firmware_iface.errors.LinkUrlError
+        Malformed URL.
     LinkError
         The backend could not open its transport.
     """
-    scheme = url.split(":", 1)[0]
-    module_name = BACKENDS.get(scheme)
-    if module_name is None:
+    scheme = url.split(":", 1)[0] if isinstance(url, str) else ""
+    if scheme not in BACKENDS:
         raise ConfigError(f"unknown link {url!r}; use one of: {', '.join(BACKENDS)}")
-    module = importlib.import_module(module_name)
-    link: Link = module.open(url, **options)
-    return link
+    if scheme == "inproc":
+        module = importlib.import_module(BACKENDS["inproc"])
+        link: Link = module.open(url, **options)
+        return link
+    opts = dict(options)
+    if scheme == "mavlink":
+        check_options("mavlink", opts, _MAVLINK_OPTIONS)
+        if "rig_system_id" in opts:
+            opts["peer_system"] = opts.pop("rig_system_id")
+        key = opts.pop("signing_key", None)
+        if key is not None:
+            from firmware_iface.mavlink.signing import SigningConfig
+
+            try:
+                opts["signing"] = SigningConfig.from_file(key)
+            except WireError as exc:
+                raise ConfigError(f"{url}: {exc}") from None
+        tlog = opts.pop("tlog", None)
+        if tlog is not None:
+            from trms_hil.telemetry.rawlog import BackgroundWriter, TlogWriter
+
+            # the file I/O runs on its own thread; the loop only appends to a queue
+            opts["tap"] = BackgroundWriter(TlogWriter(Path(tlog)))
+    else:
+        check_options("can", opts, _CAN_OPTIONS)
+        if "rig_node_id" in opts:
+            opts["peer_node"] = opts.pop("rig_node_id")
+        candump = opts.pop("candump", None)
+        if candump is not None:
+            from firmware_iface.transport import parse_link_url
+            from trms_hil.telemetry.rawlog import BackgroundWriter, CandumpWriter
+
+            channel = parse_link_url(url).device or "can0"
+            opts["tap"] = BackgroundWriter(CandumpWriter(Path(candump), channel))
+    try:
+        return _open_wire_link(url, Role.HOST, **opts)
+    except LinkError:
+        tap = opts.get("tap")
+        if tap is not None:
+            tap.close()
+        raise

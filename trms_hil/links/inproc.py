@@ -14,12 +14,13 @@ from __future__ import annotations
 from collections import deque
 from typing import Any
 
-from firmware_iface.frames import ActuatorFrame, ArmCommand, Frame, Heartbeat
+from firmware_iface.frames import ActuatorFrame, ArmCommand, Frame, Heartbeat, NodeRole
+from firmware_iface.link import Link, Peer, Role
 from sim.model import TRMSParams
 from sim.rig import RigConfig, RigCore
 from sim.scenario import Scenario, load_scenario
 from trms_hil.core.errors import ConfigError
-from trms_hil.links.base import Link, check_options
+from trms_hil.links.base import check_options
 
 
 class InprocLink(Link):
@@ -43,11 +44,14 @@ class InprocLink(Link):
         rig_config: RigConfig | None = None,
         params: TRMSParams | None = None,
     ) -> None:
-        super().__init__("inproc")
+        super().__init__("inproc", Role.HOST)
+        self.system_id, self.component_id = 200, 1
         sc = load_scenario(scenario) if isinstance(scenario, str) else scenario
         self.core = RigCore(
             sc, rig_config or RigConfig(pacing="lockstep"), params=params, lockstep=True
         )
+        # the rig is this object: locked from the start
+        self.peer_lock.lock(Peer(None, self.core.config.system_id, self.core.config.component_id))
         self.period_s = self.core.period_s
         self._queue: deque[Any] = deque()
         first = self.core.first_sample()
@@ -72,7 +76,7 @@ class InprocLink(Link):
                 self._queue.append(core.current)
         elif isinstance(frame, ArmCommand):
             self._queue.append(core.on_arm(frame, core.t_s))
-        elif isinstance(frame, Heartbeat):
+        elif isinstance(frame, Heartbeat) and frame.role is NodeRole.HOST:
             core.stats.host_heartbeats += 1
 
     def _recv(self, timeout_s: float) -> list[Any]:

@@ -87,7 +87,6 @@ class LoopCounters:
 
     cycles: int = 0
     sensor_frames: int = 0
-    stale_frames: int = 0
     missed_periods: int = 0
     failsafes: int = 0
     rig_heartbeats: int = 0
@@ -139,6 +138,9 @@ class ServiceLoop:
         self._cycles_since_fresh = 0
         self._fresh_streak = 0
         self._link_errors = 0
+        self._conflicts = 0
+        self._resyncs = 0
+        self._peer_lost = 0
         self._seq = 0
         self._t0: float | None = None
         self._t_prev: float | None = None
@@ -148,6 +150,7 @@ class ServiceLoop:
         self._overruns: Callable[[], int] = lambda: 0
         self._n_transitions = 0
         self.last_u = config.safe_command_v
+        self.last_frame: ActuatorFrame | None = None
         self.listeners: list[Callable[[float, State, State, str], None]] = []
 
     # ------------------------------------------------------------------ operator API
@@ -175,13 +178,14 @@ class ServiceLoop:
 
     # ------------------------------------------------------------------ one cycle
     def ingest(self, frames: list[Any]) -> None:
-        """Take in what the link delivered since the last cycle."""
+        """Take in what the link delivered since the last cycle.
+
+        The link delivers the rig's sensor stream in order (duplicates, stale and
+        out-of-sequence frames are its to count and drop), so the newest frame wins.
+        """
         for f in frames:
             if isinstance(f, SensorFrame):
                 last = self.last_sensor
-                if last is not None and f.seq <= last.seq:
-                    self.counters.stale_frames += 1
-                    continue
                 if last is not None:
                     # samples the rig did not send (a drop-out), from its own clock
                     gap = (f.rig_time_us - last.rig_time_us) * 1e-6 / self.config.period_s
@@ -247,6 +251,19 @@ class ServiceLoop:
         if errors != self._link_errors:
             self._link_errors = errors
             self._failsafe(t_rel, FailsafeReason.LINK_ERROR, f"{errors} link errors")
+        sc = self.link.seq_counters
+        conflicts = lc.peer_conflicts + sc.stream_conflicts
+        if conflicts != self._conflicts:
+            self._conflicts = conflicts
+            self._failsafe(t_rel, FailsafeReason.PEER_CONFLICT,
+                           f"a second sender claims to be the rig ({conflicts} frames)")  # fmt: skip
+        if sc.resyncs != self._resyncs:
+            self._resyncs = sc.resyncs
+            self._failsafe(t_rel, FailsafeReason.RIG_RESYNC,
+                           "the rig's sequence or clock restarted")  # fmt: skip
+        if lc.peer_lost != self._peer_lost:
+            self._peer_lost = lc.peer_lost
+            self._failsafe(t_rel, FailsafeReason.SENSOR_TIMEOUT, "the rig went silent")
         if meas is not None and sm.state in (State.ARMED, State.RUNNING):
             if self._periods_without_sensor >= cfg.limits.sensor_timeout_periods:
                 self._failsafe(t_rel, FailsafeReason.SENSOR_TIMEOUT,
@@ -303,6 +320,7 @@ class ServiceLoop:
         self._seq = (self._seq + 1) & 0xFFFFFFFF
         frame = ActuatorFrame(self._seq, echo, float(u[0]), float(u[1]), flags)
         self.link.send(frame)
+        self.last_frame = frame
         self.last_u = (float(u[0]), float(u[1]))
         # decode -> encode: up to the encoded frame, the transmit syscall excluded
         compute_s = self.link.t_encoded - t_c0
@@ -322,10 +340,15 @@ class ServiceLoop:
                 float(u_cmd[0]), float(u_cmd[1]), float(u[0]), float(u[1]),
                 float(v[0]), float(v[1]),
                 period_meas, compute_s, latency_s, int(sm.state), echo,
-                lc.rx_frames, self.link.bad_frames(), self.counters.stale_frames,
+                lc.rx_frames, self.link.bad_frames(), sc.duplicates + sc.stale + sc.seq_jumps,
                 lc.tx_frames, self._overruns(), int(sm.reason),
             ))  # fmt: skip
         return frame
+
+    def resend_last(self) -> None:
+        """Send the last actuator frame again (lockstep: the rig's answer is overdue)."""
+        if self.last_frame is not None:
+            self.link.send(self.last_frame)
 
     def safe_frame(self) -> ActuatorFrame:
         """The next actuator frame carrying the safe command (used on shutdown)."""

@@ -1,22 +1,34 @@
 """Clocks and pacing policies, kept apart from the loop (as ros2_control does).
 
-The loop asks its pacer for the start of every cycle and passes the returned time on;
-it never reads a clock itself. Two policies:
+A pacer owns *when* a cycle runs and what it reads: :meth:`next_cycle` returns a
+:class:`Tick` (the cycle's loop time and the frames the link delivered), or None when the
+rig is gone. The service runner is the same for both policies::
+
+    tick = pacer.next_cycle(link)
+    loop.ingest(tick.frames); loop.cycle(tick.now_s, tick.t_read)
 
 - :class:`RealTimePacer`: absolute deadlines ``t0 + k*period`` on a monotonic clock; a
   cycle that starts after its deadline has passed by more than ``overrun_tolerance``
   counts as an overrun, and deadlines that were missed entirely are skipped (never
-  bunched up).
-- :class:`LockstepPacer`: no waiting; the link's sensor frame is the clock (the virtual
-  rig advances one period per actuator frame, as PX4 lockstep does).
+  bunched up). It reads whatever arrived, without blocking.
+- :class:`LockstepPacer`: the rig's sensor frame is the clock (the virtual rig advances one
+  period per actuator frame, as PX4 lockstep does). A cycle runs only on a *new* sensor
+  frame; the loop time is the rig time (kept monotone through a rig restart). While
+  waiting, a resend of the sample already answered (our answer was lost) or a timeout
+  makes the pacer send the last actuator frame again; a rig silent for ``silent_s`` ends
+  the run (None).
 """
 
 from __future__ import annotations
 
 import math
+import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
+
+from firmware_iface.frames import SensorFrame
 
 
 @dataclass
@@ -27,6 +39,27 @@ class PacingStats:
     overruns: int = 0
     skipped_deadlines: int = 0
     max_lateness_s: float = 0.0
+    lockstep_resends: int = 0
+    clock_restarts: int = 0
+
+
+@dataclass(frozen=True, slots=True)
+class Tick:
+    """One cycle's start: loop time, the frames read, and when they were read.
+
+    Attributes
+    ----------
+    now_s : float
+        Loop time of the cycle (s since the pacer's start; the rig's clock in lockstep).
+    frames : list
+        What the link delivered for this cycle.
+    t_read : float
+        ``time.perf_counter()`` when the frames were read (start of the compute time).
+    """
+
+    now_s: float
+    frames: list[Any]
+    t_read: float
 
 
 class RealTimePacer:
@@ -104,20 +137,122 @@ class RealTimePacer:
             self.stats.skipped_deadlines += missed
         return now
 
+    def next_cycle(self, link: Any) -> Tick:
+        """Wait for the next deadline, then take what the link has (never blocks on it)."""
+        now = self.wait()
+        if self._t0 is None:  # pragma: no cover - wait() starts the pacer
+            self._t0 = now
+        link.begin_cycle()
+        frames = link.recv(0.0)
+        return Tick(now - self._t0, frames, time.perf_counter())
+
 
 class LockstepPacer:
-    """Lockstep: the loop runs as fast as the sensor frames arrive; nothing to wait for."""
+    """Lockstep: a cycle per new sensor frame; the rig's clock is the loop's clock.
+
+    Parameters
+    ----------
+    period_s : float
+        Nominal period (the loop time advances by it through a rig restart).
+    resend : callable
+        Sends the last actuator frame again (the rig advances only on it).
+    timeout_s : float
+        Wall time to wait for the rig's answer before resending (default 1 s).
+    spin_s : float
+        Poll without blocking this long before sleeping in the transport's wait (0:
+        always sleep; see ``docs/service.md``).
+    silent_s : float
+        The rig is gone when nothing new came for this long (default ``2 * timeout_s``).
+    idle : callable, optional
+        Called at least every ``idle_period_s`` while waiting (the runner's heartbeats).
+    clock : callable
+        Wall clock (default :func:`time.perf_counter`).
+    """
 
     lockstep = True
 
-    def __init__(self, period_s: float, clock: Callable[[], float] = time.monotonic) -> None:
+    def __init__(
+        self,
+        period_s: float,
+        resend: Callable[[], object] | None = None,
+        *,
+        timeout_s: float = 1.0,
+        spin_s: float = 0.002,
+        silent_s: float | None = None,
+        idle: Callable[[], object] | None = None,
+        idle_period_s: float = 0.1,
+        clock: Callable[[], float] = time.perf_counter,
+    ) -> None:
+        if not (period_s > 0 and math.isfinite(period_s)):
+            raise ValueError(f"period_s must be > 0, got {period_s!r}")
         self.period_s = period_s
+        self.resend = resend
+        self.timeout_s = timeout_s
+        self.spin_s = spin_s
+        self.silent_s = 2.0 * timeout_s if silent_s is None else silent_s
+        self.idle = idle
+        self.idle_period_s = idle_period_s
         self.clock = clock
         self.stats = PacingStats()
+        self._offset_s = 0.0
+        self._last_s: float | None = None
 
     def start(self) -> float:
         return self.clock()
 
-    def wait(self) -> float:
-        self.stats.cycles += 1
-        return self.clock()
+    def _now_s(self, f: SensorFrame) -> float:
+        t = f.rig_time_us * 1e-6 + self._offset_s
+        last = self._last_s
+        if last is not None and t <= last:
+            # the rig's clock restarted (a reboot resynchronised by the link): keep the
+            # loop's clock monotone, one period on
+            self._offset_s += last + self.period_s - t
+            t = last + self.period_s
+            self.stats.clock_restarts += 1
+        self._last_s = t
+        return t
+
+    def _resend(self) -> None:
+        if self.resend is not None:
+            self.resend()
+            self.stats.lockstep_resends += 1
+
+    def next_cycle(self, link: Any) -> Tick | None:
+        """Wait for the rig's next sample; None if the rig stayed silent ``silent_s``."""
+        clock = self.clock
+        start = now = clock()
+        deadline = now + self.timeout_s
+        spin_until = now + self.spin_s
+        seq = link.seq_counters
+        dups = seq.duplicates
+        got: list[Any] = []
+        link.begin_cycle()
+        idle = self.idle
+        while True:
+            spinning = now < spin_until
+            if spinning:
+                wait = 0.0
+            elif idle is not None:
+                idle()
+                wait = max(0.0, min(deadline - now, self.idle_period_s))
+            else:
+                wait = max(0.0, deadline - now)
+            frames = link.recv(wait)
+            if frames:
+                got.extend(frames)
+                for f in reversed(frames):
+                    if type(f) is SensorFrame:
+                        self.stats.cycles += 1
+                        return Tick(self._now_s(f), got, time.perf_counter())
+            elif spinning:
+                os.sched_yield()  # let the rig run if it shares this core
+            now = clock()
+            if seq.duplicates != dups:
+                # the rig repeated the sample we answered: our answer was lost
+                dups = seq.duplicates
+                self._resend()
+            if now >= deadline:
+                if now - start >= self.silent_s:
+                    return None
+                self._resend()
+                deadline = now + self.timeout_s

@@ -10,7 +10,6 @@ from __future__ import annotations
 import gc
 import json
 import math
-import os
 import signal
 import threading
 import time
@@ -18,13 +17,13 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-from firmware_iface.frames import ArmCommand, Heartbeat, SensorFrame, StatusFlags
+from firmware_iface.frames import ArmCommand, NodeState, SensorFrame
 from sim.tomlfile import read_toml
 from trms_hil.core.errors import ConfigError, LinkError
 from trms_hil.links.base import Link
 from trms_hil.runtime.loop import ServiceLoop
 from trms_hil.runtime.pacing import LockstepPacer, RealTimePacer
-from trms_hil.runtime.state import SafetyLimits
+from trms_hil.runtime.state import SafetyLimits, State
 
 
 # ------------------------------------------------------------------ configuration
@@ -240,9 +239,13 @@ def run_service(
             )
     lockstep = config.loop.pacing == "lockstep"
     period = config.period_s
-    pacer: RealTimePacer | LockstepPacer = (
-        LockstepPacer(period) if lockstep else RealTimePacer(period)
-    )
+    beats = _HostHeartbeat(link, loop)
+    pacer: RealTimePacer | LockstepPacer
+    if lockstep:
+        pacer = LockstepPacer(period, loop.resend_last, timeout_s=config.loop.lockstep_timeout_s,
+                              spin_s=config.loop.lockstep_spin_s, idle=beats.poll)  # fmt: skip
+    else:
+        pacer = RealTimePacer(period)
     loop.set_overrun_source(lambda: pacer.stats.overruns)
     if arm:
         loop.request_arm()
@@ -254,14 +257,14 @@ def run_service(
     wall0 = time.perf_counter()
     t_sim = 0.0
     exit_reason = "duration reached"
-    silent_since: float | None = None
     error: LinkError | None = None
-    perf = time.perf_counter
     try:
+        beats.poll()  # the rig locks to this service on its heartbeat
         if not lockstep:
             # The loop's clock starts with the rig's sensor stream, so that time 0 (and the
             # scenario's references and duration) line up with the rig's own clock.
-            first = _wait_for_sensor(link, config.loop.startup_timeout_s, flag.event, gcs)
+            first = _wait_for_sensor(link, config.loop.startup_timeout_s, flag.event, gcs,
+                                     beats)  # fmt: skip
             if first is None:
                 if flag.event.is_set():
                     raise _Stopped
@@ -270,38 +273,23 @@ def run_service(
                     f"{config.loop.startup_timeout_s:g} s"
                 )
             loop.ingest(first)
-        t0 = pacer.start()
+        pacer.start()
         loop.start(0.0)
         # Lockstep: the rig sends its first sample unprompted and answers every actuator
         # frame that echoes it with the next one; the rig's clock is the loop's clock.
         while not flag.event.is_set():
-            if lockstep:
-                frames = _lockstep_read(link, config.loop.lockstep_timeout_s,
-                                        config.loop.lockstep_spin_s)  # fmt: skip
-                t_read = perf()
-                if frames is None:
-                    now = perf()
-                    silent_since = silent_since or now
-                    if now - silent_since > 2.0 * config.loop.lockstep_timeout_s:
-                        loop.fail_link(t_sim, "rig silent in lockstep")
-                        exit_reason = "rig silent"
-                        break
-                    frames = []
-                else:
-                    silent_since = None
-                pacer.wait()
-                sensors = [f for f in frames if isinstance(f, SensorFrame)]
-                now_s = sensors[-1].rig_time_us * 1e-6 if sensors else t_sim + period
-            else:
-                now_s = pacer.wait() - t0
-                frames = link.recv(0.0)
-                t_read = perf()
-            loop.ingest(frames)
-            loop.cycle(now_s, t_read)
+            tick = pacer.next_cycle(link)
+            if tick is None:
+                loop.fail_link(t_sim, "rig silent in lockstep")
+                exit_reason = "rig silent"
+                break
+            loop.ingest(tick.frames)
+            loop.cycle(tick.now_s, tick.t_read)
+            beats.poll()
             if gcs is not None:
-                gcs.poll(now_s)
-            t_sim = now_s
-            if duration_s is not None and now_s >= duration_s - 1e-9:
+                gcs.poll(tick.now_s)
+            t_sim = tick.now_s
+            if duration_s is not None and tick.now_s >= duration_s - 1e-9:
                 break
         else:
             exit_reason = flag.reason or "stopped"
@@ -326,7 +314,7 @@ def run_service(
     sm = loop.sm
     counters: dict[str, Any] = {
         "loop": loop.counters.to_json(),
-        "link": link.counters.to_json(),
+        "link": link.all_counters(),
         "codec": link.codec_counters(),
         "pacing": asdict(pacer.stats),
     }
@@ -355,10 +343,37 @@ def run_service(
     return summary
 
 
-#: Lockstep: poll without blocking for this long before sleeping in select(). The
-#: answer usually comes within ~100 µs; sleeping lets the core drop into an idle state
-#: whose wake-up costs more than the answer (measured: 9,000 vs 26,000 round trips/s).
-LOCKSTEP_SPIN_S = 0.002
+class _HostHeartbeat:
+    """The service's heartbeat to the rig, 1 Hz of wall time (the rig disarms when it
+    stops; a rig link locks to the host on it)."""
+
+    PERIOD_S = 1.0
+
+    def __init__(self, link: Link, loop: ServiceLoop,
+                 clock: Any = time.perf_counter) -> None:  # fmt: skip
+        self.link = link
+        self.loop = loop
+        self.clock = clock
+        self._next = -math.inf
+        self._epoch = link.peer_lock.epoch
+
+    def poll(self) -> None:
+        now = self.clock()
+        epoch = self.link.peer_lock.epoch
+        if now >= self._next or epoch != self._epoch:  # at once to a newly locked rig
+            self._epoch = epoch
+            self._next = now + self.PERIOD_S
+            st = self.loop.state
+            self.link.send(self.link.heartbeat(_NODE_STATE[st], st in _ARMED_STATES))
+
+
+_NODE_STATE = {
+    State.DISARMED: NodeState.STANDBY,
+    State.ARMED: NodeState.ACTIVE,
+    State.RUNNING: NodeState.ACTIVE,
+    State.FAILSAFE: NodeState.CRITICAL,
+}
+_ARMED_STATES = (State.ARMED, State.RUNNING)
 
 
 class _Stopped(Exception):
@@ -366,43 +381,21 @@ class _Stopped(Exception):
 
 
 def _wait_for_sensor(
-    link: Link, timeout_s: float, stop: threading.Event, gcs: Any = None
-) -> list[Any] | None:
+    link: Link, timeout_s: float, stop: threading.Event, gcs: Any = None,
+    beats: _HostHeartbeat | None = None,
+) -> list[Any] | None:  # fmt: skip
     """Real time: wait for the rig's first sensor frame; returns everything received.
-    The ground station keeps being served meanwhile (heartbeats, parameters)."""
+    The ground station and the rig's heartbeat keep being served meanwhile."""
     t_start = time.perf_counter()
     deadline = t_start + timeout_s
     got: list[Any] = []
     while not stop.is_set() and time.perf_counter() < deadline:
         if gcs is not None:
             gcs.poll(time.perf_counter() - t_start)
+        if beats is not None:
+            beats.poll()
         frames = link.recv(0.05)
         got.extend(frames)
         if any(isinstance(f, SensorFrame) for f in frames):
             return got
     return None
-
-
-def _lockstep_read(link: Link, timeout_s: float, spin_s: float = LOCKSTEP_SPIN_S) -> list[Any] | None:
-    """Wait for the rig's answer to our last actuator frame: a sensor frame, or a rig
-    heartbeat flagged SENSOR_DROPOUT (the rig advanced but its sensor is silent).
-    Returns None on timeout."""
-    now = time.perf_counter()
-    deadline = now + timeout_s
-    spin_until = now + spin_s
-    got: list[Any] = []
-    while True:
-        now = time.perf_counter()
-        remaining = deadline - now
-        if remaining <= 0:
-            return got or None
-        spinning = now < spin_until
-        frames = link.recv(0.0 if spinning else remaining)
-        if spinning and not frames:
-            os.sched_yield()  # let the rig run if it shares this core
-        got.extend(frames)
-        for f in frames:
-            if isinstance(f, SensorFrame):
-                return got
-            if isinstance(f, Heartbeat) and f.status & StatusFlags.SENSOR_DROPOUT:
-                return got

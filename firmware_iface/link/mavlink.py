@@ -1,0 +1,239 @@
+"""MAVLink link: the firmware_iface codec on a UDP, TCP or serial byte endpoint, either role.
+
+Decoding works on whole datagrams / stream chunks with the codec's buffer scanner, never
+byte by byte. The peer is locked by address and ids (see :mod:`firmware_iface.link.base`);
+a ``udpin`` endpoint is then *connected* to the peer, so that the kernel drops every other
+sender's datagrams and replies can never be redirected. Raw traffic can be tapped
+(``tap``: an object with ``write(frame_bytes, t_unix_s=...)`` and ``close()``, e.g. a
+``.tlog`` writer), one record per frame.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from typing import Any
+
+from firmware_iface.errors import LinkError, LinkUrlError, WireError
+from firmware_iface.frames import Frame
+from firmware_iface.link.base import Link, Peer, ReadBudget, Role
+from firmware_iface.mavlink.codec import MAX_FRAME_LEN, MavlinkCodec
+from firmware_iface.mavlink.signing import SigningConfig
+from firmware_iface.transport import UdpInEndpoint, open_endpoint, parse_link_url
+
+#: (own system id, own component id, expected peer system id) per role.
+DEFAULT_IDS: dict[Role, tuple[int, int, int | None]] = {
+    Role.HOST: (200, 1, 1),
+    Role.RIG: (1, 1, None),
+}
+_UNSET: Any = object()
+
+
+class FrameSplitter:
+    """Cut a byte stream into whole MAVLink frames by their headers (for the raw log only:
+    frames are logged as received; decoding and validation are the codec's job).
+
+    Bytes before a start marker are skipped; an incomplete frame waits for the next chunk.
+    """
+
+    def __init__(self) -> None:
+        self._buf = b""
+
+    def feed(self, chunk: bytes) -> list[bytes]:
+        buf = self._buf + bytes(chunk)
+        out: list[bytes] = []
+        i = 0
+        n = len(buf)
+        while i < n:
+            stx = buf[i]
+            if stx not in (0xFD, 0xFE):
+                i += 1
+                continue
+            if i + 3 > n:
+                break
+            if stx == 0xFD:
+                total = 12 + buf[i + 1] + (13 if buf[i + 2] & 0x01 else 0)
+            else:
+                total = 8 + buf[i + 1]
+            if i + total > n:
+                break
+            out.append(buf[i : i + total])
+            i += total
+        self._buf = buf[i:][-MAX_FRAME_LEN:]  # never more than one frame's worth is kept
+        return out
+
+
+class MavlinkLink(Link):
+    """MAVLink 2 link, host or rig side.
+
+    Parameters
+    ----------
+    url : str
+        ``mavlink:udpin:HOST:PORT`` etc. (see :mod:`firmware_iface.transport`).
+    role : Role or str
+        ``host`` (the service; default) or ``rig``.
+    system_id, component_id : int, optional
+        Our identity (default: host 200/1, rig 1/1).
+    peer_system : int or None, optional
+        Only this system can become the peer (default: the rig, system 1, for a host;
+        any host for a rig).
+    signing : SigningConfig, optional
+        MAVLink 2 signing: outgoing frames signed, unsigned or wrong-key input refused,
+        and the peer may lock on any authenticated frame.
+    tap : object, optional
+        Raw traffic log (``write(frame, t_unix_s=...)``, ``close()``), closed with the link.
+    tx_filter, rx_filter : object, optional
+        Fault injection: ``apply(item, now) -> list`` of the items to send / decode now
+        and ``due(now) -> list`` of delayed ones (see ``sim.faults``); items are the
+        encoded bytes (tx) and ``(datagram, address)`` pairs (rx).
+    budget, track_sequence, peer_timeout_s, clock
+        See :class:`~firmware_iface.link.base.Link`.
+    """
+
+    lockstep_capable = True
+
+    def __init__(
+        self,
+        url: str,
+        role: Role | str = Role.HOST,
+        *,
+        system_id: int | None = None,
+        component_id: int | None = None,
+        peer_system: Any = _UNSET,
+        signing: SigningConfig | None = None,
+        tap: Any = None,
+        tx_filter: Any = None,
+        rx_filter: Any = None,
+        budget: ReadBudget | None = None,
+        track_sequence: bool = True,
+        peer_timeout_s: float = 3.0,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        role = Role.parse(role)
+        own_sys, own_comp, default_peer = DEFAULT_IDS[role]
+        peer = default_peer if peer_system is _UNSET else peer_system
+        super().__init__(url, role, peer_system=peer, peer_timeout_s=peer_timeout_s,
+                         lock_on_any=signing is not None, budget=budget,
+                         track_sequence=track_sequence, clock=clock)  # fmt: skip
+        parsed = parse_link_url(url)  # LinkUrlError (exit 2) for a malformed URL
+        if parsed.protocol != "mavlink":
+            raise LinkUrlError(f"link URL {url!r}: not a MAVLink URL")
+        self.system_id = own_sys if system_id is None else system_id
+        self.component_id = own_comp if component_id is None else component_id
+        try:
+            self.codec = MavlinkCodec(
+                self.system_id, self.component_id, peer_system=peer, signing=signing
+            )
+            kw = {"drop_without_peer": True, "auto_peer": False} if parsed.transport == "udpin" else {}
+            self.endpoint = open_endpoint(parsed, **kw)
+        except WireError as exc:
+            raise LinkError(f"{url}: {exc}") from None
+        self._udpin = isinstance(self.endpoint, UdpInEndpoint)
+        self._stream = bool(getattr(self.endpoint, "is_stream", False))
+        self._recv_from = getattr(self.endpoint, "recv_from", None)
+        self._tap = tap
+        self._tx_filter = tx_filter
+        self._rx_filter = rx_filter
+        self._rx_split = FrameSplitter() if (tap is not None and self._stream) else None
+        self._src: list[int] = []
+
+    # ------------------------------------------------------------------ identity
+    def _peer_changed(self, peer: Peer | None) -> None:
+        if not self._udpin:
+            return
+        ep = self.endpoint
+        try:
+            if peer is not None and peer.address is not None:
+                ep.lock_peer(peer.address)
+            elif peer is None:
+                ep.unlock_peer()
+        except WireError:
+            self.counters.recv_errors += 1
+
+    # ------------------------------------------------------------------ I/O
+    def _transmit(self, data: bytes) -> None:
+        if self._udpin and self.endpoint.peer is None:
+            self.counters.tx_no_peer += 1
+            return
+        self.endpoint.send(data)
+
+    def _send_frame(self, frame: Frame) -> None:
+        data = self.codec.encode(frame)
+        self.t_encoded = time.perf_counter()
+        flt = self._tx_filter
+        if flt is None:
+            self._transmit(data)
+        else:
+            for d in flt.apply(data, self.clock()):
+                self._transmit(d)
+        if self._tap is not None:
+            self._tap.write(data, t_unix_s=time.time())
+
+    def _rx(self, timeout_s: float) -> tuple[bytes, Any]:
+        rf = self._recv_from
+        if rf is not None:
+            data, addr = rf(timeout_s)
+            return data, addr
+        return self.endpoint.recv(timeout_s), None
+
+    def _log_rx(self, data: bytes) -> None:
+        t = time.time()
+        if self._rx_split is None:
+            self._tap.write(data, t_unix_s=t)
+            return
+        for raw in self._rx_split.feed(data):
+            self._tap.write(raw, t_unix_s=t)
+
+    def _drain(self) -> int:
+        discard = getattr(self.endpoint, "discard", None)
+        return 0 if discard is None else int(discard(self.budget.drain))
+
+    def _recv(self, timeout_s: float) -> list[Any]:
+        lock = self.peer_lock
+        lock.expire(self.clock())
+        out: list[Any] = []
+        decode = self.codec.feed if self._stream else self.codec.decode
+        src = self._src
+        admit = lock.admit
+        tfl = self._tx_filter
+        if tfl is not None:
+            for d in tfl.due(self.clock()):
+                self._transmit(d)
+        flt = self._rx_filter
+        pending: list[tuple[bytes, Any]] = [] if flt is None else list(flt.due(self.clock()))
+        data, addr = self._rx(timeout_s)
+        while data or pending:
+            if data:
+                if flt is not None:
+                    pending.extend(flt.apply((data, addr), self.clock()))
+                else:
+                    pending.append((data, addr))
+            n = 0
+            for d, a in pending:
+                if self._tap is not None:
+                    self._log_rx(d)
+                src.clear()
+                frames = decode(d, src)
+                n += len(frames)
+                for f, ident in zip(frames, src):
+                    if admit(f, a, ident):
+                        out.append(f)
+            pending.clear()
+            if not self._take_budget(len(data), max(1, n)):
+                if not self._stream:
+                    self.counters.budget_dropped += self._drain()
+                break
+            if not data:
+                break
+            data, addr = self._rx(0.0)
+        return out
+
+    def _close(self) -> None:
+        self.endpoint.close()
+        if self._tap is not None:
+            self._tap.close()
+
+
+def open(url: str, role: Role | str = Role.HOST, **options: Any) -> MavlinkLink:
+    """Open a MAVLink link (``options``: the keywords of :class:`MavlinkLink`)."""
+    return MavlinkLink(url, role, **options)

@@ -59,7 +59,10 @@ def test_one_bad_frame_anywhere_never_hides_a_genuine_frame(n, at, bad_seq, bad_
         assert lost == []
     else:
         assert _fits(bad_seq, bad_t, genuine, at)
-        shadowed = (bad_seq - genuine[at - 1][0]) & 0xFFFFFFFF if at else 0
+        if at:
+            shadowed = (bad_seq - genuine[at - 1][0]) & 0xFFFFFFFF
+        else:  # it was the stream's first frame: the genuine ones resync after quiet_s
+            shadowed = round(tr.quiet_s / 0.01)
         assert len(lost) <= shadowed + tr.confirm + 1
 
 

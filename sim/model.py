@@ -250,6 +250,16 @@ def inverse_thrust(a: float, b: float, moment: float) -> float:
     return tau if moment >= 0.0 else -tau
 
 
+def coulomb_tanh(x: float) -> float:
+    """``tanh(x)`` of the regularised Coulomb friction; ±1 exactly for ``|x| >= 20``
+    (where ``math.tanh`` already rounds to ±1) without calling it."""
+    if x >= 20.0:
+        return 1.0
+    if x <= -20.0:
+        return -1.0
+    return math.tanh(x)
+
+
 # ------------------------------------------------------------------ single plant
 class Plant:
     """The nonlinear TRMS for one parameter set, stepped with fixed-step RK4.
@@ -328,8 +338,8 @@ class Plant:
             return out
         z = x[6]
         my -= kr * m1 + kz * z
-        mp -= B2t * math.tanh(thd * iw)
-        my -= B2p * math.tanh(phd * iw)
+        mp -= B2t * coulomb_tanh(thd * iw)
+        my -= B2p * coulomb_tanh(phd * iw)
         return [thd, (mp + dist_torque[0]) * iI1, phd, (my + dist_torque[1]) * iI2,
                 -r1 * t1 + g1 * u[0], -r2 * t2 + g2 * u[1], (m1 - z) * iTp]  # fmt: skip
 
@@ -363,19 +373,113 @@ class Plant:
         """
         if self.variant == 6:
             return self._step6(x, u[0], u[1], dt_s, substeps, dist_torque[0], dist_torque[1])
+        return self._step7(x, u[0], u[1], dt_s, substeps, dist_torque[0], dist_torque[1])
+
+    def _step7(
+        self,
+        x: Sequence[float],
+        u1: float,
+        u2: float,
+        dt_s: float,
+        substeps: int,
+        dp: float,
+        dy: float,
+    ) -> list[float]:
+        """RK4 for variant 7, inlined on plain floats like :meth:`_step6`.
+
+        The batched engine's kernel (``trms_hil.engine.kernel``) repeats these expressions
+        in the same order, so both give the same bits.
+        """
+        (a1, b1, a2, b2, iI1, iI2, Mg, hc, B1t, B1p, kgy, r1, g1, r2, g2, kr, kz, iTp,
+         B2t, B2p, iw) = self._c  # fmt: skip
+        sin = math.sin
+        cos = math.cos
+        tnh = coulomb_tanh
         h = dt_s / substeps
-        xs = list(x)
-        d = self.deriv
+        h2 = 0.5 * h
+        h6 = h / 6.0
+        th, thd, ph, phd, t1, t2, z = x[0], x[1], x[2], x[3], x[4], x[5], x[6]
+        e1 = g1 * u1
+        e2 = g2 * u2
         for _ in range(substeps):
-            k1 = d(xs, u, dist_torque)
-            k2 = d([a + 0.5 * h * b for a, b in zip(xs, k1)], u, dist_torque)
-            k3 = d([a + 0.5 * h * b for a, b in zip(xs, k2)], u, dist_torque)
-            k4 = d([a + h * b for a, b in zip(xs, k3)], u, dist_torque)
-            xs = [
-                a + h / 6.0 * (b + 2.0 * c + 2.0 * e + f)
-                for a, b, c, e, f in zip(xs, k1, k2, k3, k4)
-            ]
-        return xs
+            # stage 1
+            m1 = a1 * t1 * abs(t1) + b1 * t1
+            sn = sin(th)
+            cs = cos(th)
+            k1a = thd
+            k1b = (m1 - Mg * sn + 2.0 * hc * sn * cs * phd * phd - B1t * thd
+                   - kgy * cs * phd * m1 - B2t * tnh(thd * iw) + dp) * iI1  # fmt: skip
+            k1c = phd
+            k1d = (a2 * t2 * abs(t2) + b2 * t2 - B1p * phd - kr * m1 - kz * z
+                   - B2p * tnh(phd * iw) + dy) * iI2  # fmt: skip
+            k1e = e1 - r1 * t1
+            k1f = e2 - r2 * t2
+            k1g = (m1 - z) * iTp
+            # stage 2
+            sth = th + h2 * k1a
+            sthd = thd + h2 * k1b
+            sphd = phd + h2 * k1d
+            st1 = t1 + h2 * k1e
+            st2 = t2 + h2 * k1f
+            sz = z + h2 * k1g
+            m1 = a1 * st1 * abs(st1) + b1 * st1
+            sn = sin(sth)
+            cs = cos(sth)
+            k2a = sthd
+            k2b = (m1 - Mg * sn + 2.0 * hc * sn * cs * sphd * sphd - B1t * sthd
+                   - kgy * cs * sphd * m1 - B2t * tnh(sthd * iw) + dp) * iI1  # fmt: skip
+            k2c = sphd
+            k2d = (a2 * st2 * abs(st2) + b2 * st2 - B1p * sphd - kr * m1 - kz * sz
+                   - B2p * tnh(sphd * iw) + dy) * iI2  # fmt: skip
+            k2e = e1 - r1 * st1
+            k2f = e2 - r2 * st2
+            k2g = (m1 - sz) * iTp
+            # stage 3
+            sth = th + h2 * k2a
+            sthd = thd + h2 * k2b
+            sphd = phd + h2 * k2d
+            st1 = t1 + h2 * k2e
+            st2 = t2 + h2 * k2f
+            sz = z + h2 * k2g
+            m1 = a1 * st1 * abs(st1) + b1 * st1
+            sn = sin(sth)
+            cs = cos(sth)
+            k3a = sthd
+            k3b = (m1 - Mg * sn + 2.0 * hc * sn * cs * sphd * sphd - B1t * sthd
+                   - kgy * cs * sphd * m1 - B2t * tnh(sthd * iw) + dp) * iI1  # fmt: skip
+            k3c = sphd
+            k3d = (a2 * st2 * abs(st2) + b2 * st2 - B1p * sphd - kr * m1 - kz * sz
+                   - B2p * tnh(sphd * iw) + dy) * iI2  # fmt: skip
+            k3e = e1 - r1 * st1
+            k3f = e2 - r2 * st2
+            k3g = (m1 - sz) * iTp
+            # stage 4
+            sth = th + h * k3a
+            sthd = thd + h * k3b
+            sphd = phd + h * k3d
+            st1 = t1 + h * k3e
+            st2 = t2 + h * k3f
+            sz = z + h * k3g
+            m1 = a1 * st1 * abs(st1) + b1 * st1
+            sn = sin(sth)
+            cs = cos(sth)
+            k4a = sthd
+            k4b = (m1 - Mg * sn + 2.0 * hc * sn * cs * sphd * sphd - B1t * sthd
+                   - kgy * cs * sphd * m1 - B2t * tnh(sthd * iw) + dp) * iI1  # fmt: skip
+            k4c = sphd
+            k4d = (a2 * st2 * abs(st2) + b2 * st2 - B1p * sphd - kr * m1 - kz * sz
+                   - B2p * tnh(sphd * iw) + dy) * iI2  # fmt: skip
+            k4e = e1 - r1 * st1
+            k4f = e2 - r2 * st2
+            k4g = (m1 - sz) * iTp
+            th += h6 * (k1a + 2.0 * (k2a + k3a) + k4a)
+            thd += h6 * (k1b + 2.0 * (k2b + k3b) + k4b)
+            ph += h6 * (k1c + 2.0 * (k2c + k3c) + k4c)
+            phd += h6 * (k1d + 2.0 * (k2d + k3d) + k4d)
+            t1 += h6 * (k1e + 2.0 * (k2e + k3e) + k4e)
+            t2 += h6 * (k1f + 2.0 * (k2f + k3f) + k4f)
+            z += h6 * (k1g + 2.0 * (k2g + k3g) + k4g)
+        return [th, thd, ph, phd, t1, t2, z]
 
     def _step6(
         self,

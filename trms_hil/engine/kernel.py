@@ -1,0 +1,521 @@
+"""The compiled closed-loop kernel of the batched engine (numba, ``nopython``, no fast-math).
+
+One call advances N closed loops over a range of rig samples. Every formula mirrors, in the
+same operation order, the single-run harness it replaces:
+
+- plant: :meth:`sim.model.Plant.step` (the inlined 6-state RK4, the generic 7-state one),
+  the rig's sample-and-hold input (:class:`sim.faults.ActuatorModel`: saturation, then the
+  disturbance voltage and torque of the interval's start);
+- sensors: :meth:`sim.sensors.SensorModel.measure` (noise from the loop's own seeded
+  generator, drawn by the caller, quantization, delay) and the rig's wire-range clamp with
+  its latched FAULT;
+- loop: the safety checks of :class:`trms_hil.runtime.state.SafetyMonitor` and the latched
+  FAILSAFE of :class:`trms_hil.runtime.loop.ServiceLoop`;
+- controller: :meth:`trms_hil.control.controller.Controller.step` (state-space core in the
+  observer anti-windup form, :class:`trms_hil.control.ndi.NDI` inversion with the
+  singularity guard and the saturation-aware decoupling, the realized v).
+
+What is common to all loops (which samples are delivered, the arming handshake, the
+sensor-timeout failsafe, the rig's command timeout) comes from a schedule the caller
+computes (:func:`trms_hil.engine.batch.schedule`). ``tests/engine`` checks the kernel
+against the harness.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba as nb
+import numpy as np
+
+# phase codes of the schedule
+DISARMED = 0
+START = 1
+RUN = 2
+TIMEOUT = 3
+# loop state codes recorded (trms_hil.core.types.State)
+S_DISARMED = 0
+S_RUNNING = 2
+S_FAILSAFE = 3
+# failsafe reasons (trms_hil.core.types.FailsafeReason)
+R_SENSOR_TIMEOUT = 1
+R_NON_FINITE = 2
+R_OUT_OF_RANGE = 3
+R_ANGLE_LIMIT = 4
+R_RIG_FAULT = 5
+
+_JIT = {"cache": True, "nogil": True, "error_model": "numpy"}
+
+
+@nb.njit(**_JIT)
+def _tnh(x):  # type: ignore[no-untyped-def]
+    """sim.model.coulomb_tanh."""
+    if x >= 20.0:
+        return 1.0
+    if x <= -20.0:
+        return -1.0
+    return math.tanh(x)
+
+
+@nb.njit(**_JIT)
+def _step7(c, x, u1, u2, dt_s, substeps, dp, dy):  # type: ignore[no-untyped-def]
+    """sim.model.Plant._step7 (the inlined 7-state RK4), in place on ``x``."""
+    a1, b1, a2, b2 = c[0], c[1], c[2], c[3]
+    iI1, iI2, Mg, hc = c[4], c[5], c[6], c[7]
+    B1t, B1p, kgy = c[8], c[9], c[10]
+    r1, g1, r2, g2 = c[11], c[12], c[13], c[14]
+    kr, kz, iTp, B2t, B2p, iw = c[15], c[16], c[17], c[18], c[19], c[20]
+    h = dt_s / substeps
+    h2 = 0.5 * h
+    h6 = h / 6.0
+    th, thd, ph, phd, t1, t2, z = x[0], x[1], x[2], x[3], x[4], x[5], x[6]
+    e1 = g1 * u1
+    e2 = g2 * u2
+    for _ in range(substeps):
+        # stage 1
+        m1 = a1 * t1 * abs(t1) + b1 * t1
+        sn = math.sin(th)
+        cs = math.cos(th)
+        k1a = thd
+        k1b = (m1 - Mg * sn + 2.0 * hc * sn * cs * phd * phd - B1t * thd
+               - kgy * cs * phd * m1 - B2t * _tnh(thd * iw) + dp) * iI1  # fmt: skip
+        k1c = phd
+        k1d = (a2 * t2 * abs(t2) + b2 * t2 - B1p * phd - kr * m1 - kz * z
+               - B2p * _tnh(phd * iw) + dy) * iI2  # fmt: skip
+        k1e = e1 - r1 * t1
+        k1f = e2 - r2 * t2
+        k1g = (m1 - z) * iTp
+        # stage 2
+        sth = th + h2 * k1a
+        sthd = thd + h2 * k1b
+        sphd = phd + h2 * k1d
+        st1 = t1 + h2 * k1e
+        st2 = t2 + h2 * k1f
+        sz = z + h2 * k1g
+        m1 = a1 * st1 * abs(st1) + b1 * st1
+        sn = math.sin(sth)
+        cs = math.cos(sth)
+        k2a = sthd
+        k2b = (m1 - Mg * sn + 2.0 * hc * sn * cs * sphd * sphd - B1t * sthd
+               - kgy * cs * sphd * m1 - B2t * _tnh(sthd * iw) + dp) * iI1  # fmt: skip
+        k2c = sphd
+        k2d = (a2 * st2 * abs(st2) + b2 * st2 - B1p * sphd - kr * m1 - kz * sz
+               - B2p * _tnh(sphd * iw) + dy) * iI2  # fmt: skip
+        k2e = e1 - r1 * st1
+        k2f = e2 - r2 * st2
+        k2g = (m1 - sz) * iTp
+        # stage 3
+        sth = th + h2 * k2a
+        sthd = thd + h2 * k2b
+        sphd = phd + h2 * k2d
+        st1 = t1 + h2 * k2e
+        st2 = t2 + h2 * k2f
+        sz = z + h2 * k2g
+        m1 = a1 * st1 * abs(st1) + b1 * st1
+        sn = math.sin(sth)
+        cs = math.cos(sth)
+        k3a = sthd
+        k3b = (m1 - Mg * sn + 2.0 * hc * sn * cs * sphd * sphd - B1t * sthd
+               - kgy * cs * sphd * m1 - B2t * _tnh(sthd * iw) + dp) * iI1  # fmt: skip
+        k3c = sphd
+        k3d = (a2 * st2 * abs(st2) + b2 * st2 - B1p * sphd - kr * m1 - kz * sz
+               - B2p * _tnh(sphd * iw) + dy) * iI2  # fmt: skip
+        k3e = e1 - r1 * st1
+        k3f = e2 - r2 * st2
+        k3g = (m1 - sz) * iTp
+        # stage 4
+        sth = th + h * k3a
+        sthd = thd + h * k3b
+        sphd = phd + h * k3d
+        st1 = t1 + h * k3e
+        st2 = t2 + h * k3f
+        sz = z + h * k3g
+        m1 = a1 * st1 * abs(st1) + b1 * st1
+        sn = math.sin(sth)
+        cs = math.cos(sth)
+        k4a = sthd
+        k4b = (m1 - Mg * sn + 2.0 * hc * sn * cs * sphd * sphd - B1t * sthd
+               - kgy * cs * sphd * m1 - B2t * _tnh(sthd * iw) + dp) * iI1  # fmt: skip
+        k4c = sphd
+        k4d = (a2 * st2 * abs(st2) + b2 * st2 - B1p * sphd - kr * m1 - kz * sz
+               - B2p * _tnh(sphd * iw) + dy) * iI2  # fmt: skip
+        k4e = e1 - r1 * st1
+        k4f = e2 - r2 * st2
+        k4g = (m1 - sz) * iTp
+        th += h6 * (k1a + 2.0 * (k2a + k3a) + k4a)
+        thd += h6 * (k1b + 2.0 * (k2b + k3b) + k4b)
+        ph += h6 * (k1c + 2.0 * (k2c + k3c) + k4c)
+        phd += h6 * (k1d + 2.0 * (k2d + k3d) + k4d)
+        t1 += h6 * (k1e + 2.0 * (k2e + k3e) + k4e)
+        t2 += h6 * (k1f + 2.0 * (k2f + k3f) + k4f)
+        z += h6 * (k1g + 2.0 * (k2g + k3g) + k4g)
+    x[0] = th
+    x[1] = thd
+    x[2] = ph
+    x[3] = phd
+    x[4] = t1
+    x[5] = t2
+    x[6] = z
+
+
+@nb.njit(**_JIT)
+def _step6(c, x, u1, u2, dt_s, substeps, dp, dy):  # type: ignore[no-untyped-def]
+    """sim.model.Plant._step6 (the inlined 6-state RK4), in place on ``x``."""
+    a1, b1, a2, b2 = c[0], c[1], c[2], c[3]
+    iI1, iI2, Mg, hc = c[4], c[5], c[6], c[7]
+    B1t, B1p, kgy = c[8], c[9], c[10]
+    r1, g1, r2, g2, kr = c[11], c[12], c[13], c[14], c[15]
+    h = dt_s / substeps
+    h2 = 0.5 * h
+    h6 = h / 6.0
+    th, thd, ph, phd, t1, t2 = x[0], x[1], x[2], x[3], x[4], x[5]
+    e1 = g1 * u1
+    e2 = g2 * u2
+    for _ in range(substeps):
+        m1 = a1 * t1 * abs(t1) + b1 * t1
+        k1a = thd
+        sn = math.sin(th)
+        cs = math.cos(th)
+        k1b = (m1 - Mg * sn + 2.0 * hc * sn * cs * phd * phd - B1t * thd
+               - kgy * cs * phd * m1 + dp) * iI1  # fmt: skip
+        k1c = phd
+        k1d = (a2 * t2 * abs(t2) + b2 * t2 - B1p * phd - kr * m1 + dy) * iI2
+        k1e = e1 - r1 * t1
+        k1f = e2 - r2 * t2
+        sth = th + h2 * k1a
+        sthd = thd + h2 * k1b
+        sphd = phd + h2 * k1d
+        st1 = t1 + h2 * k1e
+        st2 = t2 + h2 * k1f
+        m1 = a1 * st1 * abs(st1) + b1 * st1
+        sn = math.sin(sth)
+        cs = math.cos(sth)
+        k2a = sthd
+        k2b = (m1 - Mg * sn + 2.0 * hc * sn * cs * sphd * sphd - B1t * sthd
+               - kgy * cs * sphd * m1 + dp) * iI1  # fmt: skip
+        k2c = sphd
+        k2d = (a2 * st2 * abs(st2) + b2 * st2 - B1p * sphd - kr * m1 + dy) * iI2
+        k2e = e1 - r1 * st1
+        k2f = e2 - r2 * st2
+        sth = th + h2 * k2a
+        sthd = thd + h2 * k2b
+        sphd = phd + h2 * k2d
+        st1 = t1 + h2 * k2e
+        st2 = t2 + h2 * k2f
+        m1 = a1 * st1 * abs(st1) + b1 * st1
+        sn = math.sin(sth)
+        cs = math.cos(sth)
+        k3a = sthd
+        k3b = (m1 - Mg * sn + 2.0 * hc * sn * cs * sphd * sphd - B1t * sthd
+               - kgy * cs * sphd * m1 + dp) * iI1  # fmt: skip
+        k3c = sphd
+        k3d = (a2 * st2 * abs(st2) + b2 * st2 - B1p * sphd - kr * m1 + dy) * iI2
+        k3e = e1 - r1 * st1
+        k3f = e2 - r2 * st2
+        sth = th + h * k3a
+        sthd = thd + h * k3b
+        sphd = phd + h * k3d
+        st1 = t1 + h * k3e
+        st2 = t2 + h * k3f
+        m1 = a1 * st1 * abs(st1) + b1 * st1
+        sn = math.sin(sth)
+        cs = math.cos(sth)
+        k4a = sthd
+        k4b = (m1 - Mg * sn + 2.0 * hc * sn * cs * sphd * sphd - B1t * sthd
+               - kgy * cs * sphd * m1 + dp) * iI1  # fmt: skip
+        k4c = sphd
+        k4d = (a2 * st2 * abs(st2) + b2 * st2 - B1p * sphd - kr * m1 + dy) * iI2
+        k4e = e1 - r1 * st1
+        k4f = e2 - r2 * st2
+        th += h6 * (k1a + 2.0 * (k2a + k3a) + k4a)
+        thd += h6 * (k1b + 2.0 * (k2b + k3b) + k4b)
+        ph += h6 * (k1c + 2.0 * (k2c + k3c) + k4c)
+        phd += h6 * (k1d + 2.0 * (k2d + k3d) + k4d)
+        t1 += h6 * (k1e + 2.0 * (k2e + k3e) + k4e)
+        t2 += h6 * (k1f + 2.0 * (k2f + k3f) + k4f)
+    x[0] = th
+    x[1] = thd
+    x[2] = ph
+    x[3] = phd
+    x[4] = t1
+    x[5] = t2
+
+
+# nominal NDI constants (packed by trms_hil.engine.batch.ndi_constants)
+# 0 a1, 1 b1, 2 a2, 3 b2, 4 Mg, 5 kgy, 6 hc, 7 B1_phi, 8 I2, 9 kR, 10 k1, 11 k2,
+# 12 T10, 13 T11, 14 T20, 15 T21, 16 eps1, 17 eps2, 18 1/omega1, 19 1/omega2
+
+
+@nb.njit(**_JIT)
+def _ginv(d, eps):  # type: ignore[no-untyped-def]
+    """trms_hil.control.ndi.guarded_inverse."""
+    if d >= eps or d <= -eps:
+        return 1.0 / d
+    e2 = eps * eps
+    return d * (2.0 * e2 - d * d) / (e2 * e2)
+
+
+@nb.njit(**_JIT)
+def _ndi_terms(q, th, thd, phd, t1, t2, out):  # type: ignore[no-untyped-def]
+    """trms_hil.control.ndi.NDI._terms: out = (eta1, eta2, d1, f1, dm1, dm2)."""
+    a1, b1, a2, b2, Mg, kgy, hc, B1p, I2, kR = (
+        q[0], q[1], q[2], q[3], q[4], q[5], q[6], q[7], q[8], q[9]
+    )
+    sn = math.sin(th)
+    cs = math.cos(th)
+    at1 = abs(t1)
+    at2 = abs(t2)
+    m1 = (a1 * at1 + b1) * t1
+    m2 = (a2 * at2 + b2) * t2
+    dm1 = 2.0 * a1 * at1 + b1
+    dm2 = 2.0 * a2 * at2 + b2
+    g = 1.0 - kgy * cs * phd
+    s2 = 2.0 * sn * cs
+    c2 = cs * cs - sn * sn
+    phdd = (m2 - B1p * phd - kR * m1) / I2
+    gdot = kgy * (sn * thd * phd - cs * phdd)
+    out[0] = m1 * g - Mg * sn + hc * s2 * phd * phd
+    out[1] = m2 - kR * m1
+    out[2] = dm1 * g
+    out[3] = m1 * gdot - Mg * cs * thd + 2.0 * hc * (c2 * thd * phd * phd + s2 * phd * phdd)
+    out[4] = dm1
+    out[5] = dm2
+
+
+@nb.njit(**_JIT)
+def _ndi_realized(q, tm, t1, t2, u1, u2):  # type: ignore[no-untyped-def]
+    """trms_hil.control.ndi.NDI.realized_v given the terms ``tm``."""
+    b1, b2, kR, k1, k2, T10, T11, T20, T21 = (
+        q[1], q[3], q[9], q[10], q[11], q[12], q[13], q[14], q[15]
+    )
+    eta1, eta2, d1, f1, dm1, dm2 = tm[0], tm[1], tm[2], tm[3], tm[4], tm[5]
+    tau1_dot = (k1 * u1 - T10 * t1) / T11
+    tau2_dot = (k2 * u2 - T20 * t2) / T21
+    eta1_dot = d1 * tau1_dot + f1
+    eta2_dot = dm2 * tau2_dot - kR * dm1 * tau1_dot
+    v1 = (T11 * eta1_dot + T10 * eta1) / (b1 * k1)
+    v2 = (T21 * eta2_dot + T20 * eta2) / (b2 * k2)
+    return v1, v2
+
+
+@nb.njit(**_JIT)
+def _clamp(v, lim):  # type: ignore[no-untyped-def]
+    """sim.rig._clamp: (value, out of range)."""
+    if v != v:
+        return 0.0, True
+    if v > lim:
+        return lim, True
+    if v < -lim:
+        return -lim, True
+    return v, False
+
+
+@nb.njit(**_JIT)
+def run_loops(
+    k_from, k_to, resume, stop_at_loop,
+    # schedule over rig samples (common to all loops)
+    cyc, phase, enabled, dt, dist_v, dist_t, ref,
+    # plants
+    variant, substeps, pc, omega, noise, nstd, enc_res, delay,
+    # controllers
+    cidx, AW, aw_off, CD, cd_off, nxc, is_ndi, u0, q, sat, limits, wire,
+    # per-loop state, updated in place
+    x, xc, urig, fsr, fault, hist, meas,
+    # outputs per cycle
+    o_y, o_u, o_ucmd, o_v, o_yt, o_state,
+):  # type: ignore[no-untyped-def]
+    """Advance every loop over rig samples ``k_from <= k < k_to`` (see the module docstring).
+
+    ``resume``: the rig part of sample ``k_from`` was done by the previous call (its frame
+    is in ``meas``; the caller has set the controllers' bumpless states). ``stop_at_loop``:
+    stop after the rig part of sample ``k_to - 1`` (its frame left in ``meas``).
+    """
+    n = x.shape[0]
+    nx = xc.shape[1]
+    z = np.empty(nx + 6)
+    tm = np.empty(6)
+    vv = np.empty(2)
+    xn = np.empty(max(nx, 1))
+    nh = hist.shape[1]
+    for i in range(n):
+        ci = cidx[i]
+        nci = nxc[ci]
+        c = pc[i]
+        xi = x[i]
+        for k in range(k_from, k_to):
+            if not (resume and k == k_from):
+                # ---- rig: advance over [t_{k-1}, t_k] with the held input
+                if k > 0:
+                    if enabled[k - 1] and not fault[i]:
+                        ua = urig[i, 0]
+                        ub = urig[i, 1]
+                    else:
+                        ua = 0.0
+                        ub = 0.0
+                    # ActuatorModel.plant_input: saturate (NaN -> 0), then + disturbance
+                    if ua != ua:
+                        ua = 0.0
+                    elif ua > sat:
+                        ua = sat
+                    elif ua < -sat:
+                        ua = -sat
+                    if ub != ub:
+                        ub = 0.0
+                    elif ub > sat:
+                        ub = sat
+                    elif ub < -sat:
+                        ub = -sat
+                    ua = ua + dist_v[k - 1, 0]
+                    ub = ub + dist_v[k - 1, 1]
+                    if variant == 6:
+                        _step6(c, xi, ua, ub, dt[k], substeps, dist_t[k - 1, 0], dist_t[k - 1, 1])
+                    else:
+                        _step7(c, xi, ua, ub, dt[k], substeps, dist_t[k - 1, 0], dist_t[k - 1, 1])
+                    finite = True
+                    for j in range(variant):
+                        if not math.isfinite(xi[j]):
+                            finite = False
+                    if not finite:  # RigCore.advance_to: latched fault, state reset
+                        fault[i] = True
+                        for j in range(variant):
+                            xi[j] = 0.0
+                # ---- rig: sensors (every sample, drop-out or not)
+                nz = noise[i, k]
+                slot = k % nh
+                hist[i, slot, 0] = round((xi[0] + nstd[0] * nz[0]) / enc_res) * enc_res \
+                    if enc_res > 0.0 else xi[0] + nstd[0] * nz[0]
+                hist[i, slot, 1] = round((xi[2] + nstd[1] * nz[1]) / enc_res) * enc_res \
+                    if enc_res > 0.0 else xi[2] + nstd[1] * nz[1]
+                hist[i, slot, 2] = xi[1] + nstd[2] * nz[2]
+                hist[i, slot, 3] = xi[3] + nstd[3] * nz[3]
+                hist[i, slot, 4] = xi[4] * omega[i, 0] + nstd[4] * nz[4]
+                hist[i, slot, 5] = xi[5] * omega[i, 1] + nstd[5] * nz[5]
+                if cyc[k] < 0:
+                    continue  # withheld by a drop-out: the rig advances by itself
+                src = (k - delay) % nh if k >= delay else 0
+                bad = False
+                for j in range(6):
+                    v, out = _clamp(hist[i, src, j], wire[j])
+                    meas[i, j] = v
+                    bad = bad or out
+                if bad:
+                    fault[i] = True
+                if stop_at_loop and k == k_to - 1:
+                    break
+            # ---- the loop's cycle on this frame
+            kc = cyc[k]
+            th = meas[i, 0]
+            ph = meas[i, 1]
+            thd = meas[i, 2]
+            phd = meas[i, 3]
+            r1 = ref[k, 0]
+            r2 = ref[k, 1]
+            ph_k = phase[k]
+            st = S_DISARMED
+            u1c = 0.0
+            u2c = 0.0
+            u1 = 0.0
+            u2 = 0.0
+            v1 = 0.0
+            v2 = 0.0
+            if ph_k == TIMEOUT and fsr[i] == 0:
+                fsr[i] = R_SENSOR_TIMEOUT
+            if ph_k == RUN and fsr[i] == 0:
+                # SafetyMonitor.check, then the rig's status bits
+                if not (math.isfinite(th) and math.isfinite(ph) and math.isfinite(thd)
+                        and math.isfinite(phd) and math.isfinite(meas[i, 4])
+                        and math.isfinite(meas[i, 5])):  # fmt: skip
+                    fsr[i] = R_NON_FINITE
+                elif abs(thd) > limits[2] or abs(phd) > limits[2]:
+                    fsr[i] = R_OUT_OF_RANGE
+                elif abs(meas[i, 4]) > limits[3] or abs(meas[i, 5]) > limits[3]:
+                    fsr[i] = R_OUT_OF_RANGE
+                elif abs(th) > limits[0] or abs(ph) > limits[1]:
+                    fsr[i] = R_ANGLE_LIMIT
+                elif fault[i]:
+                    fsr[i] = R_RIG_FAULT
+            if ph_k >= START and fsr[i] != 0:
+                st = S_FAILSAFE
+            elif ph_k == START or ph_k == RUN:
+                st = S_RUNNING
+                # ---- Controller.step
+                w1 = meas[i, 4]
+                w2 = meas[i, 5]
+                t1 = w1 * q[18]
+                t2 = w2 * q[19]
+                # DiscreteStateSpace.output / update: one BLAS dgemv each on the very
+                # matrices the runtime uses (the same rounding as the harness)
+                zc = z[: nci + 6]
+                for j in range(nci):
+                    zc[j] = xc[i, j]
+                zc[nci] = r1
+                zc[nci + 1] = r2
+                zc[nci + 2] = th
+                zc[nci + 3] = ph
+                o0 = cd_off[ci]
+                CDi = CD[o0 : o0 + 2 * (nci + 4)].reshape((2, nci + 4))
+                np.dot(CDi, zc[: nci + 4], vv)
+                v1 = vv[0]
+                v2 = vv[1]
+                guarded = False
+                if is_ndi[ci]:
+                    _ndi_terms(q, th, thd, phd, t1, t2, tm)
+                    eta1, eta2, d1, f1, dm1, dm2 = tm[0], tm[1], tm[2], tm[3], tm[4], tm[5]
+                    eta1_dot = (q[1] * q[10] * v1 - q[12] * eta1) / q[13]
+                    eta2_dot = (q[3] * q[11] * v2 - q[14] * eta2) / q[15]
+                    i1 = _ginv(d1, q[16])
+                    tau1_dot = (eta1_dot - f1) * i1
+                    u1c = (q[13] * tau1_dot + q[12] * t1) / q[10]
+                    if not (-sat <= u1c <= sat):
+                        u1s = sat if u1c > 0 else (-sat if u1c < 0 else 0.0)
+                        tau1_dot = (q[10] * u1s - q[12] * t1) / q[13]
+                    i2 = _ginv(dm2, q[17])
+                    tau2_dot = (eta2_dot + q[9] * dm1 * tau1_dot) * i2
+                    u2c = (q[15] * tau2_dot + q[14] * t2) / q[11]
+                    g1 = not (d1 >= q[16] or d1 <= -q[16])
+                    g2 = not (dm2 >= q[17] or dm2 <= -q[17])
+                    guarded = g1 or g2
+                else:
+                    u1c = v1 + u0[ci, 0]
+                    u2c = v2 + u0[ci, 1]
+                s1 = not (-sat <= u1c <= sat)
+                s2 = not (-sat <= u2c <= sat)
+                u1 = (0.0 if u1c != u1c else (sat if u1c > 0 else -sat)) if s1 else u1c
+                u2 = (0.0 if u2c != u2c else (sat if u2c > 0 else -sat)) if s2 else u2c
+                if s1 or s2 or guarded:
+                    if is_ndi[ci]:
+                        vr1, vr2 = _ndi_realized(q, tm, t1, t2, u1, u2)
+                    else:
+                        vr1 = u1 - u0[ci, 0]
+                        vr2 = u2 - u0[ci, 1]
+                else:
+                    vr1 = v1
+                    vr2 = v2
+                zc[nci + 4] = vr1
+                zc[nci + 5] = vr2
+                if nci > 0:
+                    o1 = aw_off[ci]
+                    AWi = AW[o1 : o1 + nci * (nci + 6)].reshape((nci, nci + 6))
+                    np.dot(AWi, zc, xn[:nci])
+                    for r in range(nci):
+                        xc[i, r] = xn[r]
+                if not (math.isfinite(u1) and math.isfinite(u2)):
+                    fsr[i] = R_NON_FINITE
+                    st = S_FAILSAFE
+                    u1c = u2c = u1 = u2 = v1 = v2 = 0.0
+            if st == S_FAILSAFE:
+                u1c = u2c = u1 = u2 = v1 = v2 = 0.0
+            # ---- the rig takes the actuator frame (RigCore.on_actuator)
+            urig[i, 0] = u1
+            urig[i, 1] = u2
+            o_y[i, kc, 0] = th
+            o_y[i, kc, 1] = ph
+            o_u[i, kc, 0] = u1
+            o_u[i, kc, 1] = u2
+            o_ucmd[i, kc, 0] = u1c
+            o_ucmd[i, kc, 1] = u2c
+            o_v[i, kc, 0] = v1
+            o_v[i, kc, 1] = v2
+            o_yt[i, kc, 0] = xi[0]
+            o_yt[i, kc, 1] = xi[2]
+            o_state[i, kc] = st

@@ -110,7 +110,7 @@ class ParameterBox:
     def nominal(self) -> BoxPlant:
         return self._plant("nominal", "nominal", np.ones(self.p))
 
-    def corner(self, signs: Sequence[int]) -> BoxPlant:
+    def corner(self, signs: Sequence[int] | NDArray[np.int64] | NDArray[np.float64]) -> BoxPlant:
         """The corner with ``signs`` (+1/-1 per varied parameter)."""
         s = np.asarray(signs, dtype=float)
         label = "corner:" + "".join("+" if v > 0 else "-" for v in s)

@@ -44,10 +44,10 @@ R_OUT_OF_RANGE = 3
 R_ANGLE_LIMIT = 4
 R_RIG_FAULT = 5
 
-_JIT = {"cache": True, "nogil": True, "error_model": "numpy"}
+_jit = nb.njit(cache=True, nogil=True, error_model="numpy")
 
 
-@nb.njit(**_JIT)
+@_jit
 def _tnh(x):  # type: ignore[no-untyped-def]
     """sim.model.coulomb_tanh."""
     if x >= 20.0:
@@ -57,7 +57,7 @@ def _tnh(x):  # type: ignore[no-untyped-def]
     return math.tanh(x)
 
 
-@nb.njit(**_JIT)
+@_jit
 def _step7(c, x, u1, u2, dt_s, substeps, dp, dy):  # type: ignore[no-untyped-def]
     """sim.model.Plant._step7 (the inlined 7-state RK4), in place on ``x``."""
     a1, b1, a2, b2 = c[0], c[1], c[2], c[3]
@@ -158,7 +158,7 @@ def _step7(c, x, u1, u2, dt_s, substeps, dp, dy):  # type: ignore[no-untyped-def
     x[6] = z
 
 
-@nb.njit(**_JIT)
+@_jit
 def _step6(c, x, u1, u2, dt_s, substeps, dp, dy):  # type: ignore[no-untyped-def]
     """sim.model.Plant._step6 (the inlined 6-state RK4), in place on ``x``."""
     a1, b1, a2, b2 = c[0], c[1], c[2], c[3]
@@ -246,7 +246,7 @@ def _step6(c, x, u1, u2, dt_s, substeps, dp, dy):  # type: ignore[no-untyped-def
 # 12 T10, 13 T11, 14 T20, 15 T21, 16 eps1, 17 eps2, 18 1/omega1, 19 1/omega2
 
 
-@nb.njit(**_JIT)
+@_jit
 def _ginv(d, eps):  # type: ignore[no-untyped-def]
     """trms_hil.control.ndi.guarded_inverse."""
     if d >= eps or d <= -eps:
@@ -255,7 +255,7 @@ def _ginv(d, eps):  # type: ignore[no-untyped-def]
     return d * (2.0 * e2 - d * d) / (e2 * e2)
 
 
-@nb.njit(**_JIT)
+@_jit
 def _ndi_terms(q, th, thd, phd, t1, t2, out):  # type: ignore[no-untyped-def]
     """trms_hil.control.ndi.NDI._terms: out = (eta1, eta2, d1, f1, dm1, dm2)."""
     a1, b1, a2, b2, Mg, kgy, hc, B1p, I2, kR = (
@@ -282,7 +282,7 @@ def _ndi_terms(q, th, thd, phd, t1, t2, out):  # type: ignore[no-untyped-def]
     out[5] = dm2
 
 
-@nb.njit(**_JIT)
+@_jit
 def _ndi_realized(q, tm, t1, t2, u1, u2):  # type: ignore[no-untyped-def]
     """trms_hil.control.ndi.NDI.realized_v given the terms ``tm``."""
     b1, b2, kR, k1, k2, T10, T11, T20, T21 = (
@@ -298,7 +298,7 @@ def _ndi_realized(q, tm, t1, t2, u1, u2):  # type: ignore[no-untyped-def]
     return v1, v2
 
 
-@nb.njit(**_JIT)
+@_jit
 def _clamp(v, lim):  # type: ignore[no-untyped-def]
     """sim.rig._clamp: (value, out of range)."""
     if v != v:
@@ -310,7 +310,7 @@ def _clamp(v, lim):  # type: ignore[no-untyped-def]
     return v, False
 
 
-@nb.njit(**_JIT)
+@_jit
 def run_loops(
     k_from, k_to, resume, stop_at_loop,
     # schedule over rig samples (common to all loops)

@@ -18,7 +18,7 @@ from pathlib import Path
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-GROUPS = ("sim", "wire", "control", "design", "telemetry", "loop")
+GROUPS = ("sim", "wire", "control", "design", "telemetry", "loop", "campaign")
 
 
 def main() -> int:

@@ -23,6 +23,7 @@ COMMANDS: tuple[tuple[str, str, str], ...] = (
     ("serve", "serve", "run the HIL service against a rig"),
     ("sim", "sim", "run the virtual rig alone on a link"),
     ("design", "design", "MOI design of an H-infinity controller from a spec"),
+    ("campaign", "campaign", "controllers over plants of the parameter box, corners included"),
     ("analyze", "analyze", "gamma, margins and plots of a controller artifact"),
     ("metrics", "metrics", "Table 5 metrics of a run directory or CSV"),
     ("export", "export", "export a run archive to CSV or Parquet"),

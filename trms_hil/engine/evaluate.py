@@ -1,0 +1,286 @@
+"""Figures of closed loops run by the engine: one flat record of named values per loop.
+
+Every loop (one plant, one controller, one seed) gives a :class:`LoopRecord`: a dict of
+named floats computed from its cycles by the providers of :data:`LOOP_METRICS`, a
+:class:`MetricRegistry`. The built-in providers:
+
+``table5``   per axis (``pitch.``/``yaw.`` prefix), from :func:`trms_hil.metrics.
+             compute_metrics` over the RUNNING windows (the same definitions as the
+             demo's Table 5): ``rise_time_s``, ``settling_time_s``, ``overshoot_pct``
+             (worst step), ``mean_rise_time_s``, ``mean_settling_time_s``,
+             ``mean_overshoot_pct``, ``steady_state_error_rad`` (worst |.|),
+             ``coupling_peak_rad`` (the other axis's deviation during this axis's steps),
+             ``u_peak_v`` (applied) and ``u_cmd_peak_v`` (commanded) of the axis's motor,
+             ``n_steps``, ``n_unsettled``. A step that never settles gets the graded
+             surrogate ``segment length · (1 + |final error| / band)`` as its settling
+             (and rise) time, longer than any real one, so that a search still sees a
+             slope; a loop without a measurable step gets ``inf``.
+``u_noise``  per axis ``u_noise_v``: the worst standard deviation of the applied voltage
+             from 5 s after a reference change to the next (control activity driven by
+             noise and quantization).
+``stability``  ``failsafe_reason`` (code), ``diverged`` (1 if the loop latched FAILSAFE
+             on a non-finite value, a rate, rotor or angle limit or a rig fault: what an
+             unstable loop does), ``limit_cycle`` (1 if, in the last 30 % of any reference
+             segment of at least 3 s, a measured angle oscillates: peak-to-peak above
+             ``max(4 encoder counts, 1 % of the largest step)`` with at least 4 crossings
+             of its mean with that hysteresis), ``stable`` (neither).
+
+A new figure is a provider registered under a name: ``LOOP_METRICS.register(name, fn,
+names=...)`` with ``fn(trace) -> dict``; every consumer (campaign tables, the MOI's
+``nonlinear.*``/``perturbed.*`` inequalities) then sees its names.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from sim.model import TRMSParams
+from sim.scenario import Scenario
+from trms_hil.control.artifact import ControllerArtifact
+from trms_hil.core.errors import ConfigError
+from trms_hil.engine.batch import CHUNK_LOOPS, Engine
+from trms_hil.metrics import compute_metrics
+
+__all__ = [
+    "AXES",
+    "LOOP_METRICS",
+    "LoopRecord",
+    "LoopTrace",
+    "MetricRegistry",
+    "evaluate_loops",
+    "u_noise",
+]
+
+AXES = ("pitch", "yaw")
+FloatArray = NDArray[np.float64]
+#: failsafe reasons that mean the loop went unstable (not a drop-out's sensor timeout)
+DIVERGED_REASONS = (2, 3, 4, 5)
+
+
+@dataclass(frozen=True, eq=False)
+class LoopTrace:
+    """One loop's cycles as the providers see them (C cycles)."""
+
+    t_s: FloatArray
+    ref: FloatArray
+    y: FloatArray
+    u: FloatArray
+    u_cmd: FloatArray
+    state: NDArray[np.int8]
+    failsafe_reason: int
+    scenario: Scenario
+
+
+Provider = Callable[[LoopTrace], dict[str, float]]
+
+
+@dataclass
+class MetricRegistry:
+    """Named providers of figures; each declares the value names it produces."""
+
+    providers: dict[str, tuple[Provider, tuple[str, ...]]] = field(default_factory=dict)
+
+    def register(self, name: str, fn: Provider, names: Iterable[str]) -> None:
+        """Add (or replace) provider ``name`` producing the values ``names``."""
+        self.providers[name] = (fn, tuple(names))
+
+    def names(self) -> tuple[str, ...]:
+        """Every value name some provider produces."""
+        return tuple(n for _, ns in self.providers.values() for n in ns)
+
+    def compute(self, trace: LoopTrace, only: Iterable[str] | None = None) -> dict[str, float]:
+        """The values of every provider (or of the providers named in ``only``)."""
+        sel = set(self.providers) if only is None else set(only)
+        out: dict[str, float] = {}
+        for name, (fn, _) in self.providers.items():
+            if name in sel:
+                out.update(fn(trace))
+        return out
+
+
+_T5 = ("rise_time_s", "settling_time_s", "overshoot_pct", "mean_rise_time_s",
+       "mean_settling_time_s", "mean_overshoot_pct", "steady_state_error_rad",
+       "coupling_peak_rad", "u_peak_v", "u_cmd_peak_v", "n_steps", "n_unsettled")  # fmt: skip
+
+
+def _table5(tr: LoopTrace) -> dict[str, float]:
+    fr = np.where(tr.state == 3, tr.failsafe_reason, 0)
+    run = compute_metrics(
+        tr.t_s, tr.ref[:, 0], tr.y[:, 0], tr.ref[:, 1], tr.y[:, 1], tr.u[:, 0], tr.u[:, 1],
+        state=tr.state, failsafe_reason=fr, end_s=tr.scenario.duration_s,
+    )  # fmt: skip
+    out: dict[str, float] = {}
+    for i, axis in enumerate(AXES):
+        am = run.axis(axis)
+        w = am.worst()
+        p = f"{axis}."
+        if not am.steps:
+            for m in _T5:
+                out[p + m] = math.inf
+            out[p + "n_steps"] = 0.0
+            out[p + "n_unsettled"] = 0.0
+            continue
+        for m in ("rise_time_s", "settling_time_s", "overshoot_pct", "steady_state_error_rad",
+                  "coupling_peak_rad"):  # fmt: skip
+            out[p + m] = float(w.get(m, math.nan))
+        # commanded and applied peaks of this axis's motor over its measured steps
+        pk = cmd = 0.0
+        for st in am.steps:
+            sel = (tr.t_s >= st.t_start_s) & (tr.t_s <= st.t_end_s)
+            pk = max(pk, float(np.max(np.abs(tr.u[sel, i]))))
+            cmd = max(cmd, float(np.max(np.abs(tr.u_cmd[sel, i]))))
+        out[p + "u_peak_v"] = pk
+        out[p + "u_cmd_peak_v"] = cmd
+        if am.n_unsettled or am.n_no_rise:
+            worst_s = 0.0
+            for st in am.steps:
+                if math.isfinite(st.settling_time_s):
+                    continue
+                size = abs(st.final_rad - st.initial_rad) or 1.0
+                seg = st.t_end_s - st.t_start_s
+                miss = abs(st.steady_state_error_rad) / (0.02 * size)
+                worst_s = max(worst_s, seg * (1.0 + (miss if math.isfinite(miss) else 100.0)))
+            if am.n_unsettled:
+                out[p + "settling_time_s"] = worst_s if worst_s > 0 else math.inf
+            if am.n_no_rise:
+                out[p + "rise_time_s"] = worst_s if worst_s > 0 else math.inf
+        out[p + "mean_settling_time_s"] = float(am.settling_time_s)
+        out[p + "mean_overshoot_pct"] = float(am.overshoot_pct)
+        out[p + "mean_rise_time_s"] = float(am.rise_time_s)
+        out[p + "n_steps"] = float(len(am.steps))
+        out[p + "n_unsettled"] = float(am.n_unsettled)
+    return {k: (v if math.isfinite(v) else math.inf) for k, v in out.items()}
+
+
+def u_noise(
+    t_s: FloatArray, ref: FloatArray, u: FloatArray, settle_s: float = 5.0
+) -> tuple[float, float]:
+    """Worst steady-segment standard deviation of u1 and u2 (see the module docstring)."""
+    change = np.flatnonzero(np.any(np.abs(np.diff(ref, axis=0)) > 0, axis=1)) + 1
+    bounds = [0, *change.tolist(), len(t_s)]
+    worst = [0.0, 0.0]
+    for a, b in itertools.pairwise(bounds):
+        seg = (t_s[a:b] >= t_s[a] + settle_s) if b > a else np.zeros(0, dtype=bool)
+        if np.count_nonzero(seg) < 10:
+            continue
+        for i in (0, 1):
+            worst[i] = max(worst[i], float(np.std(u[a:b, i][seg])))
+    return worst[0], worst[1]
+
+
+def _u_noise(tr: LoopTrace) -> dict[str, float]:
+    run = tr.state == 2
+    n1, n2 = u_noise(tr.t_s[run], tr.ref[run], tr.u[run]) if run.sum() > 10 else (math.inf,) * 2
+    return {"pitch.u_noise_v": n1, "yaw.u_noise_v": n2}
+
+
+def limit_cycle(tr: LoopTrace) -> bool:
+    """Sustained oscillation of a measured angle (see the module docstring)."""
+    change = np.flatnonzero(np.any(np.abs(np.diff(tr.ref, axis=0)) > 0, axis=1)) + 1
+    bounds = [0, *change.tolist(), len(tr.t_s)]
+    steps = np.abs(np.diff(tr.ref, axis=0))
+    big = float(steps.max()) if steps.size else 0.0
+    res = tr.scenario.sensors.encoder_resolution_rad
+    thr = max(4.0 * res, 0.01 * big, 1e-4)
+    for a, b in itertools.pairwise(bounds):
+        if b - a < 2 or tr.t_s[b - 1] - tr.t_s[a] < 3.0:
+            continue
+        lo = a + int(0.7 * (b - a))
+        if not np.all(tr.state[lo:b] == 2):
+            continue
+        for i in (0, 1):
+            y = tr.y[lo:b, i]
+            if not np.all(np.isfinite(y)):
+                return True
+            ptp = float(np.ptp(y))
+            if ptp <= thr:
+                continue
+            d = y - float(np.mean(y))
+            side, crossings = 0, 0
+            for v in d:
+                s = 1 if v > 0.25 * ptp else (-1 if v < -0.25 * ptp else 0)
+                if s and s != side:
+                    crossings += side != 0
+                    side = s
+            if crossings >= 4:
+                return True
+    return False
+
+
+def _stability(tr: LoopTrace) -> dict[str, float]:
+    diverged = tr.failsafe_reason in DIVERGED_REASONS or not np.all(np.isfinite(tr.y))
+    lc = (not diverged) and limit_cycle(tr)
+    return {"failsafe_reason": float(tr.failsafe_reason), "diverged": float(diverged),
+            "limit_cycle": float(lc), "stable": float(not diverged and not lc)}  # fmt: skip
+
+
+#: The figures every engine evaluation computes (see the module docstring).
+LOOP_METRICS = MetricRegistry()
+LOOP_METRICS.register("table5", _table5, [f"{a}.{m}" for a in AXES for m in _T5])
+LOOP_METRICS.register("u_noise", _u_noise, [f"{a}.u_noise_v" for a in AXES])
+LOOP_METRICS.register("stability", _stability,
+                      ["failsafe_reason", "diverged", "limit_cycle", "stable"])  # fmt: skip
+
+
+@dataclass(frozen=True)
+class LoopRecord:
+    """The figures of one loop: ``values[name]`` (see the module docstring)."""
+
+    index: int
+    values: dict[str, float]
+
+
+def evaluate_loops(
+    controllers: Sequence[ControllerArtifact],
+    scenario: Scenario,
+    plants: Sequence[TRMSParams],
+    *,
+    controller_index: Sequence[int] | None = None,
+    seeds: Sequence[int] | None = None,
+    duration_s: float | None = None,
+    registry: MetricRegistry | None = None,
+    only: Iterable[str] | None = None,
+    backend: str = "numba",
+    progress: Callable[[int], None] | None = None,
+) -> list[LoopRecord]:
+    """Run N loops on the engine and return their figures (no trajectories kept).
+
+    Parameters are those of :func:`trms_hil.engine.batch.simulate_batch`; ``registry``
+    (default :data:`LOOP_METRICS`) and ``only`` (provider names) select the figures;
+    ``progress(n_done)`` is called after every chunk of loops.
+    """
+    n = len(plants)
+    if n == 0:
+        return []
+    cidx = np.zeros(n, dtype=np.int64) if controller_index is None else np.asarray(
+        controller_index, dtype=np.int64
+    )
+    if cidx.shape != (n,) or cidx.min() < 0 or cidx.max() >= len(controllers):
+        raise ConfigError("controller_index: one index into controllers per plant")
+    seed_list = [scenario.seed] * n if seeds is None else [int(s) for s in seeds]
+    reg = registry or LOOP_METRICS
+    eng = Engine(controllers, scenario, duration_s=duration_s, backend=backend)
+    sch = eng.schedule
+    ref = sch.ref[sch.cycle >= 0]
+    out: list[LoopRecord] = []
+    for lo in range(0, n, CHUNK_LOOPS):
+        hi = min(n, lo + CHUNK_LOOPS)
+        recs, fsr = eng.run(list(plants[lo:hi]), seed_list[lo:hi], cidx[lo:hi])
+        for j in range(hi - lo):
+            tr = LoopTrace(sch.t_s, ref, recs["y"][j], recs["u"][j], recs["u_cmd"][j],
+                           recs["state"][j].astype(np.int8), int(fsr[j]), scenario)  # type: ignore[arg-type]  # fmt: skip
+            out.append(LoopRecord(lo + j, reg.compute(tr, only)))
+        if progress is not None:
+            progress(hi)
+    return out
+
+
+def _jsonable(v: Any) -> Any:  # pragma: no cover - helper for reports
+    return v if not isinstance(v, float) or math.isfinite(v) else None

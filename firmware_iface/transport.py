@@ -78,6 +78,21 @@ class LinkUrl:
     device: str | None = None
     baudrate: int | None = None
 
+    @property
+    def is_loopback(self) -> bool:
+        """Whether the link stays on this machine: UDP/TCP to or on a loopback address
+        (127.0.0.0/8, ::1, localhost). Serial lines and CAN buses leave it."""
+        if self.host is None:
+            return False
+        if self.host == "localhost":
+            return True
+        import ipaddress
+
+        try:
+            return ipaddress.ip_address(self.host).is_loopback
+        except ValueError:
+            return False
+
     def __str__(self) -> str:
         if self.protocol == "can":
             suffix = f"@{self.baudrate}" if self.baudrate else ""

@@ -84,8 +84,9 @@ class RigConfig:
     heartbeat_period_s : float
         Rig heartbeat period (wall clock), default 1 s.
     heartbeat_timeout_s : float
-        Realtime only: host heartbeat silence (after one was heard) that disarms the rig;
-        0 disables. Default 3 s.
+        Armed and no host heartbeat for this long (wall clock, counted from the last
+        heartbeat or the arming, whichever is later): the rig disarms (HEARTBEAT_LOST).
+        Also the silence after which the rig forgets its host. Default 3 s, (0, 60].
     idle_timeout_s : float
         Lockstep: exit (motors cut) after this much wall-clock silence, default 2 s.
     startup_timeout_s : float
@@ -94,6 +95,8 @@ class RigConfig:
         Lockstep: resend the current sensor frame after this wall-clock silence.
     signing_key_file : str or None
         MAVLink 2 signing key (32 bytes); relative paths are relative to the config file.
+    signing : str
+        "auto" (on with a key; required when the link is not loopback), "on" or "off".
     duration_s : float
         Stop after this much rig time (0: run until stopped or idle).
     start_armed : bool
@@ -114,6 +117,7 @@ class RigConfig:
     startup_timeout_s: float = 30.0
     resend_s: float = 0.25
     signing_key_file: str | None = None
+    signing: str = "auto"
     duration_s: float = 0.0
     start_armed: bool = False
     faults: WireFaultSpec = field(default_factory=WireFaultSpec)
@@ -134,16 +138,17 @@ class RigConfig:
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0.0):
                 raise ConfigError(f"rig.{name}: {v!r} must be a positive number of seconds")
-        for name in ("heartbeat_timeout_s", "duration_s"):
-            v = getattr(self, name)
-            if not (math.isfinite(v) and v >= 0.0):
-                raise ConfigError(f"rig.{name}: {v!r} must be >= 0 seconds")
+        if not (math.isfinite(self.heartbeat_timeout_s) and 0.0 < self.heartbeat_timeout_s <= 60.0):
+            raise ConfigError(f"rig.heartbeat_timeout_s: {self.heartbeat_timeout_s!r} not in (0, 60] s")
+        if not (math.isfinite(self.duration_s) and self.duration_s >= 0.0):
+            raise ConfigError(f"rig.duration_s: {self.duration_s!r} must be >= 0 seconds")
+        if self.signing not in ("auto", "on", "off"):
+            raise ConfigError(f"rig.signing: {self.signing!r} not one of auto, on, off")
 
     @property
     def host_timeout_s(self) -> float:
-        """Silence of the host after which the rig forgets it (its peer lock): the
-        heartbeat timeout, or 3 s when that is off."""
-        return self.heartbeat_timeout_s if self.heartbeat_timeout_s > 0 else 3.0
+        """Silence of the host after which the rig forgets it (its peer lock)."""
+        return self.heartbeat_timeout_s
 
     def replace(self, **changes: Any) -> RigConfig:
         """A copy with some fields changed (validated again)."""
@@ -240,6 +245,8 @@ class RigStats:
     resent_frames: int = 0
     overruns: int = 0
     range_faults: int = 0
+    heartbeat_losses: int = 0
+    host_changes: int = 0
 
 
 def _clamp(v: float, lim: float) -> tuple[float, bool]:
@@ -481,20 +488,18 @@ class RigCore:
     def on_actuator(self, f: ActuatorFrame, t_s: float) -> bool:
         """Apply an actuator frame arriving at ``t_s``; return whether it was applied.
 
-        The plant is first advanced to ``t_s`` with the old command. Frames older than the
-        last applied one (by ``seq``, modulo 2**32) are stale and ignored. While disarmed
-        (or faulted) a non-zero command is refused: u stays 0 and COMMAND_REFUSED is set.
+        The plant is first advanced to ``t_s`` with the old command, and the command
+        timeout judged: a frame that comes too late finds the motors cut. While disarmed,
+        faulted or cut, a non-zero command is refused: u stays 0 and COMMAND_REFUSED is
+        set; after a motor cut only a fresh ARM (:meth:`on_arm`) lets commands through
+        again. The order of the frames is the link's job (it delivers the host's stream
+        in sequence, see ``firmware_iface.link``).
         """
-        if (
-            self.last_actuator_seq >= 0
-            and ((f.seq - self.last_actuator_seq) & 0xFFFFFFFF) > 0x7FFFFFFF
-        ):
-            self.stats.stale_actuator_frames += 1
-            return False
         self.advance_to(t_s)
+        self._check_timeout(t_s)
         self.last_actuator_seq = f.seq
         self.stats.actuator_frames += 1
-        if not (self.armed and not self.fault):
+        if not self.armed or self.fault or self.motor_cut:
             nonzero = f.u1_v != 0.0 or f.u2_v != 0.0
             self.refused = nonzero
             if nonzero:
@@ -504,7 +509,6 @@ class RigCore:
         self.refused = False
         self.u_cmd = (f.u1_v, f.u2_v)
         self.last_cmd_t_s = t_s
-        self.motor_cut = False
         return True
 
     def on_arm(self, cmd: ArmCommand, t_s: float) -> CommandAck:
@@ -540,6 +544,13 @@ class RigCore:
         """The host went silent: disarm and set HEARTBEAT_LOST."""
         self.cut_motors(t_s)
         self.heartbeat_lost = True
+        self.stats.heartbeat_losses += 1
+
+    def lose_host(self, t_s: float) -> None:
+        """Another host took the link over: disarm (it must ARM itself)."""
+        if self.armed:
+            self.stats.host_changes += 1
+        self.cut_motors(t_s)
 
     def heartbeat(self) -> Heartbeat:
         """The rig's heartbeat frame."""
@@ -643,6 +654,9 @@ class RigRunner:
         self._next_parent_check = 0.0
         self._epoch = link.peer_lock.epoch
         self._relocked = False
+        self._host_epoch = link.peer_lock.epoch
+        self._last_host_hb = -math.inf
+        self._armed_wall = -math.inf
 
     def stop(self) -> None:
         """Ask :meth:`run` to return (safe from a signal handler)."""
@@ -664,10 +678,28 @@ class RigRunner:
     def _handle_common(self, f: Any, t_s: float, wall: float) -> None:
         core = self.core
         if isinstance(f, ArmCommand):
+            was_armed = core.armed
             self.link.send(core.on_arm(f, t_s))
+            if core.armed and not was_armed:
+                self._armed_wall = wall  # the host's heartbeats are due from now on
         elif isinstance(f, Heartbeat) and f.role is NodeRole.HOST:
             core.stats.host_heartbeats += 1
             self._last_host_hb = wall
+
+    def _watch_host(self, wall: float, t_s: float) -> None:
+        """Disarm when the armed rig's host heartbeats stop, or another host locks."""
+        core = self.core
+        epoch = self.link.peer_lock.epoch
+        if epoch != self._host_epoch:
+            if self._host_epoch > 0:
+                core.lose_host(t_s)
+            self._host_epoch = epoch
+        if (
+            core.armed
+            and not core.heartbeat_lost
+            and wall - max(self._last_host_hb, self._armed_wall) > core.config.heartbeat_timeout_s
+        ):
+            core.lose_heartbeat(t_s)
 
     def _finish(self, reason: str, t_s: float) -> RigSummary:
         core = self.core
@@ -692,7 +724,8 @@ class RigRunner:
         cfg = core.config
         wall = self.clock()
         self._next_hb = wall
-        self._last_host_hb = wall
+        if core.armed:
+            self._armed_wall = wall
         # the heartbeat first: a host locks to the rig on it, then takes its frames
         self._housekeeping(wall)
         frame = core.first_sample()
@@ -707,6 +740,7 @@ class RigRunner:
             reason = self._housekeeping(wall)
             if reason:
                 return self._finish(reason, core.t_s)
+            self._watch_host(wall, core.t_s)
             if last_heard is None:
                 if wall - started > cfg.startup_timeout_s:
                     return self._finish("startup_timeout", core.t_s)
@@ -747,7 +781,8 @@ class RigRunner:
         period = core.period_s
         t0 = self.clock()
         self._next_hb = t0
-        self._last_host_hb = t0
+        if core.armed:
+            self._armed_wall = t0
         k = 0
         next_deadline = t0
         self._housekeeping(t0)  # the heartbeat before the first sample
@@ -776,13 +811,7 @@ class RigRunner:
             reason = self._housekeeping(wall)
             if reason:
                 return self._finish(reason, wall - t0)
-            if (
-                cfg.heartbeat_timeout_s
-                and core.stats.host_heartbeats
-                and not core.heartbeat_lost
-                and wall - self._last_host_hb > cfg.heartbeat_timeout_s
-            ):
-                core.lose_heartbeat(wall - t0)
+            self._watch_host(wall, max(core.t_plant_s, wall - t0))
             timeout = max(0.0, next_deadline - self.clock())
             self._apply(self.link.recv(timeout), t0)
         return self._finish("stopped", self.clock() - t0)
@@ -810,7 +839,7 @@ def open_rig_link(url: str, config: RigConfig, **options: Any) -> Link:
     firmware_iface.errors.WireError
         Bad URL, key file or transport.
     """
-    from firmware_iface.link import open_link
+    from firmware_iface.link import open_link, resolve_signing
     from firmware_iface.transport import parse_link_url
 
     parsed = parse_link_url(url)
@@ -820,11 +849,7 @@ def open_rig_link(url: str, config: RigConfig, **options: Any) -> Link:
         opts.update(node_id=config.system_id, peer_node=config.host_system,
                     component_id=config.component_id)  # fmt: skip
     else:
-        from firmware_iface.mavlink.signing import SigningConfig
-
-        signing = (
-            SigningConfig.from_file(config.signing_key_file) if config.signing_key_file else None
-        )
+        signing = resolve_signing(url, config.signing, config.signing_key_file, name="rig")
         opts.update(system_id=config.system_id, component_id=config.component_id,
                     peer_system=config.host_system, signing=signing)  # fmt: skip
     opts.update(options)

@@ -15,7 +15,7 @@ from __future__ import annotations
 import importlib
 from typing import Any
 
-from firmware_iface.errors import LinkUrlError
+from firmware_iface.errors import LinkUrlError, SigningKeyError
 from firmware_iface.link.base import (
     DEFAULT_PEER_TIMEOUT_S,
     Link,
@@ -32,6 +32,44 @@ BACKENDS = {
     "mavlink": "firmware_iface.link.mavlink",
     "can": "firmware_iface.link.can",
 }
+
+
+SIGNING_MODES = ("auto", "on", "off")
+
+
+def resolve_signing(
+    url: str, mode: str, key_file: str | None, *, name: str = "", window_s: float = 5.0
+) -> Any:
+    """The MAVLink signing a link at ``url`` gets (a ``SigningConfig``, or None).
+
+    ``mode`` "auto" (the default everywhere): signing is on when a key file is given, and
+    *required* when the link is not loopback (a network address, ``0.0.0.0``, a serial
+    line): without a key that is a one-line error. "on" always requires a key; "off"
+    never signs. CAN links have no signing (None).
+
+    Raises
+    ------
+    SigningKeyError
+        Signing is required and no key is given, or the key file is refused.
+    """
+    from firmware_iface.transport import parse_link_url
+
+    if mode not in SIGNING_MODES:
+        raise SigningKeyError(f"signing mode {mode!r}: expected one of {', '.join(SIGNING_MODES)}")
+    parsed = parse_link_url(url)
+    if parsed.protocol != "mavlink" or mode == "off":
+        return None
+    if not key_file:
+        if mode == "on" or not parsed.is_loopback:
+            why = 'signing = "on"' if mode == "on" else "it is not loopback"
+            raise SigningKeyError(
+                f"link {url}: MAVLink signing is required ({why}); give a 32-byte key file, "
+                'or set signing = "off" on a trusted network'
+            )
+        return None
+    from firmware_iface.mavlink.signing import SigningConfig
+
+    return SigningConfig.from_file(key_file, name=name, window_s=window_s)
 
 
 def open_link(url: str, role: Role | str = Role.HOST, **options: Any) -> Link:
@@ -56,6 +94,7 @@ def open_link(url: str, role: Role | str = Role.HOST, **options: Any) -> Link:
 __all__ = [
     "BACKENDS",
     "DEFAULT_PEER_TIMEOUT_S",
+    "SIGNING_MODES",
     "Link",
     "LinkCounters",
     "Peer",
@@ -65,4 +104,5 @@ __all__ = [
     "SequenceCounters",
     "SequenceTracker",
     "open_link",
+    "resolve_signing",
 ]

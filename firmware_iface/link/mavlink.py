@@ -230,6 +230,7 @@ class MavlinkLink(Link):
 
     def _close(self) -> None:
         self.endpoint.close()
+        self.codec.close()
         if self._tap is not None:
             self._tap.close()
 

@@ -158,6 +158,11 @@ class MavlinkCodec:
         self._scratch = MAV.MAVLink(None, system_id, component_id)
         self._decoder = MAV.MAVLink(None, 0, 0)
 
+    def close(self) -> None:
+        """Persist the signing timestamps (if any) and stop their writer (idempotent)."""
+        if self._signing is not None:
+            self._signing.close()
+
     # ------------------------------------------------------------------ encoding
     def _frame(self, msgid: int, extra: bytes, payload: bytes) -> bytes:
         plen = len(payload)

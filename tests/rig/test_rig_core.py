@@ -95,18 +95,29 @@ def test_motor_cut_after_command_timeout() -> None:
     tau_at_cut = core.x[4]
     core.sample(0.5)
     assert core.x[4] < tau_at_cut
-    # a new command restores the motors and clears the bit
+    # Finding: after the service died, any new host's actuator frames (no ARM) spun the
+    # main rotor up again. A command after a cut is refused; only a fresh ARM restores.
     core.on_actuator(act(1, 1.5), 0.5)
     f = core.sample(0.51)
-    assert f is not None and not f.status & StatusFlags.MOTOR_CUT_TIMEOUT
+    assert f is not None and f.status & StatusFlags.MOTOR_CUT_TIMEOUT
+    assert f.status & StatusFlags.COMMAND_REFUSED and core.applied_u_v == (0.0, 0.0)
+    core.on_arm(ArmCommand(True), 0.52)
+    core.on_actuator(act(2, 1.5), 0.53)
+    f = core.sample(0.54)
+    assert f is not None and not f.status & (StatusFlags.MOTOR_CUT_TIMEOUT | StatusFlags.COMMAND_REFUSED)
+    assert core.applied_u_v == (1.5, 0.0)
 
 
-def test_stale_actuator_frames_ignored() -> None:
-    core = RigCore(scenario(), RigConfig(start_armed=True))
-    assert core.on_actuator(act(5, 1.0), 0.0)
-    assert not core.on_actuator(act(4, 2.0), 0.001)
-    assert core.u_cmd == (1.0, 0.0)
-    assert core.stats.stale_actuator_frames == 1
+def test_a_late_command_finds_the_motors_cut() -> None:
+    """The command timeout is judged when a frame arrives, not only at the next sample."""
+    core = RigCore(scenario(), RigConfig(start_armed=True, command_timeout_s=0.1))
+    core.on_actuator(act(0, 1.5), 0.0)
+    assert not core.on_actuator(act(1, 1.5), 0.25)
+    assert core.motor_cut and core.applied_u_v == (0.0, 0.0)
+
+
+# (stale and reordered actuator frames: the rig link's sequence tracking drops them,
+# tests/service/test_links.py runs that contract in the rig role)
 
 
 def test_lockstep_is_deterministic_for_a_seed() -> None:

@@ -510,7 +510,9 @@ def test_mavlink_over_serial_pty_across_processes() -> None:
         return os.read(master, 4096) if r else b""
 
     proc = subprocess.Popen(
-        rig_cmd(f"mavlink:serial:{path}:921600", "--lockstep", "--idle-timeout", "0.3"),
+        # a serial line is not loopback: signing is required unless switched off
+        rig_cmd(f"mavlink:serial:{path}:921600", "--lockstep", "--idle-timeout", "0.3",
+                "--signing", "off"),
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
     try:

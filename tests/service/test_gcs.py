@@ -1,8 +1,11 @@
-"""Ground-station side in process, over real UDP loopback sockets: arm/disarm, PARAM
-protocol, heartbeat contents, and refusal of unsigned commands when signing is on."""
+"""Ground-station side in process, over real UDP loopback sockets: arm/disarm with expiring
+requests, the PARAM protocol with its bounds, heartbeats from the start, refusal of
+unsigned commands when signing is on and of commands from other than the ground-station
+ids. The loop is stepped by hand on the in-process rig (time passed in)."""
 
 from __future__ import annotations
 
+import math
 import os
 import socket
 import time
@@ -11,102 +14,252 @@ import pytest
 
 from firmware_iface.frames import ArmCommand
 from firmware_iface.mavlink.codec import MAV, MavlinkCodec
-from firmware_iface.mavlink.signing import SigningConfig
+from firmware_iface.mavlink.signing import SigningConfig, write_key
 from sim.scenario import load_scenario
 from trms_hil.links.inproc import InprocLink
 from trms_hil.runtime.gcs import GroundStation, standard_params
 from trms_hil.runtime.loop import LoopConfig, ServiceLoop
 from trms_hil.runtime.service import ServiceConfig
 from trms_hil.runtime.session import build_controller
+from trms_hil.runtime.state import State
 
 
 @pytest.fixture
 def loop(servo_artifact):
     sc = load_scenario("default")
     ctrl, _ = build_controller(servo_artifact, ServiceConfig())
-    return ServiceLoop(InprocLink(sc), ctrl, sc.reference_at, LoopConfig())
+    return ServiceLoop(InprocLink(sc), ctrl, sc.reference_at, LoopConfig(arm_timeout_s=0.5))
 
 
-def _client():
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    s.bind(("127.0.0.1", 0))
-    s.settimeout(2.0)
-    return s
+class Clock:
+    def __init__(self) -> None:
+        self.t = 0.0
+
+    def __call__(self) -> float:
+        return self.t
 
 
-def _gcs(loop, key=None):
-    gains = [1.0, 1.0]
-    return GroundStation("mavlink:udpin:127.0.0.1:0", loop, standard_params(loop, gains),
-                         system_id=1, signing_key=key), gains  # fmt: skip
+def step(loop, n=1):
+    """n loop cycles on the in-process rig (lockstep: its sample time is the clock)."""
+    for _ in range(n):
+        frames = loop.link.recv(0.0)
+        loop.ingest(frames)
+        t = loop.last_sensor.rig_time_us * 1e-6 if loop.last_sensor else 0.0
+        loop.cycle(t)
 
 
-def _recv_all(sock, codec):
-    """Everything the GCS sent, parsed by pymavlink's generated parser (not our codec)."""
-    parser = MAV.MAVLink(None, 255, 190)
-    out = []
-    sock.settimeout(0.2)
-    try:
-        while True:
-            out.extend(parser.parse_buffer(sock.recv(65535)) or [])
-    except TimeoutError:
-        pass
-    return out
+class Client:
+    """A ground station: a UDP socket and a codec (replies parsed by pymavlink itself)."""
+
+    def __init__(self, port: int, sysid: int = 255, signing: SigningConfig | None = None):
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.port = port
+        self.codec = MavlinkCodec(sysid, 190, signing=signing)
+        self.parser = MAV.MAVLink(None, sysid, 190)
+
+    def send(self, data: bytes) -> None:
+        self.sock.sendto(data, ("127.0.0.1", self.port))
+
+    def param_set(self, name: str, value: float) -> None:
+        self.send(self.codec.encode_message(MAV.MAVLink_param_set_message(1, 1, name.encode(),
+                                                                          value, 9)))  # fmt: skip
+
+    def recv_all(self, timeout_s: float = 0.2) -> list:
+        out = []
+        self.sock.settimeout(timeout_s)
+        try:
+            while True:
+                out.extend(self.parser.parse_buffer(self.sock.recv(65535)) or [])
+        except TimeoutError:
+            pass
+        return out
+
+    def close(self) -> None:
+        self.sock.close()
 
 
-def test_arm_disarm_and_params_over_udp(loop):
-    gcs, gains = _gcs(loop)
-    port = gcs.endpoint.local_address[1]
-    c = _client()
-    codec = MavlinkCodec(255, 190)
-    c.sendto(codec.encode(ArmCommand(arm=True, target_system=1, target_component=1)), ("127.0.0.1", port))
-    time.sleep(0.05)  # let the datagram cross the loopback (real socket)
-    gcs.poll(0.0)
-    assert loop._arm_requested
-    got = _recv_all(c, codec)
-    kinds = [m.get_type() for m in got if hasattr(m, "get_type")]
-    assert "COMMAND_ACK" in kinds and "HEARTBEAT" in kinds
-    hb = next(m for m in got if getattr(m, "get_type", lambda: "")() == "HEARTBEAT")
-    assert hb.get_srcSystem() == 1 and hb.get_srcComponent() == 1
-    # PARAM_SET within bounds applies; out of bounds is refused and the old value returned
-    c.sendto(codec.encode_message(MAV.MAVLink_param_set_message(1, 1, b"REF_YAW_GAIN", 0.5, 9)),
-             ("127.0.0.1", port))  # fmt: skip
-    c.sendto(codec.encode_message(MAV.MAVLink_param_set_message(1, 1, b"LIM_PITCH_RAD", 9.0, 9)),
-             ("127.0.0.1", port))  # fmt: skip
-    time.sleep(0.05)
-    gcs.poll(0.1)
-    values = {m.param_id: m.param_value for m in _recv_all(c, codec)
-              if getattr(m, "get_type", lambda: "")() == "PARAM_VALUE"}  # fmt: skip
+def kinds(msgs, kind):
+    return [m for m in msgs if getattr(m, "get_type", lambda: "")() == kind]
+
+
+def serve_until(gcs, pred, t=0.0, timeout_s=2.0):
+    """Poll the ground station until ``pred()`` holds (the datagram crossed the loopback)."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        gcs.poll(t)
+        if pred():
+            return True
+        time.sleep(0.001)  # a real socket: give the kernel a moment (no test clock here)
+    return pred()
+
+
+def make_gcs(loop, **kw):
+    gcs = GroundStation("mavlink:udpin:127.0.0.1:0", loop, standard_params(loop), **kw)
+    return gcs, gcs.endpoint.local_address[1]
+
+
+def test_arm_is_in_progress_then_accepted_and_params_apply_next_cycle(loop):
+    gcs, port = make_gcs(loop)
+    c = Client(port)
+    step(loop)
+    c.send(c.codec.encode(ArmCommand(arm=True, target_system=1, target_component=1)))
+    assert serve_until(gcs, lambda: loop._arm_requested)
+    acks = kinds(c.recv_all(), "COMMAND_ACK")
+    assert [a.result for a in acks] == [5]  # MAV_RESULT_IN_PROGRESS
+    step(loop, 15)  # the stream is steady, the rig arms
+    assert loop.state == State.RUNNING
+    acks = kinds(c.recv_all(), "COMMAND_ACK")
+    assert [a.result for a in acks] == [0]  # ACCEPTED once the rig confirmed
+    # PARAM_SET: within bounds it applies from the next cycle
+    c.param_set("REF_YAW_GAIN", 0.5)
+    assert serve_until(gcs, lambda: gcs.counters.params_set == 1)
+    assert loop.tunables.ref_yaw_gain == 1.0 and loop.next_tunables.ref_yaw_gain == 0.5
+    step(loop)
+    assert loop.tunables.ref_yaw_gain == 0.5
+    values = {m.param_id: m.param_value for m in kinds(c.recv_all(), "PARAM_VALUE")}
     assert values["REF_YAW_GAIN"] == pytest.approx(0.5)
-    assert gains[1] == 0.5
-    assert values["LIM_PITCH_RAD"] == pytest.approx(1.0)
-    assert loop.config.limits.pitch_limit_rad == 1.0
-    assert gcs.counters.params_refused == 1
     gcs.close()
+    gcs.close()
+    c.close()
+
+
+@pytest.mark.parametrize("value", [math.nan, math.inf, -math.inf])
+def test_a_non_finite_param_set_is_refused_not_a_crash(loop, value):
+    """Finding: one PARAM_SET FS_TIMEOUT_PER = NaN (or inf) ended the service in ~60 ms
+    (round() before the finiteness check)."""
+    gcs, port = make_gcs(loop)
+    c = Client(port)
+    step(loop)
+    c.param_set("FS_TIMEOUT_PER", value)
+    assert serve_until(gcs, lambda: gcs.counters.params_refused == 1)
+    step(loop)
+    assert loop.tunables.sensor_timeout_periods == 3
+    values = {m.param_id: m.param_value for m in kinds(c.recv_all(), "PARAM_VALUE")}
+    assert values["FS_TIMEOUT_PER"] == 3  # the value in force is answered
+    gcs.close()
+    c.close()
+
+
+def test_param_bounds_are_the_file_bounds_and_no_loosening_while_armed(loop):
+    """Finding: a ground station could set the sensor timeout to 1000 periods (10 s at
+    100 Hz). The bound is at most 1 s of loop time; while armed, limits only tighten."""
+    gcs, port = make_gcs(loop)
+    c = Client(port)
+    step(loop)
+    c.param_set("FS_TIMEOUT_PER", 1000)
+    c.param_set("LIM_PITCH_RAD", 9.0)
+    assert serve_until(gcs, lambda: gcs.counters.params_refused == 2)
+    loop.request_arm()
+    step(loop, 15)
+    assert loop.state == State.RUNNING
+    c.param_set("LIM_PITCH_RAD", 1.2)  # looser than 1.0 while armed
+    c.param_set("FS_TIMEOUT_PER", 5)  # looser than 3
+    c.param_set("LIM_YAW_RAD", 2.0)  # tighter: fine
+    assert serve_until(gcs, lambda: gcs.counters.params_refused + gcs.counters.params_set == 5)
+    step(loop)
+    t = loop.tunables
+    assert (t.pitch_limit_rad, t.sensor_timeout_periods, t.yaw_limit_rad) == (1.0, 3, 2.0)
+    texts = [m.text for m in kinds(c.recv_all(), "STATUSTEXT")]
+    assert any("no loosening while armed" in x for x in texts)
+    gcs.close()
+    c.close()
+
+
+def test_an_arm_with_no_rig_is_denied_and_a_pending_one_expires(loop):
+    """Finding: an ARM sent with no rig connected was ACKed ACCEPTED and fired 16 s later,
+    when a rig appeared."""
+    gcs, port = make_gcs(loop)
+    c = Client(port)
+    c.send(c.codec.encode(ArmCommand(arm=True, target_system=1)))  # the loop has not started
+    assert serve_until(gcs, lambda: gcs.counters.commands == 1)
+    msgs = c.recv_all()
+    assert [a.result for a in kinds(msgs, "COMMAND_ACK")] == [2]  # DENIED
+    assert any("no rig" in m.text for m in kinds(msgs, "STATUSTEXT"))
+    assert not loop._arm_requested
+    # a request the rig does not confirm in time expires: DENIED, never armed later
+    step(loop)
+    c.send(c.codec.encode(ArmCommand(arm=True, target_system=1)))
+    assert serve_until(gcs, lambda: loop._arm_requested)
+    for k in range(1, 81):  # the rig goes silent: 0.8 s of cycles > arm_timeout_s = 0.5 s
+        loop.ingest([])
+        loop.cycle(k * 0.01)
+    assert not loop._arm_requested and loop.state == State.DISARMED
+    step(loop, 30)  # the rig is back: nothing arms it now
+    assert loop.state == State.DISARMED and not loop.link.core.armed
+    msgs = c.recv_all()
+    assert [a.result for a in kinds(msgs, "COMMAND_ACK")] == [5, 2]  # IN_PROGRESS, DENIED
+    assert any("not ready" in m.text for m in kinds(msgs, "STATUSTEXT"))
+    gcs.close()
+    c.close()
+
+
+def test_unsigned_commands_only_from_ground_station_ids(loop):
+    """Finding: without signing (the default) ARM was accepted from any system id."""
+    gcs, port = make_gcs(loop)
+    stranger = Client(port, sysid=42)
+    step(loop)
+    stranger.send(stranger.codec.encode(ArmCommand(arm=True, target_system=1)))
+    stranger.param_set("REF_PITCH_GAIN", 2.0)
+    assert serve_until(gcs, lambda: gcs.counters.not_allowed == 2)
+    assert not loop._arm_requested and loop.next_tunables.ref_pitch_gain == 1.0
+    gcs.close()
+    stranger.close()
+
+
+def test_heartbeat_from_the_start_on_its_own_clock(loop):
+    """Finding: the ground station heard no heartbeat for 13 s after a late rig appeared
+    (heartbeats ran on loop time, which starts with the rig)."""
+    clock = Clock()
+    gcs = GroundStation("mavlink:udpout:127.0.0.1:1", loop, standard_params(loop), clock=clock)
+    gcs.poll(0.0)
+    clock.t = 13.0  # 13 s of waiting for a rig; loop time is still 0
+    gcs.poll(0.0)
+    clock.t = 13.5
+    gcs.poll(0.0)
+    assert gcs.counters.heartbeats == 2
     gcs.close()
 
 
-def test_signing_refuses_unsigned_commands(loop, tmp_path):
+def test_garbage_from_a_stranger_never_redirects_the_replies(loop):
+    """Finding: 1-byte garbage at 4.5 kHz redirected a udpin link's replies to the
+    attacker. The ground-station endpoint answers the first allowed ground station only."""
+    gcs, port = make_gcs(loop)
+    c = Client(port)
+    junk = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    junk.bind(("127.0.0.1", 0))
+    junk.settimeout(0.2)
+    step(loop)
+    c.send(c.codec.encode_message(MAV.MAVLink_param_request_list_message(1, 1)))
+    assert serve_until(gcs, lambda: gcs.counters.params_sent == 5)
+    for _ in range(500):
+        junk.sendto(b"\x01", ("127.0.0.1", port))
+    for k in range(5):
+        gcs.poll(0.1 * k)
+    assert len(kinds(c.recv_all(), "PARAM_VALUE")) == 5
+    with pytest.raises(TimeoutError):
+        junk.recv(65535)  # nothing ever went to the stranger
+    gcs.close()
+    c.close()
+    junk.close()
+
+
+def test_signing_refuses_unsigned_and_wrong_key_commands(loop, tmp_path):
     key = os.urandom(32)
     keyfile = tmp_path / "key.bin"
-    keyfile.write_bytes(key)
-    gcs, _ = _gcs(loop, keyfile)
-    port = gcs.endpoint.local_address[1]
-    c = _client()
-    unsigned = MavlinkCodec(255, 190)
-    c.sendto(unsigned.encode(ArmCommand(arm=True, target_system=1)), ("127.0.0.1", port))
-    time.sleep(0.05)
-    gcs.poll(0.0)
+    write_key(keyfile, key)
+    gcs, port = make_gcs(loop, signing=SigningConfig.from_file(keyfile, name="gcs"))
+    step(loop)
+    unsigned = Client(port)
+    unsigned.send(unsigned.codec.encode(ArmCommand(arm=True, target_system=1)))
+    assert serve_until(gcs, lambda: gcs.codec.counters.unsigned_refused == 1)
+    wrong = Client(port, signing=SigningConfig(key=os.urandom(32)))
+    wrong.send(wrong.codec.encode(ArmCommand(arm=True, target_system=1)))
+    assert serve_until(gcs, lambda: gcs.codec.counters.bad_signature == 1)
     assert not loop._arm_requested
-    assert gcs.codec.counters.unsigned_refused == 1
-    wrong = MavlinkCodec(255, 190, signing=SigningConfig(key=os.urandom(32)))
-    c.sendto(wrong.encode(ArmCommand(arm=True, target_system=1)), ("127.0.0.1", port))
-    time.sleep(0.05)
-    gcs.poll(0.01)
-    assert not loop._arm_requested
-    assert gcs.codec.counters.bad_signature == 1
-    signed = MavlinkCodec(255, 190, signing=SigningConfig(key=key))
-    c.sendto(signed.encode(ArmCommand(arm=True, target_system=1)), ("127.0.0.1", port))
-    time.sleep(0.05)
-    gcs.poll(0.02)
-    assert loop._arm_requested
+    signed = Client(port, signing=SigningConfig(key=key))
+    signed.send(signed.codec.encode(ArmCommand(arm=True, target_system=1)))
+    assert serve_until(gcs, lambda: loop._arm_requested)
     gcs.close()
+    for c in (unsigned, wrong, signed):
+        c.close()

@@ -42,10 +42,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="print one JSON object")
 
 
-def _rig_cmd(link: str, scenario: str, realtime: bool, rig_config: str | None) -> list[str]:
+def _rig_cmd(link: str, scenario: str, realtime: bool, rig_config: str | None,
+             signing_key: str = "") -> list[str]:  # fmt: skip
     cmd = [sys.executable, "-m", "trms_hil", "sim", "--link", link, "--scenario", scenario,
            "--realtime" if realtime else "--lockstep", "--exit-with-parent", str(os.getpid()),
            "--json"]  # fmt: skip
+    cmd += ["--signing-key", signing_key] if signing_key else []
     return cmd + (["--config", rig_config] if rig_config else [])
 
 
@@ -61,6 +63,7 @@ def run(args: argparse.Namespace) -> int:
         choose_viewer,
         config_for_scenario,
         run_session,
+        signing_for,
     )
     from trms_hil.telemetry.archive import read_run
 
@@ -87,12 +90,15 @@ def run(args: argparse.Namespace) -> int:
             rig_opts["rig_config"] = load_rig_config(args.rig_config).replace(pacing="lockstep")
         link = open_link("inproc", scenario=scenario, **rig_opts)
     elif args.link == "mavlink":
-        opts = {"tlog": str(run_dir / "traffic.tlog")} if cfg.link.raw_log else {}
+        opts: dict[str, object] = {"tlog": str(run_dir / "traffic.tlog")} if cfg.link.raw_log else {}
+        signing = signing_for("mavlink:udpin:127.0.0.1:0", cfg.link, "host")
+        if signing is not None:
+            opts["signing"] = signing
         link = open_link("mavlink:udpin:127.0.0.1:0", **opts)
         port = link.endpoint.local_address[1]  # type: ignore[attr-defined]
         rig_proc = subprocess.Popen(
             _rig_cmd(f"mavlink:udpout:127.0.0.1:{port}", args.scenario, args.realtime,
-                     args.rig_config),
+                     args.rig_config, cfg.link.signing_key if signing is not None else ""),
             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
         )  # fmt: skip
     else:

@@ -40,7 +40,7 @@ def run(args: argparse.Namespace) -> int:
     from sim.scenario import load_scenario
     from trms_hil.links.base import open_link
     from trms_hil.runtime.service import load_service_config
-    from trms_hil.runtime.session import choose_viewer, run_session
+    from trms_hil.runtime.session import choose_viewer, run_session, signing_for
 
     cfg = load_service_config(args.config)
     if args.lockstep:
@@ -48,9 +48,10 @@ def run(args: argparse.Namespace) -> int:
     scenario = load_scenario(args.scenario)
     viewer = choose_viewer(args.viewer, cfg.telemetry.viewer)
     run_dir = Path(args.out) if args.out else Path("runs") / time.strftime("serve-%Y%m%d-%H%M%S")
-    options = {}
-    if args.link.startswith("mavlink:") and cfg.link.signing_key:
-        options["signing_key"] = cfg.link.signing_key
+    options: dict[str, object] = {}
+    signing = signing_for(args.link, cfg.link, "host")
+    if signing is not None:
+        options["signing"] = signing
     if cfg.link.raw_log:
         run_dir.mkdir(parents=True, exist_ok=True)
         if args.link.startswith("mavlink:"):

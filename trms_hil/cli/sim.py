@@ -45,8 +45,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--system-id", type=int, metavar="N", help="override rig.system_id")
     parser.add_argument(
-        "--signing-key", metavar="FILE", help="MAVLink 2 signing key file (32 bytes)"
+        "--signing-key", metavar="FILE", help="MAVLink 2 signing key file (32 bytes, mode 600)"
     )
+    parser.add_argument(
+        "--signing", choices=("auto", "on", "off"),
+        help="MAVLink signing: auto (default: on with a key, required off loopback), on, off",
+    )  # fmt: skip
     parser.add_argument("--armed", action="store_true", help="start armed (tests, open loop)")
     parser.add_argument(
         "--idle-timeout", type=float, metavar="S", help="lockstep wall-clock idle exit"
@@ -120,6 +124,8 @@ def run(args: argparse.Namespace) -> int:
         changes["system_id"] = args.system_id
     if args.signing_key:
         changes["signing_key_file"] = args.signing_key
+    if args.signing:
+        changes["signing"] = args.signing
     if args.armed:
         changes["start_armed"] = True
     if args.idle_timeout is not None:

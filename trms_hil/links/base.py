@@ -26,7 +26,7 @@ BACKENDS = {
     "inproc": "trms_hil.links.inproc",
 }
 
-_MAVLINK_OPTIONS = {"system_id", "component_id", "rig_system_id", "signing_key", "tlog",
+_MAVLINK_OPTIONS = {"system_id", "component_id", "rig_system_id", "signing_key", "signing", "tlog",
                     "budget", "peer_timeout_s", "track_sequence"}  # fmt: skip
 _CAN_OPTIONS = {"node_id", "rig_node_id", "candump", "bus_options", "budget", "peer_timeout_s",
                 "track_sequence"}  # fmt: skip
@@ -74,7 +74,7 @@ def open_link(url: str, **options: Any) -> Link:
             from firmware_iface.mavlink.signing import SigningConfig
 
             try:
-                opts["signing"] = SigningConfig.from_file(key)
+                opts["signing"] = SigningConfig.from_file(key, name="host")
             except WireError as exc:
                 raise ConfigError(f"{url}: {exc}") from None
         tlog = opts.pop("tlog", None)

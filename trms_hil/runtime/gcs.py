@@ -5,42 +5,58 @@ The service appears as a vehicle: HEARTBEAT at 1 Hz from component 1 of its syst
 ATTITUDE at a configurable rate (pitch θ, yaw φ and their rates; roll 0), STATUSTEXT on
 every state change, COMMAND_LONG MAV_CMD_COMPONENT_ARM_DISARM answered with COMMAND_ACK,
 and the PARAM protocol (PARAM_REQUEST_LIST / _READ / PARAM_SET -> PARAM_VALUE) for the
-tunable values. With signing on, frames from unsigned peers are refused by the codec, so
-their commands are never seen.
+:class:`~trms_hil.runtime.state.Tunables`.
 
-All of this runs in the loop thread, polled once per cycle without blocking (one
-``recv`` syscall when nothing arrived).
+What a ground station may do is bounded:
+
+- commands (ARM/DISARM, PARAM_SET, any COMMAND_LONG) are taken only from the configured
+  ground-station system ids (default 255, the usual GCS id); with signing on, unsigned
+  and wrong-key frames never get that far (the codec refuses them);
+- an ARM is answered IN_PROGRESS, then ACCEPTED when the rig confirms, or DENIED with a
+  STATUSTEXT when it expires (the rig was not ready in time) or no rig is there yet;
+- PARAM_SET is range-checked (the same bounds as the configuration file) before anything
+  else, and a safety limit cannot be loosened while armed; the answer is the value in
+  force from the next cycle, as the PARAM protocol wants.
+
+Heartbeat and ATTITUDE run on this object's own monotonic clock, so a ground station hears
+the service from the start, whether or not a rig has appeared. All of this runs in the
+loop thread, polled once per cycle without blocking; a poll decodes at most
+``budget.frames`` datagrams and drops the rest of the queue unread.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Callable
+import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 from firmware_iface.errors import WireError
 from firmware_iface.frames import ARM_DISARM_COMMAND, ArmCommand
+from firmware_iface.link import ReadBudget
 from firmware_iface.mavlink.codec import MAV, MavlinkCodec
 from firmware_iface.mavlink.signing import SigningConfig
-from firmware_iface.transport import open_endpoint
+from firmware_iface.transport import UdpInEndpoint, open_endpoint, parse_link_url
 from trms_hil.core.errors import LinkError
-from trms_hil.runtime.state import State
+from trms_hil.runtime.state import State, Tunables
 
 DEFAULT_GCS_URL = "mavlink:udpout:127.0.0.1:14550"
+#: The usual ground-station system id (QGroundControl, MAVProxy).
+DEFAULT_GCS_IDS = (255,)
+MAV_RESULT_IN_PROGRESS = 5
 
 
-@dataclass
+@dataclass(frozen=True)
 class Param:
-    """One tunable value: name (<= 16 chars), value, bounds, and how to apply it."""
+    """One PARAM-protocol value: its name (<= 16 chars), the Tunables field it sets, its
+    bounds, and whether it is an integer."""
 
     name: str
-    value: float
+    field: str
     lo: float
     hi: float
-    apply: Callable[[float], None]
     integer: bool = False
 
 
@@ -50,9 +66,12 @@ class GcsCounters:
     attitudes: int = 0
     statustexts: int = 0
     commands: int = 0
+    commands_refused: int = 0
     params_sent: int = 0
     params_set: int = 0
     params_refused: int = 0
+    not_allowed: int = 0
+    budget_dropped: int = 0
     send_errors: int = 0
 
 
@@ -62,17 +81,26 @@ class GroundStation:
     Parameters
     ----------
     url : str
-        Link URL (default ``mavlink:udpout:127.0.0.1:14550``; ``udpin`` waits for the GCS).
+        Link URL (default ``mavlink:udpout:127.0.0.1:14550``; ``udpin`` waits for the GCS
+        and then answers only the first allowed one).
     loop : ServiceLoop
-        For arm/disarm requests and the current state and measurement.
+        For arm/disarm requests, the tunables and the current state and measurement.
     params : list of Param
-        The PARAM protocol's table.
+        The PARAM protocol's table (:func:`standard_params`).
     system_id : int
         Our system id (not 0 or 255).
     attitude_rate_hz : float
         ATTITUDE rate (default 20 Hz).
-    signing_key : path or None
+    signing : SigningConfig or None
         Sign everything and refuse unsigned frames.
+    allowed_ids : sequence of int
+        Ground-station system ids whose commands are taken (default 255).
+    clock : callable
+        Monotonic clock for heartbeat and ATTITUDE timing (injected in tests).
+    clock_unix_s : callable or None
+        Wall clock for signing timestamps (injected in tests).
+    budget : ReadBudget
+        Datagrams decoded per poll.
     """
 
     def __init__(
@@ -83,27 +111,38 @@ class GroundStation:
         *,
         system_id: int = 1,
         attitude_rate_hz: float = 20.0,
-        signing_key: str | Path | None = None,
+        signing: SigningConfig | None = None,
+        allowed_ids: Sequence[int] = DEFAULT_GCS_IDS,
+        clock: Callable[[], float] = time.monotonic,
+        clock_unix_s: Callable[[], float] | None = None,
+        budget: ReadBudget | None = None,
     ) -> None:
-        if system_id in (0, 255):
-            raise LinkError(f"ground-station system id must not be 0 or 255, got {system_id}")
+        if system_id in (0, 255) or not 1 <= system_id <= 254:
+            raise LinkError(f"ground-station system id must be in 1..254, got {system_id}")
         try:
-            signing = None if signing_key is None else SigningConfig.from_file(signing_key)
-            self.codec = MavlinkCodec(system_id, 1, signing=signing)
-            self.endpoint = open_endpoint(url)
+            self.codec = MavlinkCodec(system_id, 1, signing=signing, clock_unix_s=clock_unix_s)
+            parsed = parse_link_url(url)
+            kw = {"auto_peer": False, "drop_without_peer": True} if parsed.transport == "udpin" else {}
+            self.endpoint = open_endpoint(parsed, **kw)
         except WireError as exc:
             raise LinkError(f"ground station {url}: {exc}") from None
         self.url = url
         self.loop = loop
         self.params = {p.name: p for p in params}
         self._order = [p.name for p in params]
+        self.allowed_ids = frozenset(allowed_ids)
         self.attitude_period_s = 1.0 / attitude_rate_hz if attitude_rate_hz > 0 else math.inf
+        self.clock = clock
+        self.budget = budget if budget is not None else ReadBudget()
         self.counters = GcsCounters()
         self._next_hb = -math.inf
         self._next_att = -math.inf
         self._closed = False
-        self._t = 0.0
+        self._udpin = isinstance(self.endpoint, UdpInEndpoint)
+        self._src: list[int] = []
+        self._arm_waiting: list[tuple[int, int]] = []  # who asked, answered when it settles
         loop.listeners.append(self._on_transition)
+        loop.arm_listeners.append(self._on_arm_result)
 
     # ------------------------------------------------------------------ sending
     def _send(self, msg: Any) -> None:
@@ -133,120 +172,183 @@ class GroundStation:
         if m is None:
             return
         self._send(MAV.MAVLink_attitude_message(
-            int(t_s * 1000) & 0xFFFFFFFF, 0.0, m.pitch_rad, m.yaw_rad,
+            int(max(0.0, t_s) * 1000) & 0xFFFFFFFF, 0.0, m.pitch_rad, m.yaw_rad,
             0.0, m.pitch_rate_rad_s, m.yaw_rate_rad_s,
         ))  # fmt: skip
         self.counters.attitudes += 1
 
     def statustext(self, text: str, severity: int = 6) -> None:
-        """Send a STATUSTEXT (severity 6 = INFO, 2 = CRITICAL)."""
+        """Send a STATUSTEXT (severity 6 = INFO, 4 = WARNING, 2 = CRITICAL)."""
         self._send(MAV.MAVLink_statustext_message(severity, text[:50].encode(), 0, 0))
         self.counters.statustexts += 1
+
+    def _ack(self, command: int, result: int, src: int) -> None:
+        self._send(MAV.MAVLink_command_ack_message(command, result, 0, 0, src >> 8, src & 0xFF))
 
     def _on_transition(self, t_s: float, old: State, new: State, why: str) -> None:
         sev = 2 if new == State.FAILSAFE else 6
         self.statustext(f"TRMS {new.name}: {why}", sev)
 
+    def _on_arm_result(self, t_s: float, accepted: bool, why: str) -> None:
+        waiting, self._arm_waiting = self._arm_waiting, []
+        for sysid, compid in waiting:
+            self._ack(ARM_DISARM_COMMAND, MAV.MAV_RESULT_ACCEPTED if accepted else
+                      MAV.MAV_RESULT_DENIED, sysid << 8 | compid)  # fmt: skip
+        if not accepted:
+            self.statustext(f"arm denied: {why}", 4)
+
     def _param_value(self, name: str) -> None:
         p = self.params[name]
+        value = getattr(self.loop.next_tunables, p.field)
         mav_type = MAV.MAV_PARAM_TYPE_INT32 if p.integer else MAV.MAV_PARAM_TYPE_REAL32
         self._send(MAV.MAVLink_param_value_message(
-            name.encode(), float(p.value), mav_type, len(self._order), self._order.index(name)
+            name.encode(), float(value), mav_type, len(self._order), self._order.index(name)
         ))  # fmt: skip
         self.counters.params_sent += 1
 
     # ------------------------------------------------------------------ receiving
-    def _handle(self, msg: Any, t_s: float) -> None:
+    def _allowed(self, src: int) -> bool:
+        if (src >> 8) in self.allowed_ids:
+            return True
+        self.counters.not_allowed += 1
+        return False
+
+    def _handle(self, msg: Any, src: int, addr: Any) -> None:
         if isinstance(msg, ArmCommand):
             self.counters.commands += 1
-            if msg.arm:
-                self.loop.request_arm()
-            else:
-                self.loop.request_disarm()
-            self._send(MAV.MAVLink_command_ack_message(ARM_DISARM_COMMAND, 0, 0, 0, 0, 0))
+            if not self._allowed(src):
+                return
+            self._arm_command(msg.arm, src)
             return
         mtype = msg.get_type() if hasattr(msg, "get_type") else ""
         if mtype == "PARAM_REQUEST_LIST":
             for name in self._order:
                 self._param_value(name)
         elif mtype == "PARAM_REQUEST_READ":
-            name = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode()
-            name = name.rstrip("\x00")
+            name = _param_name(msg.param_id)
             if not name and 0 <= msg.param_index < len(self._order):
                 name = self._order[msg.param_index]
             if name in self.params:
                 self._param_value(name)
         elif mtype == "PARAM_SET":
-            name = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode()
-            name = name.rstrip("\x00")
-            p = self.params.get(name)
-            if p is None:
-                self.counters.params_refused += 1
-                return
-            value = float(msg.param_value)
-            if p.integer:
-                value = float(round(value))
-            if math.isfinite(value) and p.lo <= value <= p.hi:
-                p.value = value
-                p.apply(value)
-                self.counters.params_set += 1
-                self.statustext(f"param {name} = {value:g}")
-            else:
-                self.counters.params_refused += 1
-            self._param_value(name)  # the current value either way (PARAM protocol)
+            if self._allowed(src):
+                self._param_set(_param_name(msg.param_id), msg.param_value)
         elif mtype == "COMMAND_LONG":
             self.counters.commands += 1
-            self._send(MAV.MAVLink_command_ack_message(msg.command, 3, 0, 0, 0, 0))  # UNSUPPORTED
+            if self._allowed(src):
+                self._ack(msg.command, MAV.MAV_RESULT_UNSUPPORTED, src)
+
+    def _arm_command(self, arm: bool, src: int) -> None:
+        loop = self.loop
+        if not arm:
+            loop.request_disarm()
+            self._ack(ARM_DISARM_COMMAND, MAV.MAV_RESULT_ACCEPTED, src)
+            return
+        if not loop.started:
+            self.counters.commands_refused += 1
+            self._ack(ARM_DISARM_COMMAND, MAV.MAV_RESULT_DENIED, src)
+            self.statustext("arm denied: no rig yet", 4)
+            return
+        loop.request_arm()
+        self._arm_waiting.append((src >> 8, src & 0xFF))
+        self._ack(ARM_DISARM_COMMAND, MAV_RESULT_IN_PROGRESS, src)
+
+    def _param_set(self, name: str, raw: Any) -> None:
+        p = self.params.get(name)
+        if p is None:
+            self.counters.params_refused += 1
+            return
+        ok, why = False, ""
+        try:
+            value = float(raw)
+        except (TypeError, ValueError):
+            value = math.nan
+        if not math.isfinite(value):  # before any rounding: NaN and inf are refused
+            why = "not a finite number"
+        elif not p.lo <= value <= p.hi:
+            why = f"outside {p.lo:g}..{p.hi:g}"
+        else:
+            v: float | int = int(round(value)) if p.integer else value
+            change = self.loop.propose(dataclasses.replace(self.loop.next_tunables,
+                                                           **{p.field: v}))  # fmt: skip
+            ok, why = change.accepted, change.reason
+        if ok:
+            self.counters.params_set += 1
+            self.statustext(f"param {name} = {value:g}")
+        else:
+            self.counters.params_refused += 1
+            self.statustext(f"{name} refused: {why}", 4)
+        self._param_value(name)  # the value in force either way (PARAM protocol)
 
     def poll(self, t_s: float) -> None:
-        """Non-blocking: handle what arrived, send heartbeat/attitude when due."""
+        """Non-blocking: handle what arrived, send heartbeat/attitude when due.
+
+        ``t_s`` is the loop time (ATTITUDE's time stamp); the timing is this object's
+        clock.
+        """
         if self._closed:
             return
+        ep = self.endpoint
+        src = self._src
+        n = 0
         try:
-            data = self.endpoint.recv(0.0)
-            while data:
-                for msg in self.codec.decode(data):
-                    self._handle(msg, t_s)
-                data = self.endpoint.recv(0.0)
+            while n < self.budget.frames:
+                if self._udpin:
+                    data, addr = ep.recv_from(0.0)
+                else:
+                    data, addr = ep.recv(0.0), None
+                if not data:
+                    break
+                n += 1
+                src.clear()
+                msgs = self.codec.decode(data, src)
+                for msg, s in zip(msgs, src):
+                    if self._udpin and not ep.locked and (s >> 8) in self.allowed_ids:
+                        ep.lock_peer(addr)  # answer this ground station only
+                    self._handle(msg, s, addr)
+            else:
+                self.counters.budget_dropped += ep.discard(self.budget.drain)
         except (OSError, WireError):
             pass
-        if t_s >= self._next_hb:
+        now = self.clock()
+        if now >= self._next_hb:
             self._heartbeat()
-            self._next_hb = t_s + 1.0
-        if t_s >= self._next_att:
+            self._next_hb = now + 1.0
+        if now >= self._next_att:
             self._attitude(t_s)
-            self._next_att = t_s + self.attitude_period_s
+            self._next_att = now + self.attitude_period_s
 
     def close(self) -> None:
         if not self._closed:
             self._closed = True
             self.endpoint.close()
+            self.codec.close()
 
 
-def standard_params(loop: Any, ref_gains: list[float]) -> list[Param]:
-    """The tunable values: reference amplitudes (as gains on the scenario's steps), angle
-    limits and the failsafe timeout."""
+def _param_name(raw: Any) -> str:
+    name = raw if isinstance(raw, str) else bytes(raw).decode("ascii", "replace")
+    return name.rstrip("\x00")
 
-    def set_limit(field: str) -> Callable[[float], None]:
-        def apply(v: float) -> None:
-            new = dataclasses.replace(loop.config.limits, **{field: v})
-            loop.config = dataclasses.replace(loop.config, limits=new)
-            loop.safety.limits = new
 
-        return apply
+def max_timeout_periods(period_s: float) -> int:
+    """Largest sensor timeout in periods: 1000, and at most 1 s of loop time."""
+    return max(1, min(1000, int(1.0 / period_s + 1e-9)))
 
-    def set_gain(i: int) -> Callable[[float], None]:
-        def apply(v: float) -> None:
-            ref_gains[i] = v
 
-        return apply
+def standard_params(loop: Any) -> list[Param]:
+    """The PARAM table: reference amplitudes (gains on the scenario's steps), angle limits
+    and the failsafe timeout, with the bounds of the configuration file."""
+    from trms_hil.runtime.state import PITCH_LIMIT_MAX_RAD, YAW_LIMIT_MAX_RAD
 
-    lim = loop.config.limits
     return [
-        Param("REF_PITCH_GAIN", ref_gains[0], 0.0, 2.0, set_gain(0)),
-        Param("REF_YAW_GAIN", ref_gains[1], 0.0, 2.0, set_gain(1)),
-        Param("LIM_PITCH_RAD", lim.pitch_limit_rad, 0.05, 1.5, set_limit("pitch_limit_rad")),
-        Param("LIM_YAW_RAD", lim.yaw_limit_rad, 0.05, 3.2, set_limit("yaw_limit_rad")),
-        Param("FS_TIMEOUT_PER", float(lim.sensor_timeout_periods), 1, 1000,
-              lambda v: set_limit("sensor_timeout_periods")(int(v)), integer=True),
+        Param("REF_PITCH_GAIN", "ref_pitch_gain", 0.0, 2.0),
+        Param("REF_YAW_GAIN", "ref_yaw_gain", 0.0, 2.0),
+        Param("LIM_PITCH_RAD", "pitch_limit_rad", 0.05, PITCH_LIMIT_MAX_RAD),
+        Param("LIM_YAW_RAD", "yaw_limit_rad", 0.05, YAW_LIMIT_MAX_RAD),
+        Param("FS_TIMEOUT_PER", "sensor_timeout_periods", 1,
+              max_timeout_periods(loop.config.period_s), integer=True),
     ]
+
+
+__all__ = ["DEFAULT_GCS_IDS", "DEFAULT_GCS_URL", "GroundStation", "Param", "Tunables",
+           "standard_params"]  # fmt: skip

@@ -30,6 +30,8 @@ from trms_hil.runtime.state import (
     SafetyMonitor,
     State,
     StateMachine,
+    TunableChange,
+    Tunables,
 )
 
 NAN = math.nan
@@ -72,6 +74,9 @@ class LoopConfig:
     arm_after_fresh_periods : int
         An arm request is sent only once the rig's sensor stream has been steady for this
         many consecutive periods (a rig still starting up is not armed).
+    arm_timeout_s : float
+        An arm request the rig has not confirmed within this much loop time expires
+        (denied; it never fires later, when a rig appears).
     """
 
     period_s: float = 0.01
@@ -79,6 +84,7 @@ class LoopConfig:
     safe_command_v: tuple[float, float] = (0.0, 0.0)
     arm_retry_s: float = 0.2
     arm_after_fresh_periods: int = 10
+    arm_timeout_s: float = 3.0
 
 
 @dataclass
@@ -128,6 +134,10 @@ class ServiceLoop:
         self.recorder = recorder
         self.sm = StateMachine()
         self.safety = SafetyMonitor(config.limits)
+        #: what the ground station may change; swapped in at the start of a cycle
+        self.tunables = Tunables.from_limits(config.limits)
+        self._pending: Tunables | None = None
+        self.started = False
         self.counters = LoopCounters()
         self.ctrl_state: Any = None
         self.last_sensor: SensorFrame | None = None
@@ -145,6 +155,7 @@ class ServiceLoop:
         self._t0: float | None = None
         self._t_prev: float | None = None
         self._arm_requested = False
+        self._arm_stamp: float | None = None
         self._arm_sent_at = -math.inf
         self._disarm_requested = False
         self._overruns: Callable[[], int] = lambda: 0
@@ -152,13 +163,36 @@ class ServiceLoop:
         self.last_u = config.safe_command_v
         self.last_frame: ActuatorFrame | None = None
         self.listeners: list[Callable[[float, State, State, str], None]] = []
+        #: called with (t_s, accepted, why) when an arm request is confirmed or expires
+        self.arm_listeners: list[Callable[[float, bool, str], None]] = []
 
     # ------------------------------------------------------------------ operator API
     def request_arm(self) -> None:
-        """Ask the rig to arm; the loop re-sends until the rig confirms."""
+        """Ask the rig to arm; the loop re-sends until the rig confirms, or until the
+        request expires after ``arm_timeout_s`` of loop time (counted from the next cycle;
+        the arm listeners hear either outcome)."""
         self._arm_requested = True
+        self._arm_stamp = None
         self._arm_sent_at = -math.inf
         self._disarm_requested = False
+
+    def propose(self, new: Tunables) -> TunableChange:
+        """Ground station: change the tunables from the start of the next cycle.
+
+        While armed (ARMED, RUNNING, FAILSAFE) the safety limits may only be tightened.
+        """
+        base = self._pending if self._pending is not None else self.tunables
+        if self.sm.state != State.DISARMED:
+            loose = base.loosens(new)
+            if loose:
+                return TunableChange(False, "no loosening while armed")
+        self._pending = new
+        return TunableChange(True)
+
+    @property
+    def next_tunables(self) -> Tunables:
+        """The tunables the next cycle will use."""
+        return self._pending if self._pending is not None else self.tunables
 
     def request_disarm(self) -> None:
         """Disarm the rig (also clears a latched FAILSAFE)."""
@@ -209,6 +243,12 @@ class ServiceLoop:
         t_c0 = time.perf_counter() if t_read_s is None else t_read_s
         cfg = self.config
         sm = self.sm
+        if self._pending is not None:  # the ground station's change, from this cycle on
+            self.tunables = self._pending
+            self._pending = None
+            self.safety.limits = self.tunables.limits(cfg.limits)
+        tun = self.tunables
+        self.started = True
         if self._t0 is None:
             self._t0 = now_s
         t_rel = now_s - self._t0
@@ -265,7 +305,7 @@ class ServiceLoop:
             self._peer_lost = lc.peer_lost
             self._failsafe(t_rel, FailsafeReason.SENSOR_TIMEOUT, "the rig went silent")
         if meas is not None and sm.state in (State.ARMED, State.RUNNING):
-            if self._periods_without_sensor >= cfg.limits.sensor_timeout_periods:
+            if self._periods_without_sensor >= tun.sensor_timeout_periods:
                 self._failsafe(t_rel, FailsafeReason.SENSOR_TIMEOUT,
                                f"no sensor frame for {self._periods_without_sensor} periods")  # fmt: skip
             else:
@@ -285,10 +325,24 @@ class ServiceLoop:
             self._failsafe(t_rel, FailsafeReason.SENSOR_TIMEOUT, "no sensor frame")
 
         # ---- arming handshake
+        if self._arm_requested and self._arm_stamp is None:
+            self._arm_stamp = t_rel
+        if self._arm_requested and sm.state != State.DISARMED:
+            self._arm_requested = False
+            if sm.state == State.FAILSAFE:  # a re-arm needs a disarm first
+                self._arm_result(t_rel, False, "FAILSAFE is latched: disarm first")
+            else:
+                self._arm_result(t_rel, True, "already armed")
         if self._arm_requested and sm.state == State.DISARMED:
+            assert self._arm_stamp is not None
             if meas is not None and status & _ARMED and self._new_or_fresh():
                 self._arm_requested = False
                 sm.armed_by_rig(t_rel)
+                self._arm_result(t_rel, True, "rig armed")
+            elif t_rel - self._arm_stamp > cfg.arm_timeout_s:
+                self._arm_requested = False
+                self._arm_result(t_rel, False, f"rig not ready within {cfg.arm_timeout_s:g} s")
+                self.link.send(ArmCommand(arm=False))  # an ARM still on its way is void
             elif (
                 self._fresh_streak >= cfg.arm_after_fresh_periods
                 and t_rel - self._arm_sent_at >= cfg.arm_retry_s
@@ -297,7 +351,8 @@ class ServiceLoop:
                 self._arm_sent_at = t_rel
 
         # ---- reference and controller
-        ref = self.reference(t_rel)
+        r = self.reference(t_rel)
+        ref = (r[0] * tun.ref_pitch_gain, r[1] * tun.ref_yaw_gain)
         u_cmd = v = cfg.safe_command_v
         u = cfg.safe_command_v
         if sm.state == State.ARMED and meas is not None:
@@ -358,7 +413,13 @@ class ServiceLoop:
         return ActuatorFrame(self._seq, echo, u[0], u[1], ModeFlags.NONE)
 
     def _new_or_fresh(self) -> bool:
-        return self._periods_without_sensor < self.config.limits.sensor_timeout_periods
+        return self._periods_without_sensor < self.tunables.sensor_timeout_periods
+
+    def _arm_result(self, t_rel: float, accepted: bool, why: str) -> None:
+        if self.recorder is not None:
+            self.recorder.record_event(t_rel, "operator", f"arm {'accepted' if accepted else 'denied'}: {why}")
+        for fn in self.arm_listeners:
+            fn(t_rel, accepted, why)
 
     def _failsafe(self, t_rel: float, reason: FailsafeReason, detail: str) -> None:
         if self.sm.failsafe(t_rel, reason, detail):

@@ -34,31 +34,38 @@ class LoopSection:
     lockstep_spin_s (s, poll without blocking this long before sleeping, default 0.002;
     0 when the rig is a thread of this process, where spinning only fights for the GIL),
     startup_timeout_s (s, real time: how long to wait for the rig's first sensor frame,
-    which starts the loop's clock; default 30)."""
+    which starts the loop's clock; default 30), arm_timeout_s (s of loop time an arm
+    request waits for the rig before it expires; default 3)."""
 
     rate_hz: float = 100.0
     pacing: str = "realtime"
     lockstep_timeout_s: float = 1.0
     lockstep_spin_s: float = 0.002
     startup_timeout_s: float = 30.0
+    arm_timeout_s: float = 3.0
 
 
 @dataclass(frozen=True)
 class GcsSection:
     """``[gcs]``: url (default udpout 127.0.0.1:14550; "" disables), attitude_rate_hz (20),
-    system_id (1)."""
+    system_id (1), ground_station_ids (system ids whose commands are taken; [255])."""
 
     url: str = "mavlink:udpout:127.0.0.1:14550"
     attitude_rate_hz: float = 20.0
     system_id: int = 1
+    ground_station_ids: tuple[int, ...] = (255,)
 
 
 @dataclass(frozen=True)
 class LinkSection:
-    """``[link]``: signing_key (path to a 32-byte key file, "" = off), raw_log (write the
-    .tlog / candump .log into the run directory)."""
+    """``[link]``: signing_key (path to a 32-byte key file), signing ("auto": on with a
+    key, required on a link that is not loopback; "on"; "off"), signing_window_s (a new
+    signed stream must be within this of our clock; 5 s), raw_log (write the .tlog /
+    candump .log into the run directory)."""
 
     signing_key: str = ""
+    signing: str = "auto"
+    signing_window_s: float = 5.0
     raw_log: bool = False
 
 
@@ -101,7 +108,12 @@ def _section(cls: type, data: Any, where: str) -> Any:
         if key not in fields:
             raise ConfigError(f"{where}: unknown field {key!r}")
         default = getattr(cls(), key)
-        if isinstance(default, bool):
+        if isinstance(default, tuple):
+            ok = isinstance(value, list) and all(
+                isinstance(v, int) and not isinstance(v, bool) for v in value
+            )
+            value = tuple(value) if ok else value
+        elif isinstance(default, bool):
             ok = isinstance(value, bool)
         elif isinstance(default, int):
             ok = isinstance(value, int) and not isinstance(value, bool)
@@ -144,7 +156,15 @@ def parse_service_config(data: dict[str, Any], where: str = "config") -> Service
     gcs = _section(GcsSection, data.get("gcs"), f"{where}.gcs")
     if gcs.system_id in (0, 255) or not 1 <= gcs.system_id <= 254:
         raise ConfigError(f"{where}.gcs.system_id: must be in 1..254, got {gcs.system_id}")
+    if not gcs.ground_station_ids or not all(1 <= v <= 255 for v in gcs.ground_station_ids):
+        raise ConfigError(f"{where}.gcs.ground_station_ids: system ids in 1..255, at least one")
+    if not 0.1 <= loop.arm_timeout_s <= 30:
+        raise ConfigError(f"{where}.loop.arm_timeout_s: must be in [0.1, 30] s")
     link = _section(LinkSection, data.get("link"), f"{where}.link")
+    if link.signing not in ("auto", "on", "off"):
+        raise ConfigError(f"{where}.link.signing: must be auto, on or off, got {link.signing!r}")
+    if not 0 < link.signing_window_s <= 60:
+        raise ConfigError(f"{where}.link.signing_window_s: must be in (0, 60] s")
     tel = _section(TelemetrySection, data.get("telemetry"), f"{where}.telemetry")
     from trms_hil.telemetry.rerun_sink import parse_viewer
 

@@ -8,18 +8,20 @@ from __future__ import annotations
 
 import dataclasses
 import json
-from collections.abc import Callable
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
+from firmware_iface.errors import WireError
+from firmware_iface.mavlink.signing import SigningConfig
 from sim.model import TRMSParams
 from sim.scenario import Scenario
 from trms_hil.control.artifact import artifact_to_dict, load_artifact
 from trms_hil.control.controller import Controller
+from trms_hil.core.errors import ConfigError
 from trms_hil.links.base import Link
 from trms_hil.runtime.loop import LoopConfig, ServiceLoop
-from trms_hil.runtime.service import RunSummary, ServiceConfig, run_service
+from trms_hil.runtime.service import LinkSection, RunSummary, ServiceConfig, run_service
 
 #: The controller the demo runs by default.
 DEFAULT_CONTROLLER = Path(__file__).resolve().parents[1] / "controllers" / "moi.json"
@@ -53,18 +55,6 @@ def choose_viewer(words: list[str] | None, configured: str) -> Any:
     return parse_viewer(words if words else configured)
 
 
-def scaled_reference(
-    scenario: Scenario, gains: list[float]
-) -> Callable[[float], tuple[float, float]]:
-    """The scenario's references times the (ground-station tunable) gains."""
-
-    def reference(t_s: float) -> tuple[float, float]:
-        r = scenario.reference_at(t_s)
-        return (r[0] * gains[0], r[1] * gains[1])
-
-    return reference
-
-
 def run_session(
     link: Link,
     *,
@@ -96,12 +86,12 @@ def run_session(
     recorder = open_recorder(run_dir, metadata=meta, rerun=config.telemetry.rerun, viewer=viewer,
                              saturation_v=config.saturation_v,
                              capacity=1 << 17 if lockstep else 1 << 16)  # fmt: skip
-    gains = [1.0, 1.0]
     loop = ServiceLoop(
         link,
         controller,
-        scaled_reference(scenario, gains),
-        LoopConfig(period_s=config.period_s, limits=config.safety),
+        scenario.reference_at,
+        LoopConfig(period_s=config.period_s, limits=config.safety,
+                   arm_timeout_s=config.loop.arm_timeout_s),
         recorder,
     )
     gcs = None
@@ -109,12 +99,34 @@ def run_session(
     if url:
         from trms_hil.runtime.gcs import GroundStation, standard_params
 
-        gcs = GroundStation(url, loop, standard_params(loop, gains),
-                            system_id=config.gcs.system_id,
-                            attitude_rate_hz=config.gcs.attitude_rate_hz,
-                            signing_key=config.link.signing_key or None)  # fmt: skip
+        try:
+            gcs = GroundStation(url, loop, standard_params(loop),
+                                system_id=config.gcs.system_id,
+                                attitude_rate_hz=config.gcs.attitude_rate_hz,
+                                signing=signing_for(url, config.link, "gcs"),
+                                allowed_ids=config.gcs.ground_station_ids)  # fmt: skip
+        except BaseException:
+            recorder.close()
+            raise
     return run_service(link, loop, config, run_dir=run_dir, recorder=recorder,
                        duration_s=duration_s, arm=arm, gcs=gcs)  # fmt: skip
+
+
+def signing_for(url: str, link: LinkSection, name: str) -> SigningConfig | None:
+    """MAVLink signing for the link at ``url`` under ``[link]`` (see
+    :func:`firmware_iface.link.resolve_signing`: on with a key, required when the link is
+    not loopback). ``name`` keeps one timestamp file per use of the key."""
+    if not url.startswith("mavlink:"):
+        return None
+    from firmware_iface.link import resolve_signing
+
+    try:
+        signing: SigningConfig | None = resolve_signing(
+            url, link.signing, link.signing_key or None, name=name, window_s=link.signing_window_s
+        )
+    except WireError as exc:
+        raise ConfigError(str(exc)) from None
+    return signing
 
 
 def _jsonable(obj: Any) -> Any:

@@ -18,7 +18,20 @@ from dataclasses import dataclass
 
 from trms_hil.core.types import FailsafeReason, State
 
-__all__ = ["FailsafeReason", "SafetyLimits", "SafetyMonitor", "State", "StateMachine"]
+__all__ = [
+    "FailsafeReason",
+    "SafetyLimits",
+    "SafetyMonitor",
+    "State",
+    "StateMachine",
+    "TunableChange",
+    "Tunables",
+]
+
+
+#: Largest configurable angle limits (rad): the beam's mechanical range, the yaw cable.
+PITCH_LIMIT_MAX_RAD = 1.5
+YAW_LIMIT_MAX_RAD = 3.2
 
 
 @dataclass(frozen=True)
@@ -43,6 +56,59 @@ class SafetyLimits:
     yaw_limit_rad: float = 2.8
     rate_limit_rad_s: float = 20.0
     rotor_limit_rad_s: float = 1000.0
+
+
+@dataclass(frozen=True)
+class Tunables:
+    """What a ground station may change while the service runs (frozen; the loop swaps a
+    new one in at the start of a cycle, see :meth:`ServiceLoop.propose`).
+
+    Attributes
+    ----------
+    ref_pitch_gain, ref_yaw_gain : float
+        Amplitude of the scenario's reference steps, 0 .. 2.
+    pitch_limit_rad, yaw_limit_rad : float
+        Failsafe angle limits (the bounds of ``[safety]``).
+    sensor_timeout_periods : int
+        Sensor timeout in periods (the bounds of ``[safety]``).
+    """
+
+    ref_pitch_gain: float = 1.0
+    ref_yaw_gain: float = 1.0
+    pitch_limit_rad: float = 1.0
+    yaw_limit_rad: float = 2.8
+    sensor_timeout_periods: int = 3
+
+    #: Fields whose increase loosens a failsafe (refused while armed).
+    SAFETY_FIELDS = ("pitch_limit_rad", "yaw_limit_rad", "sensor_timeout_periods")
+
+    @classmethod
+    def from_limits(cls, limits: SafetyLimits) -> Tunables:
+        """The starting point: gains 1, the configured limits."""
+        return cls(pitch_limit_rad=limits.pitch_limit_rad, yaw_limit_rad=limits.yaw_limit_rad,
+                   sensor_timeout_periods=limits.sensor_timeout_periods)  # fmt: skip
+
+    def limits(self, base: SafetyLimits) -> SafetyLimits:
+        """``base`` with the tunable limits of this object."""
+        return SafetyLimits(
+            sensor_timeout_periods=self.sensor_timeout_periods,
+            pitch_limit_rad=self.pitch_limit_rad,
+            yaw_limit_rad=self.yaw_limit_rad,
+            rate_limit_rad_s=base.rate_limit_rad_s,
+            rotor_limit_rad_s=base.rotor_limit_rad_s,
+        )
+
+    def loosens(self, other: Tunables) -> list[str]:
+        """The safety fields that ``other`` sets looser (larger) than this object."""
+        return [f for f in self.SAFETY_FIELDS if getattr(other, f) > getattr(self, f)]
+
+
+@dataclass(frozen=True)
+class TunableChange:
+    """The outcome of a proposed change (for the ground station's answer)."""
+
+    accepted: bool
+    reason: str = ""
 
 
 class StateMachine:

@@ -547,13 +547,18 @@ def _not_running(
     if bad.size == 0:
         return None
     i = int(bad[0])
-    ts = float(t[sl][i])
     code = s[i]
+    # name the start of that episode (it may have begun before this window)
+    k = (sl.start or 0) + i
+    same = state == code if math.isfinite(float(code)) else ~np.isfinite(state)
+    while k > 0 and same[k - 1]:
+        k -= 1
+    ts = float(t[k])
     if not math.isfinite(float(code)):
         return f"state unknown from {ts:.2f} s"
     name = _state_name(code)
     if int(code) == int(State.FAILSAFE) and reason is not None:
-        r = reason[sl][i:]
+        r = reason[k:]
         nz = r[np.isfinite(r) & (r != 0)]
         if nz.size:
             return f"{name} ({_reason_name(nz[0])}) from {ts:.2f} s"

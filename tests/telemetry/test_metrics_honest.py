@@ -45,7 +45,8 @@ def test_failsafe_windows_are_excluded_with_the_reason():
     assert [s.t_start_s for s in m.pitch.steps] == pytest.approx([2.0, 22.0])
     assert [e.t_start_s for e in m.pitch.excluded] == pytest.approx([42.0, 62.0])
     assert m.pitch.excluded[0].reason == "FAILSAFE (SENSOR_TIMEOUT) from 45.30 s"
-    assert m.pitch.excluded[1].reason == "FAILSAFE (SENSOR_TIMEOUT) from 62.00 s"
+    # the reason names the start of the episode, not the window's first sample
+    assert m.pitch.excluded[1].reason == "FAILSAFE (SENSOR_TIMEOUT) from 45.30 s"
     assert [s.t_start_s for s in m.yaw.steps] == pytest.approx([12.0, 32.0])
     # the means are over the measured steps only: equal to a run cut at 42 s
     clean = metrics_from_columns(scenario_run())
@@ -63,7 +64,7 @@ def test_a_step_before_running_is_excluded():
     sig = _with_state(scenario_run(duration=30.0), running_from_s=5.0)
     m = metrics_from_columns(sig)
     (e,) = m.pitch.excluded
-    assert e.t_start_s == pytest.approx(2.0) and e.reason == "ARMED from 2.00 s"
+    assert e.t_start_s == pytest.approx(2.0) and e.reason == "ARMED from 0.00 s"
     assert [s.t_start_s for s in m.pitch.steps] == pytest.approx([22.0])
 
 
@@ -321,7 +322,7 @@ def test_no_step_exits_1_with_a_reason(tmp_path, capsys):
     )
     code, _out, err = _metrics_json(capsys, str(armed))
     assert code == 1 and err.count("\n") == 1
-    assert "no step measured: 1 found, all excluded (first: ARMED from 0.50 s)" in err
+    assert "no step measured: 1 found, all excluded (first: ARMED from 0.00 s)" in err
 
 
 @pytest.mark.parametrize(

@@ -7,8 +7,10 @@ single BLAS thread):
   state-space update, stacked-matrix numpy dot vs flattened plain-float loops;
 - ``controller_step_us``: a full :meth:`Controller.step` (8-state LQI servo + NDI +
   saturation + anti-windup) and ``controller_step_14_us`` with a 14-state controller;
-- ``closed_loop_80s_s``: :func:`simulate` of the default scenario (8000 cycles, RK4 x4);
-- ``batch_16_plants_80s_s``: :func:`simulate_batch` over 16 perturbed plants;
+- ``closed_loop_80s_s``: one single run of the default scenario on the plant harness
+  (``trms_hil.engine.harness.run_harness``: service loop + inproc link, 8001 cycles);
+- ``batch_16_plants_80s_s``: the batched engine (``trms_hil.engine.batch``) over 16
+  perturbed plants;
 - the NDI coupling comparison on the default scenario (same LQI matrices with and
   without NDI, and an LQI designed on the plain linearization without NDI) [rad]; the
   same for the shipped ``trms_hil/controllers/moi.json`` when it loads. Note: the LQI
@@ -52,7 +54,9 @@ def run() -> dict:
     from trms_hil.control.ndi import linear_design_model, ndi_design_model
     from trms_hil.control.statespace import DiscreteStateSpace, spectral_radius
     from trms_hil.design.lqi import lqi_artifact
-    from trms_hil.engine.closedloop import compare_ndi_coupling, simulate, simulate_batch
+    from trms_hil.engine.batch import simulate_batch
+    from trms_hil.engine.coupling import compare_ndi_coupling, coupling_peaks
+    from trms_hil.engine.harness import run_harness
 
     out: dict = {}
     rng = np.random.default_rng(0)
@@ -98,11 +102,12 @@ def run() -> dict:
 
     sc = load_scenario("default")
     t0 = time.perf_counter()
-    simulate(Controller(art, p), sc)
+    run_harness(art, sc)
     out["closed_loop_80s_s"] = round(time.perf_counter() - t0, 3)
     plants = [p.perturbed(np.random.default_rng(i), 0.1) for i in range(16)]
+    simulate_batch([art], sc, plants[:1], duration_s=1.0)  # load the compiled kernel
     t0 = time.perf_counter()
-    simulate_batch(art, sc, plants)
+    simulate_batch([art], sc, plants)
     out["batch_16_plants_80s_s"] = round(time.perf_counter() - t0, 3)
 
     cmp = compare_ndi_coupling(art, sc, p)
@@ -115,10 +120,9 @@ def run() -> dict:
         cmp.without_ndi.yaw_during_pitch_rad, 5
     )
     lin_art = lqi_artifact(linear_design_model(p), 0.01, structure="linear")
-    from trms_hil.engine.closedloop import coupling_peaks
-
-    res = simulate(Controller(lin_art, p), sc)
-    cl = coupling_peaks(res.t_s, res.ref, res.y_true)
+    res = run_harness(lin_art, sc)
+    run = res.state == 2
+    cl = coupling_peaks(res.t_s[run], res.ref[run], res.y_true[run])
     out["coupling_linear_design_no_ndi_pitch_during_yaw_rad"] = round(cl.pitch_during_yaw_rad, 5)
     out["coupling_linear_design_no_ndi_yaw_during_pitch_rad"] = round(cl.yaw_during_pitch_rad, 5)
     # the shipped H∞ MOI controller (design helper's artifact), if present and loadable

@@ -24,8 +24,8 @@ SMALL: dict[str, Any] = {
     "search": {
         "method": "de",
         "seed": 3,
-        "max_evaluations": 12,
-        "popsize": 2,
+        "max_evaluations": 16,
+        "popsize": 3,
         "workers": 1,
         "target": 0.9,
     },

@@ -20,7 +20,7 @@ from design_specs import SMALL
 
 from trms_hil.control.artifact import load_artifact
 from trms_hil.core.errors import ConfigError
-from trms_hil.design.baselines import design_from_spec
+from trms_hil.design.candidates import design_from_spec
 from trms_hil.design.moi import inequality_results, load_spec, objective_of, parse_spec, run_moi
 
 CONTROLLERS = Path(__file__).resolve().parents[2] / "trms_hil" / "controllers"
@@ -66,21 +66,31 @@ def test_shipped_moi_meets_gamma_and_records_binding() -> None:
         assert set(q) >= {"bound", "value", "ratio", "satisfied", "binding"}
 
 
-@pytest.mark.parametrize("method", ["de", "local"])
-def test_seeded_search_is_deterministic_and_improves(method: str) -> None:
+def test_seeded_search_is_deterministic_and_improves() -> None:
     data = copy.deepcopy(SMALL)
-    data["search"]["method"] = method
     spec = parse_spec(data)
     a = run_moi(spec)
     b = run_moi(spec)
     assert a.point == b.point and a.objective == b.objective
     start = run_moi(parse_spec({**copy.deepcopy(SMALL), "search": {"method": "none"}}))
     assert a.objective <= start.objective
-    assert a.evaluations <= 12
+    assert a.evaluations == 16  # the whole budget (the target 0.9 is not reached)
     # the report covers every inequality and marks the worst as binding
     worst = max(q.ratio for q in a.inequalities)
     assert any(q.binding and q.ratio == worst for q in a.inequalities)
     assert a.artifact.achieved["objective"] == pytest.approx(a.objective)
+
+
+@pytest.mark.parametrize("budget", [1, 4, 9])
+def test_progress_counts_evaluations_truly(budget: int) -> None:
+    """Every call reports candidates designed and evaluated so far, never above the budget
+    (the population of this spec is 6: 4 is less than a generation, 9 cuts the second)."""
+    seen: list[tuple[int, int]] = []
+    res = run_moi(parse_spec(copy.deepcopy(SMALL)), progress=lambda d, t, b: seen.append((d, t)),
+                  max_evaluations=budget)  # fmt: skip
+    assert seen[-1] == (budget, budget) and res.evaluations == budget
+    assert all(d <= t == budget for d, t in seen)
+    assert [d for d, _ in seen] == sorted(d for d, _ in seen)
 
 
 def test_objective_is_worst_normalized_violation() -> None:
@@ -105,6 +115,7 @@ def test_objective_is_worst_normalized_violation() -> None:
         ({"variable": [{"name": "x", "paths": ["Wp.0.nope.x"], "min": 1, "max": 2}]}, "path"),
         ({"variable": [{"name": "x", "paths": ["Wp.0.Ms"], "min": 2, "max": 1}]}, "max must be"),
         ({"search": {"method": "annealing"}}, "search.method"),
+        ({"search": {"method": "local"}}, "replaced by scipy"),
         ({"evaluation": {"perturbation": 1.5}}, "perturbation"),
     ],
 )

@@ -16,8 +16,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--spec", required=True, help="MOI spec (TOML)")
     parser.add_argument("--out", required=True, help="controller artifact to write (JSON)")
     parser.add_argument(
-        "--workers", type=int, default=None, help="parallel processes (default: the spec's)"
+        "--workers", type=int, default=None,
+        help="LocalCluster worker processes on 127.0.0.1 (default: the spec's search.workers)",
     )
+    parser.add_argument("--scheduler", metavar="ADDR",
+                        help="run the nonlinear batches on a dask scheduler, e.g. tcp://HOST:8786")
     parser.add_argument(
         "--max-evaluations", type=int, default=None, help="override the search budget"
     )
@@ -37,13 +40,21 @@ def run(args: argparse.Namespace) -> int:
 
     if args.workers is not None and args.workers < 1:
         raise ConfigError("--workers must be >= 1")
+    if args.max_evaluations is not None and args.max_evaluations < 1:
+        raise ConfigError("--max-evaluations must be >= 1")
     spec = load_spec(args.spec)
     if args.no_search:
         spec = replace(spec, search=replace(spec.search, method="none"))
     progress = None
     prog_ctx = None
     if not args.quiet and sys.stderr.isatty():
-        from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+        from rich.progress import (
+            BarColumn,
+            Progress,
+            TextColumn,
+            TimeElapsedColumn,
+            TimeRemainingColumn,
+        )
 
         prog_ctx = Progress(
             TextColumn("MOI"),
@@ -51,9 +62,12 @@ def run(args: argparse.Namespace) -> int:
             TextColumn("{task.completed}/{task.total} evaluations"),
             TextColumn("best worst-ratio {task.fields[best]}"),
             TimeElapsedColumn(),
+            TextColumn("ETA"),
+            TimeRemainingColumn(),
             transient=True,
         )
-        task = prog_ctx.add_task("moi", total=spec.search.max_evaluations, best="-")
+        budget = 1 if args.no_search else (args.max_evaluations or spec.search.max_evaluations)
+        task = prog_ctx.add_task("moi", total=budget, best="-")
 
         def progress(done: int, total: int, best: float) -> None:
             prog_ctx.update(task, completed=done, total=total, best=f"{best:.3f}")
@@ -65,9 +79,8 @@ def run(args: argparse.Namespace) -> int:
             print(f"MOI: {done}/{total} evaluations, best worst-ratio {best:.3f}", file=sys.stderr)
 
     try:
-        res = run_moi(
-            spec, workers=args.workers, progress=progress, max_evaluations=args.max_evaluations
-        )
+        res = run_moi(spec, workers=args.workers, progress=progress,
+                      max_evaluations=args.max_evaluations, scheduler=args.scheduler)  # fmt: skip
     finally:
         if prog_ctx is not None:
             prog_ctx.stop()

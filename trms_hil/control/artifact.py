@@ -50,6 +50,7 @@ from numpy.typing import NDArray
 from trms_hil.control.pid import PIDParams
 from trms_hil.control.statespace import spectral_radius
 from trms_hil.core.errors import ArtifactError
+from trms_hil.linsys import IllPosedLoop, StateSpace, discrete_loop
 
 __all__ = [
     "KINDS",
@@ -366,28 +367,12 @@ def closed_loop_matrices(
         If the feedback has an algebraic loop that is not well posed.
     """
     P = art.design_plant
-    Ak, Bk, Ck, Dk = art.A, art.B, art.C, art.D
-    Bkr, Bky = Bk[:, :2], Bk[:, 2:]
-    Dkr, Dky = Dk[:, :2], Dk[:, 2:]
-    m, n = P.A.shape[0], Ak.shape[0]
-    # u = Ck xk + Dkr r + Dky y,  y = Cp xp + Dp u  ->  (I - Dky Dp) u = Ck xk + Dkr r + Dky Cp xp
-    E = np.eye(2) - Dky @ P.D
-    if abs(np.linalg.det(E)) < 1e-12:
-        raise ArtifactError("controller and design plant form an ill-posed algebraic loop")
-    Ei = np.linalg.inv(E)
-    Ux = Ei @ np.hstack([Dky @ P.C, Ck])  # u = Ux [xp; xk] + Ur r
-    Ur = Ei @ Dkr
-    Yx = np.hstack([P.C, np.zeros((2, n))]) + P.D @ Ux
-    Yr = P.D @ Ur
-    Acl = np.zeros((m + n, m + n))
-    Bcl = np.zeros((m + n, 2))
-    Acl[:m] = np.hstack([P.A, np.zeros((m, n))]) + P.B @ Ux
-    Bcl[:m] = P.B @ Ur
-    Acl[m:] = np.hstack([np.zeros((n, m)), Ak]) + Bky @ Yx
-    Bcl[m:] = Bkr + Bky @ Yr
-    Ccl = np.vstack([Yx, Ux])
-    Dcl = np.vstack([Yr, Ur])
-    return Acl, Bcl, Ccl, Dcl
+    try:
+        cl = discrete_loop(StateSpace(art.A, art.B, art.C, art.D, art.Ts),
+                           StateSpace(P.A, P.B, P.C, P.D, art.Ts))  # fmt: skip
+    except IllPosedLoop:
+        raise ArtifactError("controller and design plant form an ill-posed algebraic loop") from None
+    return cl.A, cl.B, cl.C, cl.D
 
 
 def validate_artifact(

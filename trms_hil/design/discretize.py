@@ -13,13 +13,13 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.linalg as sla
 
-from trms_hil.design.lti import StateSpace
+from trms_hil.linsys import StateSpace, discrete_loop, zoh
 
 __all__ = [
     "DiscreteCheck",
     "c2d",
     "check_discrete_loop",
-    "discrete_loop",
+    "discrete_loop",  # from trms_hil.linsys
 ]
 
 
@@ -49,15 +49,12 @@ def c2d(
         raise ValueError("c2d: system is already discrete")
     if not (Ts > 0 and math.isfinite(Ts)):
         raise ValueError(f"c2d: Ts must be > 0 (got {Ts})")
-    n, m = sys.nstates, sys.ninputs
+    n = sys.nstates
     if n == 0:
         return StateSpace(sys.A, sys.B, sys.C, sys.D.copy(), Ts)
     if method == "zoh":
-        M = np.zeros((n + m, n + m))
-        M[:n, :n] = sys.A * Ts
-        M[:n, n:] = sys.B * Ts
-        E = sla.expm(M)
-        return StateSpace(E[:n, :n], E[:n, n:], sys.C.copy(), sys.D.copy(), Ts)
+        Ad, Bd = zoh(sys.A, sys.B, Ts)
+        return StateSpace(Ad, Bd, sys.C.copy(), sys.D.copy(), Ts)
     if method != "tustin":
         raise ValueError(f"c2d: unknown method {method!r} (tustin or zoh)")
     if prewarp_rad_s > 0:
@@ -76,29 +73,6 @@ def c2d(
     CI = sla.lu_solve(lu, sys.C.T, trans=1).T
     k = math.sqrt(2.0 * a)
     return StateSpace(Ad, k * IB, k * CI, sys.D + a * (sys.C @ IB), Ts)
-
-
-def discrete_loop(K: StateSpace, G: StateSpace) -> StateSpace:
-    """Closed loop of the discrete controller K ([r; y] -> u) with the discrete plant G.
-
-    Returns the system from r (2) to [y (2); u (2)], state [x_G; x_K].
-    """
-    Bkr, Bky = K.B[:, :2], K.B[:, 2:]
-    Dkr, Dky = K.D[:, :2], K.D[:, 2:]
-    m, n = G.nstates, K.nstates
-    Ei = np.linalg.inv(np.eye(2) - Dky @ G.D)
-    Ux = Ei @ np.hstack([Dky @ G.C, K.C])
-    Ur = Ei @ Dkr
-    Yx = np.hstack([G.C, np.zeros((2, n))]) + G.D @ Ux
-    Yr = G.D @ Ur
-    A = np.vstack(
-        [
-            np.hstack([G.A, np.zeros((m, n))]) + G.B @ Ux,
-            np.hstack([np.zeros((n, m)), K.A]) + Bky @ Yx,
-        ]
-    )
-    B = np.vstack([G.B @ Ur, Bkr + Bky @ Yr])
-    return StateSpace(A, B, np.vstack([Yx, Ux]), np.vstack([Yr, Ur]), G.dt)
 
 
 @dataclass(frozen=True)

@@ -1,183 +1,170 @@
-"""Evaluation of a controller artifact against the MOI inequalities.
+"""Evaluation of controller candidates against the MOI inequalities, in two stages.
 
-Metric names (all "smaller is better", each compared with ``value <= bound``)::
+Every metric is "smaller is better" and compared with ``value <= bound``.
 
-    gamma                                   H∞ norm of the design (if any)
-    linear.<axis>.<metric>                  discrete linear closed loop (design plant),
-                                            a 0.2 rad pitch / 0.4 rad yaw step, no saturation
-    nonlinear.<axis>.<metric>               worst step of the scenario on the nominal
-                                            nonlinear plant (engine.closedloop.simulate:
-                                            noisy, quantized sensors, ±2.5 V saturation)
-    perturbed.<axis>.<metric>               worst over K perturbed plants (±rel on every
-                                            physical parameter, seeded) and their steps
-                                            (engine.closedloop.simulate per plant, same
-                                            sensors; or simulate_batch, exact sensors)
-    <axis> in pitch, yaw; <metric> in rise_time_s, settling_time_s, overshoot_pct,
-    u_peak_v (control peak of the axis's input), coupling_peak_rad (deviation of the
-    other axis during this axis's steps), steady_state_error_rad.
-    u_noise_v (nonlinear groups only): the standard deviation of the axis's input over
-    the steady part of every step segment (from 5 s after the step to the next one),
-    the worst segment: control activity driven by sensor noise and quantization.
-    linear.loop.inv_disk_margin             1/α of the multi-loop input disk margin
-                                            (α >= 0.4 <=> inv <= 2.5)
+Stage 1, linear (cheap, per candidate, providers of :data:`LINEAR_METRICS`)::
 
-Steps are cut and measured by :func:`trms_hil.metrics.compute_metrics` (the same
-definitions as Table 5 of a run). A step that never settles gets the surrogate
-``segment length · (1 + |final error| / band)`` (longer than any real settling time, and
-graded so that the search has a slope); a diverged run evaluates to ``inf``.
+    gamma                               H∞ norm of the design (if any)
+    linear.<axis>.<figure>              the discrete linear closed loop (controller + its
+                                        design plant), a 0.2 rad pitch and a 0.4 rad yaw
+                                        step, no saturation (figures as below)
+    linear.loop.inv_disk_margin         1/α of the multi-loop input disk margin
+    linear.loop.closed_loop_radius      spectral radius of the discrete design loop
+
+Stage 2, nonlinear (the batched engine, :mod:`trms_hil.engine`; every candidate of a
+generation times every evaluation plant in one batch, on the executor's workers)::
+
+    nonlinear.<name>    the scenario on its own (nominal) plant
+    perturbed.<name>    worst over the evaluation plants: corners of the ±rel box (the slow
+                        and fast ones first) and seeded interior plants
+    corners.<name>      worst over the corners only
+
+where ``<name>`` is any figure of :data:`trms_hil.engine.evaluate.LOOP_METRICS`
+(``pitch.settling_time_s``, ``yaw.overshoot_pct``, ``pitch.u_noise_v``,
+``yaw.coupling_peak_rad``, ``pitch.u_cmd_peak_v`` ... with the unsettled-step surrogate),
+plus ``unstable_fraction`` (plants that diverged or limit-cycle, a fraction) in each group.
+The runs are the service's own closed loop (start-up, quantization, noise, saturation,
+failsafes): the engine equals the single-run harness.
+
+Screening: a candidate whose linear-stage worst ratio (over the inequalities stage 1
+decides) exceeds ``screen`` (default 1: it cannot pass) skips stage 2; its objective is
+that ratio, a lower bound of its true worst ratio.
+
+Plug-ins: ``LINEAR_METRICS.register(name, fn(artifact, settings) -> dict, names)`` adds linear
+metrics (margins, delay margin, noise-to-u ...), ``LOOP_METRICS.register`` (engine) adds
+per-loop figures (then ``nonlinear.*``/``perturbed.*``/``corners.*`` of them), and
+:data:`GROUPS` adds plant groups (e.g. corner stability); spec parsing knows every name
+they produce (:func:`known_metrics`).
 """
 
 from __future__ import annotations
 
-import itertools
+import dataclasses
 import math
-from dataclasses import dataclass
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
+from trms_hil.core.errors import ConfigError
+from trms_hil.engine.evaluate import AXES, LOOP_METRICS, LoopTrace, MetricRegistry, loop_task
+
 __all__ = [
     "AXES",
-    "METRICS",
+    "GROUPS",
+    "LINEAR_METRICS",
     "EvalSettings",
-    "evaluate_artifact",
+    "Evaluation",
+    "Evaluator",
+    "known_metrics",
     "linear_metrics",
-    "nonlinear_metrics",
-    "perturbed_metrics",
-    "perturbed_params",
 ]
 
-AXES = ("pitch", "yaw")
-METRICS = (
-    "u_noise_v",
-    "rise_time_s",
-    "settling_time_s",
-    "overshoot_pct",
-    "u_peak_v",
-    "coupling_peak_rad",
-    "steady_state_error_rad",
-)
 STEP_RAD = (0.2, 0.4)
 
 
+# ------------------------------------------------------------------ settings
 @dataclass(frozen=True)
 class EvalSettings:
-    """What to simulate.
+    """``[evaluation]`` of a spec.
 
     Parameters
     ----------
     scenario : str
-        Scenario name or path for the nonlinear checks.
+        Scenario name or path of the nonlinear stage.
     perturbed_plants : int
-        K, the number of perturbed plants (0: none).
+        Interior plants of the box.
+    corners : int
+        Corners of the box (the slow and fast ones first, then seeded distinct ones);
+        ``true``/``false`` in old specs mean 2/0.
     perturbation : float
-        Relative perturbation of every physical parameter (uniform ±).
+        Half-width of the box (uniform ± on every physical parameter).
     perturbation_seed : int
-        Seed of the perturbed parameter sets.
+        Seeds the plants (and, offset, their sensor noise).
     linear_duration_s : float
         Length of each linear step response.
     nonlinear : bool
-        Run the nominal nonlinear scenario.
+        Run the nonlinear stage when the inequalities need it.
     duration_s : float or None
-        Shorter nonlinear runs (None: the whole scenario).
-    perturbed_method : str
-        "simulate" (per plant, the scenario's sensors) or "batch" (exact sensors).
-    corners : bool
-        Make the first two perturbed plants the slow/fast corners (:func:`corner_params`).
-    search_perturbed_duration_s : float or None
-        During the search only, run the perturbed plants for this long (the first steps
-        of each axis); the final evaluation of the optimum always runs the whole scenario.
+        Length of the final evaluation (None: the whole scenario).
+    search_duration_s : float or None
+        Shorter nonlinear runs during the search (the optimum's final evaluation always
+        uses ``duration_s``); old name ``search_perturbed_duration_s``.
+    variant : int or None
+        Plant variant of the nonlinear stage (None: the scenario's).
+    screen : float
+        Linear-screening threshold (see the module docstring; inf: no screening).
     """
 
     scenario: str = "default"
     perturbed_plants: int = 4
+    corners: int = 0
     perturbation: float = 0.1
     perturbation_seed: int = 7
     linear_duration_s: float = 10.0
     nonlinear: bool = True
     duration_s: float | None = None
-    perturbed_method: str = "simulate"
-    corners: bool = False
-    search_perturbed_duration_s: float | None = None
-    perturbed_duration_s: float | None = None
+    search_duration_s: float | None = None
+    variant: int | None = None
+    screen: float = 1.0
 
     def __post_init__(self) -> None:
-        from trms_hil.core.errors import ConfigError
-
-        if self.perturbed_method not in ("simulate", "batch"):
-            raise ConfigError(
-                f"evaluation.perturbed_method: 'simulate' or 'batch' (got {self.perturbed_method!r})"
-            )
         if not (0 <= self.perturbation < 1):
             raise ConfigError(
                 f"evaluation.perturbation: must be in [0, 1) (got {self.perturbation!r})"
             )
-        if self.perturbed_plants < 0:
-            raise ConfigError("evaluation.perturbed_plants: must be >= 0")
+        if self.perturbed_plants < 0 or self.corners < 0:
+            raise ConfigError("evaluation.perturbed_plants and corners: must be >= 0")
+        if self.variant not in (None, 6, 7):
+            raise ConfigError(f"evaluation.variant: 6 or 7 (got {self.variant!r})")
+        if not self.screen > 0:
+            raise ConfigError(f"evaluation.screen: must be > 0 (got {self.screen!r})")
+
+    @staticmethod
+    def from_table(table: dict[str, Any]) -> EvalSettings:
+        """From ``[evaluation]``, accepting the keys of earlier specs."""
+        t = dict(table)
+        if isinstance(t.get("corners"), bool):
+            t["corners"] = 2 if t["corners"] else 0
+        for old in ("search_perturbed_duration_s", "perturbed_duration_s"):
+            if old in t:
+                t.setdefault("search_duration_s", t.pop(old))
+        method = t.pop("perturbed_method", None)
+        if method not in (None, "simulate", "batch", "engine"):
+            raise ConfigError(f"evaluation.perturbed_method: unknown {method!r} (the engine "
+                              "runs every nonlinear evaluation)")  # fmt: skip
+        if "screen" in t and t["screen"] == "off":
+            t["screen"] = math.inf
+        return EvalSettings(**t)
+
+    @property
+    def n_plants(self) -> int:
+        """Evaluation plants of the ``perturbed`` group."""
+        return self.perturbed_plants + self.corners
 
 
-def _metrics_dict(prefix: str, run: Any) -> dict[str, float]:
-    out: dict[str, float] = {}
-    for axis in AXES:
-        am = run.axis(axis)
-        w = am.worst()
-        for m in METRICS:
-            if m == "u_noise_v":  # set from the time series (nonlinear groups)
-                continue
-            v = w.get(m, math.nan)
-            out[f"{prefix}.{axis}.{m}"] = float(v)
-        # A step that never settles (or rises) is a violation, not a missing value. It
-        # gets a finite, graded surrogate so that the search still sees a slope: the
-        # segment length scaled by how far outside the band the step ends.
-        if am.n_unsettled or am.n_no_rise:
-            worst_s = 0.0
-            for st in am.steps:
-                size = abs(st.final_rad - st.initial_rad) or 1.0
-                seg = st.t_end_s - st.t_start_s
-                miss = abs(st.steady_state_error_rad) / (0.02 * size)
-                if not math.isfinite(st.settling_time_s):
-                    worst_s = max(worst_s, seg * (1.0 + (miss if math.isfinite(miss) else 100.0)))
-            if am.n_unsettled:
-                out[f"{prefix}.{axis}.settling_time_s"] = worst_s if worst_s > 0 else math.inf
-            if am.n_no_rise:
-                out[f"{prefix}.{axis}.rise_time_s"] = worst_s if worst_s > 0 else math.inf
-        out[f"{prefix}.{axis}.mean_settling_time_s"] = float(am.settling_time_s)
-        out[f"{prefix}.{axis}.mean_overshoot_pct"] = float(am.overshoot_pct)
-        out[f"{prefix}.{axis}.mean_rise_time_s"] = float(am.rise_time_s)
-    return {k: (math.inf if not math.isfinite(v) else v) for k, v in out.items()}
+# ------------------------------------------------------------------ stage 1: linear
+LINEAR_METRICS = MetricRegistry()
+
+_FIG = ("rise_time_s", "settling_time_s", "overshoot_pct", "mean_rise_time_s",
+        "mean_settling_time_s", "mean_overshoot_pct", "steady_state_error_rad",
+        "coupling_peak_rad", "u_peak_v", "u_cmd_peak_v", "n_steps", "n_unsettled")  # fmt: skip
 
 
-def u_noise(
-    t_s: np.ndarray, ref: np.ndarray, u: np.ndarray, settle_s: float = 5.0
-) -> tuple[float, float]:
-    """Worst steady-segment standard deviation of u1 and u2 (see the module docstring)."""
-    change = np.flatnonzero(np.any(np.abs(np.diff(ref, axis=0)) > 0, axis=1)) + 1
-    bounds = [0, *change.tolist(), len(t_s)]
-    worst = [0.0, 0.0]
-    for a, b in itertools.pairwise(bounds):
-        seg = (t_s[a:b] >= t_s[a] + settle_s) if b > a else np.zeros(0, dtype=bool)
-        if np.count_nonzero(seg) < 10:
-            continue
-        for i in (0, 1):
-            worst[i] = max(worst[i], float(np.std(u[a:b, i][seg])))
-    return worst[0], worst[1]
-
-
-def _with_noise(prefix: str, out: dict[str, float], t_s: Any, ref: Any, u: Any) -> dict[str, float]:
-    n1, n2 = u_noise(t_s, ref, u)
-    out[f"{prefix}.pitch.u_noise_v"] = n1
-    out[f"{prefix}.yaw.u_noise_v"] = n2
-    return out
+def _gamma(art: Any, settings: EvalSettings) -> dict[str, float]:
+    return {"gamma": math.inf if art.gamma is None else float(art.gamma)}
 
 
 def linear_metrics(artifact: Any, duration_s: float = 10.0) -> dict[str, float]:
-    """Step metrics of the discrete linear closed loop (controller + its design plant)."""
-    from trms_hil.engine.closedloop import linear_step_response
-    from trms_hil.metrics import compute_metrics
+    """Step figures of the discrete linear closed loop (controller + its design plant):
+    one run, a pitch step at sample 1 and a yaw step at sample n+1 (superposition)."""
+    from sim.scenario import Scenario, SensorSpec
+    from trms_hil.design.loops import linear_step_response
+    from trms_hil.engine.evaluate import _table5
 
     Ts = artifact.Ts
     n = round(duration_s / Ts)
-    # one run: pitch step at sample 1, yaw step at sample n+1 (superposition)
     N = 2 * n + 1
     t = np.arange(N) * Ts
     ref = np.zeros((N, 2))
@@ -192,148 +179,197 @@ def linear_metrics(artifact: Any, duration_s: float = 10.0) -> dict[str, float]:
     y[n + 1 :] += ry.y
     u[n + 1 :] += ry.u
     if not (np.all(np.isfinite(y)) and np.all(np.isfinite(u))):
-        return {f"linear.{a}.{m}": math.inf for a in AXES for m in METRICS}
-    run = compute_metrics(t, ref[:, 0], y[:, 0], ref[:, 1], y[:, 1], u[:, 0], u[:, 1])
-    out = _metrics_dict("linear", run)
-    from trms_hil.design.analysis import loop_margins
-
-    alpha = loop_margins(artifact)[-1].disk_alpha
-    out["linear.loop.inv_disk_margin"] = 1.0 / alpha if alpha > 0 else math.inf
-    return out
+        return {f"linear.{a}.{m}": math.inf for a in AXES for m in _FIG}
+    sc = Scenario(duration_s=(N - 1) * Ts, rate_hz=1.0 / Ts, sensors=SensorSpec(0.0))
+    tr = LoopTrace(t, ref, y, u, u, np.full(N, 2, dtype=np.int8), 0, sc)
+    return {f"linear.{k}": v for k, v in _table5(tr).items()}
 
 
-def _scenario(name: str) -> Any:
-    from sim.scenario import load_scenario
-
-    return load_scenario(name)
+def _linear_step(art: Any, settings: EvalSettings) -> dict[str, float]:
+    return linear_metrics(art, settings.linear_duration_s)
 
 
-def nonlinear_metrics(
-    artifact: Any, scenario: str = "default", params: Any = None, duration_s: float | None = None
-) -> dict[str, float]:
-    """Worst-step metrics of the scenario on the nonlinear plant (closedloop.simulate)."""
-    from sim.model import TRMSParams
-    from trms_hil.control.controller import Controller
-    from trms_hil.engine.closedloop import simulate
-    from trms_hil.metrics import compute_metrics
+def _margins(art: Any, settings: EvalSettings) -> dict[str, float]:
+    from trms_hil.design.loops import loop_margins
 
-    sc = _scenario(scenario)
-    ctl = Controller(artifact, TRMSParams(), saturation_v=sc.actuators.saturation_v)
-    res = simulate(ctl, sc, params, duration_s=duration_s)
-    if res.diverged:
-        return {f"nonlinear.{a}.{m}": math.inf for a in AXES for m in METRICS}
-    run = compute_metrics(
-        res.t_s, res.ref[:, 0], res.y[:, 0], res.ref[:, 1], res.y[:, 1], res.u[:, 0], res.u[:, 1]
-    )
-    return _with_noise("nonlinear", _metrics_dict("nonlinear", run), res.t_s, res.ref, res.u)
+    alpha = loop_margins(art)[-1].disk_alpha
+    return {"linear.loop.inv_disk_margin": 1.0 / alpha if alpha > 0 else math.inf}
 
 
-# Corner plants: every parameter at ±rel in the direction that makes the loop slower and
-# weaker ("slow": more inertia, damping, gravity and coupling, less thrust and motor
-# gain, slower motors) or faster and stronger ("fast": the opposite). Parameters not
-# listed keep their nominal value.
-_SLOW = {
-    "I1": +1, "I2": +1, "a1": -1, "b1": -1, "a2": -1, "b2": -1, "Mg": +1, "B1_theta": +1,
-    "B1_phi": +1, "kgy": +1, "k1": -1, "k2": -1, "T11": +1, "T21": +1, "kc": +1,
-}  # fmt: skip
+def _radius(art: Any, settings: EvalSettings) -> dict[str, float]:
+    from trms_hil.control.artifact import closed_loop_matrices
+
+    A = closed_loop_matrices(art)[0]
+    return {"linear.loop.closed_loop_radius": float(np.max(np.abs(np.linalg.eigvals(A))))}
 
 
-def corner_params(rel: float) -> list[Any]:
-    """The two corner plants (slow/weak, fast/strong) at ±rel."""
-    from sim.model import TRMSParams
-
-    base = TRMSParams()
-    out = []
-    for sign in (+1, -1):
-        out.append(
-            base.replace(**{k: getattr(base, k) * (1 + sign * d * rel) for k, d in _SLOW.items()})
-        )
-    return out
+LINEAR_METRICS.register("gamma", _gamma, ["gamma"])
+LINEAR_METRICS.register("linear_step", _linear_step,
+                        [f"linear.{a}.{m}" for a in AXES for m in _FIG])  # fmt: skip
+LINEAR_METRICS.register("margins", _margins, ["linear.loop.inv_disk_margin"])
+LINEAR_METRICS.register("closed_loop", _radius, ["linear.loop.closed_loop_radius"])
 
 
-def perturbed_params(k: int, rel: float, seed: int, corners: bool = False) -> list[Any]:
-    """K perturbed parameter sets (uniform ±rel on every physical parameter), seeded.
-
-    With ``corners``, the first two are the corner plants of :func:`corner_params`.
-    """
-    from sim.model import TRMSParams
-
-    rng = np.random.default_rng(seed)
-    base = TRMSParams()
-    head = corner_params(rel)[: min(k, 2)] if corners else []
-    return head + [base.perturbed(rng, rel) for _ in range(k - len(head))]
-
-
-def perturbed_metrics(
-    artifact: Any,
-    scenario: str = "default",
-    k: int = 4,
-    rel: float = 0.1,
-    seed: int = 7,
-    duration_s: float | None = None,
-    method: str = "simulate",
-    corners: bool = False,
-) -> dict[str, float]:
-    """Worst over K perturbed plants of the worst-step metrics.
-
-    ``method="simulate"``: :func:`trms_hil.engine.closedloop.simulate` per plant (the
-    scenario's sensors and noise; faster than the batch for K <= 8 here);
-    ``"batch"``: ``simulate_batch`` (exact sensors, one vectorized run).
-    """
-    from trms_hil.metrics import compute_metrics
-
-    sc = _scenario(scenario)
-    plist = perturbed_params(k, rel, seed, corners)
-    runs: list[tuple[Any, Any, Any, Any, bool]] = []
-    if method == "batch":
-        from trms_hil.engine.closedloop import simulate_batch
-
-        res = simulate_batch(artifact, sc, plist, duration_s=duration_s)
-        for i in range(k):
-            runs.append((res.t_s, res.ref, res.y_true[i], res.u[i], bool(res.diverged[i])))
-    else:
-        from sim.model import TRMSParams
-        from trms_hil.control.controller import Controller
-        from trms_hil.engine.closedloop import simulate
-
-        ctl = Controller(artifact, TRMSParams(), saturation_v=sc.actuators.saturation_v)
-        for p in plist:
-            r = simulate(ctl, sc, p, duration_s=duration_s)
-            runs.append((r.t_s, r.ref, r.y, r.u, r.diverged))
-    worst: dict[str, float] = {}
-    for t_s, ref, y, u, diverged in runs:
-        if diverged:
-            return {f"perturbed.{a}.{m}": math.inf for a in AXES for m in METRICS}
-        run = compute_metrics(t_s, ref[:, 0], y[:, 0], ref[:, 1], y[:, 1], u[:, 0], u[:, 1])
-        vals = _with_noise("perturbed", _metrics_dict("perturbed", run), t_s, ref, u)
-        for key, v in vals.items():
-            worst[key] = max(worst.get(key, -math.inf), v)
-    return worst
-
-
-def evaluate_artifact(
-    artifact: Any, settings: EvalSettings, gamma: float | None = None
-) -> dict[str, float]:
-    """All metric values of an artifact (see the module docstring for the names)."""
+# ------------------------------------------------------------------ stage 2: groups
+def _worst(values: list[dict[str, float]]) -> dict[str, float]:
     out: dict[str, float] = {}
-    if gamma is not None:
-        out["gamma"] = float(gamma)
-    elif artifact.gamma is not None:
-        out["gamma"] = float(artifact.gamma)
-    out.update(linear_metrics(artifact, settings.linear_duration_s))
-    if settings.nonlinear:
-        out.update(nonlinear_metrics(artifact, settings.scenario, None, settings.duration_s))
-    if settings.perturbed_plants > 0:
-        out.update(
-            perturbed_metrics(
-                artifact,
-                settings.scenario,
-                settings.perturbed_plants,
-                settings.perturbation,
-                settings.perturbation_seed,
-                settings.perturbed_duration_s or settings.duration_s,
-                settings.perturbed_method,
-                settings.corners,
-            )
-        )
+    if not values:
+        return out
+    for k in values[0]:
+        out[k] = max(v.get(k, math.inf) for v in values)
+    out["stable"] = min(v.get("stable", 0.0) for v in values)
+    out["unstable_fraction"] = float(np.mean([1.0 - v.get("stable", 0.0) for v in values]))
     return out
+
+
+@dataclass(frozen=True)
+class Group:
+    """A plant group of the nonlinear stage: which plants (``"nominal"``, ``"box"``,
+    ``"corners"``) and how their loop figures combine (default: the worst)."""
+
+    plants: str
+    aggregate: Callable[[list[dict[str, float]]], dict[str, float]] = _worst
+
+
+#: plant groups of the nonlinear stage (their names prefix the metrics)
+GROUPS: dict[str, Group] = {
+    "nonlinear": Group("nominal"),
+    "perturbed": Group("box"),
+    "corners": Group("corners"),
+}
+
+
+def known_metrics() -> set[str]:
+    """Every metric name a spec may bound."""
+    loop = set(LOOP_METRICS.names()) | {"unstable_fraction"}
+    return set(LINEAR_METRICS.names()) | {f"{g}.{n}" for g in GROUPS for n in loop}
+
+
+# ------------------------------------------------------------------ the evaluator
+@dataclass(frozen=True)
+class Evaluation:
+    """One candidate's values; ``stage`` is ``"linear"`` (screened out, or no nonlinear
+    metric needed) or ``"full"``."""
+
+    values: dict[str, float]
+    stage: str
+    linear_ratio: float = math.nan
+
+
+@dataclass
+class Evaluator:
+    """Evaluates batches of candidate artifacts for the metrics ``needed``.
+
+    Parameters
+    ----------
+    settings : EvalSettings
+    needed : iterable of str
+        The metric names the inequalities use.
+    bounds : dict
+        ``metric -> bound`` of the inequalities (for screening).
+    executor : trms_hil.engine.dist.Executor, optional
+        Where the nonlinear batches run (default: this process).
+    """
+
+    settings: EvalSettings
+    needed: Iterable[str]
+    bounds: dict[str, float] = field(default_factory=dict)
+    executor: Any = None
+    loops_run: int = 0
+
+    def __post_init__(self) -> None:
+        from sim.scenario import load_scenario
+        from trms_hil.engine.box import ParameterBox
+        from trms_hil.engine.dist import Executor
+
+        s = self.settings
+        self.needed = set(self.needed)
+        unknown = self.needed - known_metrics()
+        if unknown:
+            raise ConfigError(f"unknown metric {sorted(unknown)[0]!r}")
+        self.executor = self.executor or Executor()
+        sc = load_scenario(s.scenario)
+        if s.variant is not None:
+            sc = dataclasses.replace(sc, plant_variant=s.variant)
+        self.scenario = sc
+        self.groups = {n.split(".")[0] for n in self.needed} & set(GROUPS)
+        if not s.nonlinear:
+            self.groups = set()
+        box = ParameterBox(sc.plant.apply(_nominal()), s.perturbation)
+        corners = box.corners(s.corners, s.perturbation_seed)
+        interior = box.random(s.perturbed_plants, s.perturbation_seed + 1)
+        self.plants = [sc.plant_params()] + [p.params for p in corners + interior]
+        self.kinds = ["nominal"] + ["corner"] * len(corners) + ["random"] * len(interior)
+        self.seeds = [sc.seed] + [sc.seed + 1 + j for j in range(len(self.plants) - 1)]
+        need_plants = {GROUPS[g].plants for g in self.groups}
+        self._use = [
+            i for i, k in enumerate(self.kinds)
+            if (k == "nominal" and "nominal" in need_plants)
+            or (k != "nominal" and "box" in need_plants)
+            or (k == "corner" and "corners" in need_plants)
+        ]  # fmt: skip
+        self._linear_providers = [
+            name for name, (_, names) in LINEAR_METRICS.providers.items()
+            if self.needed & set(names)
+        ]  # fmt: skip
+
+    def linear(self, artifact: Any) -> dict[str, float]:
+        """Stage 1 values of one artifact."""
+        return LINEAR_METRICS.compute(artifact, self._linear_providers, self.settings)
+
+    def _ratio(self, values: dict[str, float]) -> float:
+        r = 0.0
+        for m, b in self.bounds.items():
+            if m in values:
+                v = values[m]
+                r = max(r, v / b if math.isfinite(v) else math.inf)
+        return r
+
+    def evaluate(self, artifacts: Sequence[Any], final: bool = False) -> list[Evaluation]:
+        """Both stages for a batch of artifacts (one nonlinear batch for all survivors)."""
+        lin = [self.linear(a) for a in artifacts]
+        ratios = [self._ratio(v) for v in lin]
+        if not self.groups or not self._use:
+            return [Evaluation(v, "linear", r) for v, r in zip(lin, ratios)]
+        go = [i for i, r in enumerate(ratios) if final or r <= self.settings.screen]
+        results = [Evaluation(v, "linear", r) for v, r in zip(lin, ratios)]
+        if not go:
+            return results
+        s = self.settings
+        duration = s.duration_s if final else (s.search_duration_s or s.duration_s)
+        loops = [(c, p) for c in go for p in self._use]
+        from trms_hil.engine.dist import chunks
+
+        parts = chunks(len(loops), self.executor.workers, min_size=32)
+        arts = [artifacts[c] for c in go]
+        cpos = {c: j for j, c in enumerate(go)}
+        payloads = [
+            (arts, self.scenario, [self.plants[loops[k][1]] for k in r],
+             [self.seeds[loops[k][1]] for k in r], [cpos[loops[k][0]] for k in r], list(r),
+             duration)
+            for r in parts
+        ]  # fmt: skip
+        vals: dict[int, dict[str, float]] = {}
+        for part in self.executor.map(loop_task, payloads):
+            for k, v in part:
+                vals[k] = v
+        self.loops_run += len(loops)
+        for c in go:
+            per = {p: vals[k] for k, (cc, p) in enumerate(loops) if cc == c}
+            v = dict(lin[c])
+            for g in self.groups:
+                kind = GROUPS[g].plants
+                sel = [per[p] for p in per
+                       if (kind == "nominal" and self.kinds[p] == "nominal")
+                       or (kind == "box" and self.kinds[p] != "nominal")
+                       or (kind == "corners" and self.kinds[p] == "corner")]  # fmt: skip
+                for name, x in GROUPS[g].aggregate(sel).items():
+                    v[f"{g}.{name}"] = x
+            results[c] = Evaluation(v, "full", ratios[c])
+        return results
+
+
+def _nominal() -> Any:
+    from sim.model import TRMSParams
+
+    return TRMSParams()

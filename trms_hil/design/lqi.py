@@ -19,20 +19,11 @@ from numpy.typing import NDArray
 
 from trms_hil.control.artifact import ControllerArtifact, DesignPlant
 from trms_hil.control.ndi import LinearModel
+from trms_hil.linsys import zoh
 
-__all__ = ["discretize_zoh", "lqi_artifact"]
+__all__ = ["lqi_artifact"]
 
 FloatArray = NDArray[np.float64]
-
-
-def discretize_zoh(A: FloatArray, B: FloatArray, Ts: float) -> tuple[FloatArray, FloatArray]:
-    """Zero-order-hold discretization ``(Ad, Bd)`` via the block matrix exponential."""
-    n, m = B.shape
-    M = np.zeros((n + m, n + m))
-    M[:n, :n] = A
-    M[:n, n:] = B
-    E = scipy.linalg.expm(M * Ts)
-    return E[:n, :n], E[:n, n:]
 
 
 def lqi_artifact(
@@ -76,7 +67,7 @@ def lqi_artifact(
     """
     A, B, C = model.A, model.B, model.C
     n = A.shape[0]
-    Ad, Bd = discretize_zoh(A, B, Ts)
+    Ad, Bd = zoh(A, B, Ts)
     # LQR on the augmented system [x; q]
     Aa = np.zeros((n + 2, n + 2))
     Aa[:n, :n] = Ad

@@ -38,7 +38,7 @@ from trms_hil.control.artifact import ControllerArtifact
 from trms_hil.core.errors import ConfigError
 from trms_hil.engine.box import BoxPlant, ParameterBox
 from trms_hil.engine.dist import Executor, chunks
-from trms_hil.engine.evaluate import AXES, evaluate_loops
+from trms_hil.engine.evaluate import AXES, loop_task
 
 __all__ = ["CampaignResult", "CampaignSpec", "run_campaign", "write_outputs"]
 
@@ -108,16 +108,6 @@ class CampaignResult:
     elapsed_s: float
 
 
-def _task(payload: tuple[Any, ...]) -> list[tuple[int, dict[str, float]]]:
-    """One batch on a worker: ``(controllers, scenario, params, seeds, cidx, ids)``."""
-    from threadpoolctl import threadpool_limits
-
-    controllers, scenario, params, seeds, cidx, ids = payload
-    with threadpool_limits(1):
-        recs = evaluate_loops(controllers, scenario, params, controller_index=cidx, seeds=seeds)
-    return [(ids[r.index], r.values) for r in recs]
-
-
 def score(values: dict[str, float], spec: CampaignSpec) -> float:
     """Largest normalized spec violation (inf when not stable)."""
     if values.get("stable", 0.0) != 1.0:
@@ -163,7 +153,7 @@ def run_campaign(
 
     if progress is not None:
         progress(0, len(loops))
-    results = ex.map(_task, payloads, _prog)
+    results = ex.map(loop_task, payloads, _prog)
     values: dict[int, dict[str, float]] = {}
     for part in results:
         for j, v in part:

@@ -55,6 +55,7 @@ __all__ = [
     "LoopTrace",
     "MetricRegistry",
     "evaluate_loops",
+    "loop_task",
     "u_noise",
 ]
 
@@ -78,7 +79,7 @@ class LoopTrace:
     scenario: Scenario
 
 
-Provider = Callable[[LoopTrace], dict[str, float]]
+Provider = Callable[..., dict[str, float]]
 
 
 @dataclass
@@ -95,13 +96,13 @@ class MetricRegistry:
         """Every value name some provider produces."""
         return tuple(n for _, ns in self.providers.values() for n in ns)
 
-    def compute(self, trace: LoopTrace, only: Iterable[str] | None = None) -> dict[str, float]:
-        """The values of every provider (or of the providers named in ``only``)."""
+    def compute(self, obj: Any, only: Iterable[str] | None = None, *args: Any) -> dict[str, float]:
+        """``fn(obj, *args)`` of every provider (or of the providers named in ``only``)."""
         sel = set(self.providers) if only is None else set(only)
         out: dict[str, float] = {}
         for name, (fn, _) in self.providers.items():
             if name in sel:
-                out.update(fn(trace))
+                out.update(fn(obj, *args))
         return out
 
 
@@ -227,6 +228,19 @@ LOOP_METRICS.register("table5", _table5, [f"{a}.{m}" for a in AXES for m in _T5]
 LOOP_METRICS.register("u_noise", _u_noise, [f"{a}.u_noise_v" for a in AXES])
 LOOP_METRICS.register("stability", _stability,
                       ["failsafe_reason", "diverged", "limit_cycle", "stable"])  # fmt: skip
+
+
+def loop_task(payload: tuple[Any, ...]) -> list[tuple[int, dict[str, float]]]:
+    """One batch of loops on a worker (or here): ``(controllers, scenario, params, seeds,
+    controller_index, ids[, duration_s])`` -> ``[(id, figures), ...]``."""
+    from threadpoolctl import threadpool_limits
+
+    controllers, scenario, params, seeds, cidx, ids = payload[:6]
+    duration = payload[6] if len(payload) > 6 else None
+    with threadpool_limits(1):
+        recs = evaluate_loops(controllers, scenario, params, controller_index=cidx, seeds=seeds,
+                              duration_s=duration)  # fmt: skip
+    return [(ids[r.index], r.values) for r in recs]
 
 
 @dataclass(frozen=True)

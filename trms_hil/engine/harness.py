@@ -99,6 +99,11 @@ class HarnessRun:
     rig_stats: dict[str, int]
 
     @property
+    def saturated(self) -> NDArray[np.bool_]:
+        """(N, 2): the command was clipped (sent voltage differs from the command)."""
+        return self.u_cmd != self.u
+
+    @property
     def k_running(self) -> int:
         """Index of the first RUNNING cycle (-1 if the loop never ran the controller)."""
         idx = np.flatnonzero(self.state == int(State.RUNNING))

@@ -184,3 +184,43 @@ def test_report_from_controller_results_without_plots(tmp_path: Path):
     assert data["controllers"]["moi"]["pitch"]["n_steps"] == 2
     with pytest.raises(ValueError):
         write_report({}, tmp_path)
+
+
+def test_figures_have_a_zoom_per_step_the_band_and_the_rails(tmp_path: Path):
+    """The figure objects: whole run + one zoom panel per step, the ±2 % band (a filled
+    band around the reference), each settled step's instant, the ±2.5 V lines."""
+    from matplotlib.collections import PolyCollection
+
+    from trms_hil.telemetry.report import U_ZOOM_S, build_figures
+
+    res = [ControllerResult.from_columns(n, scenario_run(zeta=z, wn=2.0))
+           for n, z in (("pid", 0.3), ("moi", 0.9))]  # fmt: skip
+    figs = build_figures(res, saturation_v=2.5)
+    pitch = figs["fig16_pitch.png"]
+    top, *zooms = pitch.axes
+    assert len(zooms) == 4  # pitch steps at 2, 22, 42, 62 s
+    assert top.get_xlim() == pytest.approx((0.0, 79.99))
+    # zoom windows: 0.5 s before the step to 80 % of its 10 s window
+    assert [z.get_xlim() for z in zooms] == [pytest.approx((t - 0.5, t + 0.8 * 9.99))
+                                             for t in (2.0, 22.0, 42.0, 62.0)]  # fmt: skip
+    for ax in pitch.axes:
+        bands = [c for c in ax.collections if isinstance(c, PolyCollection)]
+        assert bands and bands[0].get_label() == "±2 % settling band"
+    # the band is 2 % of the 0.2 rad step around the reference: 0.196 .. 0.204 at 5 s
+    verts = bands[0].get_paths()[0].vertices
+    near = verts[np.abs(verts[:, 0] - 5.0) < 0.006][:, 1]
+    assert near.min() == pytest.approx(0.196, abs=1e-9) and near.max() == pytest.approx(0.204)
+    settle = res[1].metrics.pitch.steps[0].settling_time_s
+    xs = [ln.get_xdata()[0] for ln in zooms[0].lines if ln.get_linestyle() == ":"]
+    assert pytest.approx(2.0 + settle) in xs
+    u = figs["fig21_control_inputs.png"]
+    assert len(u.axes) == 2 * (1 + 4)
+    for ax in u.axes:
+        levels = sorted(ln.get_ydata()[0] for ln in ax.lines if ln.get_linestyle() == "--")
+        assert levels == [-2.5, 2.5]
+        assert ax.get_ylim() == pytest.approx((-3.25, 3.25))
+    assert u.axes[1].get_xlim() == pytest.approx((1.5, 2.0 + U_ZOOM_S))
+    yaw_zooms = u.axes[6:]
+    assert [z.get_title() for z in yaw_zooms][0] == "yaw step at 12 s"
+    both = figs["fig20_pitch_yaw.png"]
+    assert len(both.axes) == 2 * (1 + 4)

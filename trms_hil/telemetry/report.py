@@ -50,6 +50,7 @@ __all__ = [
     "PAPER_TABLE5",
     "ControllerResult",
     "ReportFiles",
+    "build_figures",
     "paper_key",
     "report_json",
     "report_markdown",
@@ -251,10 +252,10 @@ def report_markdown(
     rows4 = [
         ["Settling time θ [s]"]
         + [settling(n, "pitch") for n in names]
-        + [_cell(v["settling_pitch_s"]) for v in t4p.values()],
+        + [f"{v['settling_pitch_s']:g}" for v in t4p.values()],
         ["Settling time φ [s]"]
         + [settling(n, "yaw") for n in names]
-        + [_cell(v["settling_yaw_s"]) for v in t4p.values()],
+        + [f"{v['settling_yaw_s']:g}" for v in t4p.values()],
         ["Overshoot θ [%]"]
         + [_cell(ours[n]["overshoot_pitch_pct"]) for n in names]
         + [str(v["overshoot"]) for v in t4p.values()],
@@ -316,44 +317,137 @@ def report_markdown(
     return "\n".join(parts) + "\n"
 
 
+#: colours per controller, the same in every figure (matplotlib's tab10 order)
+_COLORS = ("#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2")
+_BAND_COLOR = "#2ca02c"
+
+
+@dataclass(frozen=True)
+class _Step:
+    t0: float
+    t1: float
+    r0: float
+    r1: float
+
+
+def _steps_of(r: ControllerResult, axis: str) -> list[_Step]:
+    """Every step of ``axis`` (measured or excluded), in time order."""
+    a = r.metrics.axis(axis)
+    found = [_Step(s.t_start_s, s.t_end_s, s.initial_rad, s.final_rad) for s in a.steps]
+    found += [_Step(e.t_start_s, e.t_end_s, e.initial_rad, e.final_rad) for e in a.excluded]
+    return sorted(found, key=lambda s: s.t0)
+
+
+def _band_around_reference(t: np.ndarray, ref: np.ndarray, min_step: float) -> np.ndarray:
+    """Half-width of the settling band per sample: 2 % of the last reference step."""
+    d = np.diff(ref, prepend=ref[:1])
+    with np.errstate(invalid="ignore"):
+        k = np.flatnonzero(np.abs(d) > min_step)
+    size = np.full(len(ref), np.nan)
+    for i, j in enumerate(k):
+        end = k[i + 1] if i + 1 < len(k) else len(ref)
+        size[j:end] = abs(d[j])
+    return 0.02 * size
+
+
+def _zoom_span(s: _Step, max_s: float = math.inf) -> tuple[float, float]:
+    """The zoom window of a step: 0.5 s before it to 80 % of its window (at most max_s)."""
+    return s.t0 - 0.5, s.t0 + min(0.8 * (s.t1 - s.t0), max_s)
+
+
+#: zoom length of the control-input panels [s] (the transients of u are short)
+U_ZOOM_S = 4.0
+
+
 def _plots(res: list[ControllerResult], out: Path, saturation_v: float) -> list[Path]:
     from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
 
     written: list[Path] = []
-
-    def save(fig: Figure, name: str) -> None:
+    for name, fig in build_figures(res, saturation_v).items():
         FigureCanvasAgg(fig)
         path = out / name
-        fig.savefig(path, dpi=110)
+        fig.savefig(path, dpi=100)
         written.append(path)
+    return written
+
+
+def build_figures(res: Sequence[ControllerResult], saturation_v: float = 2.5) -> dict[str, Any]:
+    """The comparison figures (matplotlib ``Figure`` objects by file name).
+
+    Each angle and input figure shows the whole run and, below it, a zoom panel per step
+    of that axis (0.5 s before the step to 80 % of its window; 4 s for the inputs), the
+    zoomed windows shaded on the whole-run panel. Where an angle is drawn: the reference
+    and the ±2 % settling band around it (shaded), and in the zooms each controller's
+    settling instant (dotted, its colour). Where a voltage is drawn: the ±saturation
+    lines, inside the axes (±1.3 × saturation). One colour per controller in every figure.
+    """
+    from matplotlib.figure import Figure
+
+    res = list(res)
+    figures: dict[str, Any] = {}
+    min_step = res[0].metrics.params.min_step
+    color = {r.name: _COLORS[i % len(_COLORS)] for i, r in enumerate(res)}
+
+    def save(fig: Figure, name: str) -> None:
+        figures[name] = fig
 
     def t_of(r: ControllerResult) -> np.ndarray:
         t = r.signal("t_s", "t")
         assert t is not None
         return t
 
+    def angle_panels(fig: Any, gs: Any, row: int, axis: str, label: str,
+                     who: list[ControllerResult], legend: bool) -> None:  # fmt: skip
+        steps = _steps_of(who[0], axis)
+        top = fig.add_subplot(gs[row, :])
+        zooms = [fig.add_subplot(gs[row + 1, i]) for i in range(len(steps))]
+        t0 = t_of(who[0])
+        ref = who[0].signal(f"ref_{axis}_rad", f"ref_{axis}")
+        for ax in [top, *zooms]:
+            if ref is not None:
+                band = _band_around_reference(t0, ref, min_step)
+                ax.fill_between(t0, ref - band, ref + band, color=_BAND_COLOR, alpha=0.25,
+                                lw=0, label="±2 % settling band")  # fmt: skip
+                ax.plot(t0, ref, color="k", ls="--", lw=1.0, label="reference")
+            for r in who:
+                y = r.signal(f"{axis}_rad", axis)
+                if y is not None:
+                    ax.plot(t_of(r), y, color=color[r.name], lw=1.2, label=r.name)
+            ax.grid(True, alpha=0.3)
+        top.set_ylabel(label)
+        top.set_xlim(float(t0[0]), float(t0[-1]))
+        for s, ax in zip(steps, zooms, strict=True):
+            lo, hi = _zoom_span(s)
+            ax.set_xlim(lo, hi)
+            pad = 0.15 * abs(s.r1 - s.r0)
+            ax.set_ylim(min(s.r0, s.r1) - pad, max(s.r0, s.r1) + pad)
+            ax.set_title(f"step at {s.t0:g} s: {s.r0:g} → {s.r1:g} rad", fontsize=9)
+            ax.set_xlabel("time [s]", fontsize=8)
+            ax.tick_params(labelsize=8)
+            for r in who:
+                st = next((m for m in r.metrics.axis(axis).steps
+                           if abs(m.t_start_s - s.t0) < 1e-9), None)  # fmt: skip
+                if st is not None and st.settled:
+                    ax.axvline(s.t0 + st.settling_time_s, color=color[r.name], ls=":", lw=1.0)
+            top.axvspan(lo, hi, color="0.85", alpha=0.35, lw=0)
+        if zooms:
+            zooms[0].set_ylabel(f"{label} (zoom)", fontsize=8)
+        if legend:
+            top.legend(loc="upper left", bbox_to_anchor=(1.0, 1.0), fontsize=8)
+
     for axis, fname, label in (
         ("pitch", "fig16_pitch.png", "pitch θ [rad]"),
         ("yaw", "fig17_yaw.png", "yaw φ [rad]"),
     ):
-        fig = Figure(figsize=(9, 4), layout="constrained")
-        ax = fig.add_subplot()
-        ref = res[0].signal(f"ref_{axis}_rad", f"ref_{axis}")
-        if ref is not None:
-            ax.plot(t_of(res[0]), ref, "k--", lw=1.2, label="reference")
-        for r in res:
-            y = r.signal(f"{axis}_rad", axis)
-            if y is not None:
-                ax.plot(t_of(r), y, lw=1.2, label=r.name)
-        ax.set_xlabel("time [s]")
-        ax.set_ylabel(label)
-        ax.set_title(f"Comparison of controllers: {axis} angle")
-        ax.grid(True, alpha=0.3)
-        ax.legend(loc="best", fontsize=8)
+        n = max(1, len(_steps_of(res[0], axis)))
+        fig = Figure(figsize=(13, 7), layout="constrained")
+        gs = fig.add_gridspec(2, n, height_ratios=[1.2, 1])
+        angle_panels(fig, gs, 0, axis, label, res, legend=True)
+        fig.suptitle(f"Comparison of controllers: {axis} angle (shaded: zoomed windows; "
+                     "dotted: settling instants)")  # fmt: skip
         save(fig, fname)
 
-    fig = Figure(figsize=(9, 6), layout="constrained")
+    fig = Figure(figsize=(13, 6), layout="constrained")
     axes = fig.subplots(2, 1, sharex=True)
     for ax, rotor_col, label in (
         (axes[0], "main_rotor_rad_s", "main rotor [rad/s]"),
@@ -362,50 +456,57 @@ def _plots(res: list[ControllerResult], out: Path, saturation_v: float) -> list[
         for r in res:
             w = r.signal(rotor_col)
             if w is not None:
-                ax.plot(t_of(r), w, lw=1.0, label=r.name)
+                ax.plot(t_of(r), w, color=color[r.name], lw=1.0, label=r.name)
         ax.set_ylabel(label)
         ax.grid(True, alpha=0.3)
-        ax.legend(loc="best", fontsize=8)
+    axes[0].legend(loc="upper left", bbox_to_anchor=(1.0, 1.0), fontsize=8)
     axes[1].set_xlabel("time [s]")
     axes[0].set_title("Rotor speeds")
     save(fig, "fig19_rotor_speeds.png")
 
     main = next((r for r in res if paper_key(r.name) == "moi"), res[0])
-    fig = Figure(figsize=(9, 6), layout="constrained")
-    axes = fig.subplots(2, 1, sharex=True)
-    for ax, axis in zip(axes, ("pitch", "yaw"), strict=True):
-        ref = main.signal(f"ref_{axis}_rad", f"ref_{axis}")
-        y = main.signal(f"{axis}_rad", axis)
-        if ref is not None:
-            ax.plot(t_of(main), ref, "k--", lw=1.2, label="reference")
-        if y is not None:
-            ax.plot(t_of(main), y, lw=1.2, label=f"{axis} ({main.name})")
-        ax.set_ylabel(f"{axis} [rad]")
-        ax.grid(True, alpha=0.3)
-        ax.legend(loc="best", fontsize=8)
-    axes[1].set_xlabel("time [s]")
-    axes[0].set_title(f"Pitch and yaw response: {main.name}")
+    n = max(1, len(_steps_of(main, "pitch")), len(_steps_of(main, "yaw")))
+    fig = Figure(figsize=(13, 11), layout="constrained")
+    gs = fig.add_gridspec(4, n, height_ratios=[1.2, 1, 1.2, 1])
+    angle_panels(fig, gs, 0, "pitch", "pitch θ [rad]", [main], legend=True)
+    angle_panels(fig, gs, 2, "yaw", "yaw φ [rad]", [main], legend=True)
+    fig.suptitle(f"Pitch and yaw response: {main.name} (dotted: settling instants)")
     save(fig, "fig20_pitch_yaw.png")
 
-    fig = Figure(figsize=(9, 6), layout="constrained")
-    axes = fig.subplots(2, 1, sharex=True)
-    for ax, names, label in (
-        (axes[0], ("u1_v", "u1"), "u1 [V]"),
-        (axes[1], ("u2_v", "u2"), "u2 [V]"),
+    sat = float(saturation_v)
+    fig = Figure(figsize=(13, 11), layout="constrained")
+    gs = fig.add_gridspec(4, n, height_ratios=[1.2, 1, 1.2, 1])
+    for row, (names, axis, label) in enumerate(
+        ((("u1_v", "u1"), "pitch", "u1 [V]"), (("u2_v", "u2"), "yaw", "u2 [V]"))
     ):
-        for r in res:
-            u = r.signal(*names)
-            if u is not None:
-                ax.plot(t_of(r), u, lw=1.0, label=r.name)
-        for s in (saturation_v, -saturation_v):
-            ax.axhline(s, color="r", ls=":", lw=1.0)
-        ax.set_ylabel(label)
-        ax.grid(True, alpha=0.3)
-        ax.legend(loc="best", fontsize=8)
-    axes[1].set_xlabel("time [s]")
-    axes[0].set_title(f"Control inputs (±{saturation_v:g} V saturation)")
+        steps = _steps_of(res[0], axis)
+        top = fig.add_subplot(gs[2 * row, :])
+        zooms = [fig.add_subplot(gs[2 * row + 1, i]) for i in range(len(steps))]
+        for ax in [top, *zooms]:
+            for r in res:
+                u = r.signal(*names)
+                if u is not None:
+                    ax.plot(t_of(r), u, color=color[r.name], lw=0.9, alpha=0.9, label=r.name)
+            for v in (sat, -sat):
+                ax.axhline(v, color="r", ls="--", lw=1.0,
+                           label=f"±{sat:g} V saturation" if v > 0 else None)  # fmt: skip
+            ax.set_ylim(-1.3 * sat, 1.3 * sat)
+            ax.grid(True, alpha=0.3)
+        top.set_ylabel(label)
+        top.set_xlim(float(t_of(res[0])[0]), float(t_of(res[0])[-1]))
+        top.legend(loc="upper left", bbox_to_anchor=(1.0, 1.0), fontsize=8)
+        for s, ax in zip(steps, zooms, strict=True):
+            lo, hi = _zoom_span(s, U_ZOOM_S)
+            ax.set_xlim(lo, hi)
+            ax.set_title(f"{axis} step at {s.t0:g} s", fontsize=9)
+            ax.set_xlabel("time [s]", fontsize=8)
+            ax.tick_params(labelsize=8)
+            top.axvspan(lo, hi, color="0.85", alpha=0.35, lw=0)
+        if zooms:
+            zooms[0].set_ylabel(f"{label} (zoom)", fontsize=8)
+    fig.suptitle(f"Control inputs after saturation (±{sat:g} V lines; shaded: zoomed windows)")
     save(fig, "fig21_control_inputs.png")
-    return written
+    return figures
 
 
 def write_report(

@@ -221,6 +221,6 @@ def test_figures_have_a_zoom_per_step_the_band_and_the_rails(tmp_path: Path):
         assert ax.get_ylim() == pytest.approx((-3.25, 3.25))
     assert u.axes[1].get_xlim() == pytest.approx((1.5, 2.0 + U_ZOOM_S))
     yaw_zooms = u.axes[6:]
-    assert [z.get_title() for z in yaw_zooms][0] == "yaw step at 12 s"
+    assert [z.get_title() for z in yaw_zooms][:1] == ["yaw step at 12 s"]
     both = figs["fig20_pitch_yaw.png"]
     assert len(both.axes) == 2 * (1 + 4)

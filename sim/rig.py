@@ -748,6 +748,8 @@ class RigRunner:
                 return self._finish("idle", core.t_s)
             if wall - last_sent > cfg.resend_s or self._relocked:
                 self._relocked = False
+                if self.link.peer is None:  # no host yet: announce ourselves with it
+                    self.link.send(core.heartbeat())
                 self.link.send(frame)
                 core.stats.resent_frames += 1
                 last_sent = wall

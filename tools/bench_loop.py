@@ -32,12 +32,14 @@ CLI = [sys.executable, "-m", "trms_hil"]
 
 
 def _artifact(dirpath: Path, Ts: float) -> Path:
+    from sim.model import TRMSParams
     from trms_hil.control.artifact import save_artifact
     from trms_hil.control.ndi import ndi_design_model
     from trms_hil.design.lqi import lqi_artifact
 
     path = dirpath / f"servo_{Ts}.json"
-    save_artifact(lqi_artifact(ndi_design_model(), Ts), path)
+    art = lqi_artifact(ndi_design_model(), Ts).replace(plant_hash=TRMSParams().hash())
+    save_artifact(art, path)
     return path
 
 

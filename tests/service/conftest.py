@@ -6,6 +6,7 @@ from pathlib import Path
 
 import pytest
 
+from sim.model import TRMSParams
 from trms_hil.control.artifact import save_artifact
 from trms_hil.control.ndi import ndi_design_model
 from trms_hil.design.lqi import lqi_artifact
@@ -17,7 +18,9 @@ def servo_artifact(tmp_path_factory) -> Path:
     trms_hil.design.lqi on the NDI design model, discretized at 10 ms): the loop tests
     check the service's behaviour, not the MOI design."""
     path = tmp_path_factory.mktemp("ctrl") / "servo.json"
-    save_artifact(lqi_artifact(ndi_design_model(), 0.01), path)
+    # designed for the nominal parameters: the service checks the artifact's plant_hash
+    art = lqi_artifact(ndi_design_model(), 0.01).replace(plant_hash=TRMSParams().hash())
+    save_artifact(art, path)
     return path
 
 

@@ -325,3 +325,25 @@ def test_serve_without_a_rig_exits_3_with_one_line(tmp_path, servo_artifact):
     assert len(lines) == 1 and "no sensor frame from the rig" in lines[0]
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
     assert summary["exit_reason"].startswith("link error")
+
+
+def test_lockstep_with_30_percent_loss_keeps_time_monotone(tmp_path, servo_artifact):
+    """Finding: lockstep with 30 % loss wrote backwards t_s and crashed the demo. The rig
+    drops 30 % of its frames (seeded); every cycle runs on a new sample, once."""
+    rig_cfg = tmp_path / "rig.toml"
+    rig_cfg.write_text("[rig]\nresend_s = 0.005\n[faults]\ndrop_probability = 0.3\nseed = 3\n")
+    sc = tmp_path / "sc.toml"
+    sc.write_text("[scenario]\nname='loss'\nduration_s=2.0\nrate_hz=100.0\n"
+                  "[reference.pitch]\ntimes_s=[0.5]\nvalues_rad=[0.1]\n")  # fmt: skip
+    out = tmp_path / "run"
+    proc = subprocess.run(
+        [*CLI, "demo", "--controller", str(servo_artifact), "--scenario", str(sc),
+         "--rig-config", str(rig_cfg), "--no-rerun", "--out", str(out), "--json"],
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    run = read_run(out)
+    assert run.n_rows == 201 and np.all(np.diff(run["t_s"]) > 0)
+    assert np.all(np.diff(run["sensor_seq"]) == 1)  # one cycle per sample, none repeated
+    res = json.loads(proc.stdout)
+    assert res["counters"]["rig"]["stats"]["resent_frames"] > 20

@@ -76,7 +76,7 @@ def test_runs_the_scenario_and_tracks(servo_artifact):
         step(loop, link, k * 0.01)
     assert loop.state == State.RUNNING
     row = rec.rows[-1]
-    assert row[1] == 0.2 and abs(row[3] - 0.2) < 0.02  # ref_pitch, pitch
+    assert row.ref_pitch_rad == 0.2 and abs(row.pitch_rad - 0.2) < 0.02
     assert link.seq_counters.duplicates + link.seq_counters.stale == 0
 
 
@@ -85,8 +85,8 @@ def test_bumpless_start_at_rest(servo_artifact):
     loop.request_arm()
     for k in range(14):
         step(loop, link, k * 0.01)
-    first_running = next(r for r in rec.rows if r[18] == State.RUNNING)
-    assert abs(first_running[11]) < 0.05 and abs(first_running[12]) < 0.05  # u1, u2 near 0
+    first_running = next(r for r in rec.rows if r.state == State.RUNNING)
+    assert abs(first_running.u1_v) < 0.05 and abs(first_running.u2_v) < 0.05  # near 0
 
 
 def run_until_running(loop, link, t=0.0):
@@ -195,7 +195,7 @@ def test_controller_never_sees_more_than_the_saturation(servo_artifact):
     loop.request_arm()
     for k in range(400):
         step(loop, link, k * 0.01)
-    assert max(max(abs(r[11]), abs(r[12])) for r in rec.rows) <= 2.5
+    assert max(max(abs(r.u1_v), abs(r.u2_v)) for r in rec.rows) <= 2.5
 
 
 def test_link_error_trips_failsafe(servo_artifact):
@@ -236,3 +236,63 @@ def test_config_for_scenario_keeps_the_rest_of_the_configuration():
     assert out.safety.sensor_timeout_periods == 7
     assert out.telemetry.rerun is False
     assert out.saturation_v == sc.actuators.saturation_v
+
+
+def test_rows_are_typed_records_of_the_schema(servo_artifact):
+    """Telemetry rows are the generated LoopRow (by keyword, in column order), and the
+    committed module is the generator's output for the current schema."""
+    import subprocess
+    import sys
+
+    from trms_hil.telemetry.rows import LoopRow
+    from trms_hil.telemetry.schema import LOOP_SCHEMA
+
+    loop, link, rec = make_loop(servo_artifact)
+    step(loop, link, 0.0)
+    row = rec.rows[-1]
+    assert type(row) is LoopRow and row._fields == LOOP_SCHEMA.names
+    assert row.t_s == 0.0 and row.state == State.DISARMED and row.sensor_seq == 0
+    cols = LOOP_SCHEMA.rows_to_columns(rec.rows)
+    assert cols["pitch_rad"][0] == row.pitch_rad
+    check = subprocess.run([sys.executable, "tools/gen_telemetry_rows.py", "--check"],
+                           capture_output=True, text=True)  # fmt: skip
+    assert check.returncode == 0, check.stderr
+
+
+def test_tunables_apply_at_the_start_of_a_cycle(servo_artifact):
+    from trms_hil.runtime.state import Tunables
+
+    loop, link, rec = make_loop(servo_artifact)
+    loop.request_arm()
+    t = 0.0
+    while loop.state != State.RUNNING:
+        step(loop, link, t)
+        t += 0.01
+    for _ in range(200):  # past the pitch step at 2 s
+        step(loop, link, t)
+        t += 0.01
+    assert rec.rows[-1].ref_pitch_rad == 0.2
+    change = loop.propose(Tunables(ref_pitch_gain=0.5, sensor_timeout_periods=2))
+    assert change.accepted
+    assert loop.tunables.ref_pitch_gain == 1.0  # not before the next cycle
+    step(loop, link, t)
+    assert rec.rows[-1].ref_pitch_rad == 0.1 and loop.tunables.sensor_timeout_periods == 2
+    assert loop.config.limits.sensor_timeout_periods == 3  # the configuration is frozen
+    # looser while armed: refused, nothing changes
+    refused = loop.propose(Tunables(ref_pitch_gain=0.5, sensor_timeout_periods=3))
+    assert not refused.accepted and loop.next_tunables.sensor_timeout_periods == 2
+
+
+def test_the_service_refuses_an_artifact_for_other_plant_parameters(servo_artifact, tmp_path):
+    import json
+
+    from trms_hil.core.errors import ArtifactError
+
+    data = json.loads(servo_artifact.read_text())
+    for value, match in (("0" * 64, "is not the runtime's plant parameters"),
+                         ("", "plant_hash' is empty")):  # fmt: skip
+        data["plant_hash"] = value
+        path = tmp_path / "other.json"
+        path.write_text(json.dumps(data))
+        with pytest.raises(ArtifactError, match=match):
+            build_controller(path, ServiceConfig())

@@ -61,6 +61,7 @@ __all__ = [
     "DesignPlant",
     "artifact_from_dict",
     "artifact_to_dict",
+    "check_plant_hash",
     "closed_loop_matrices",
     "load_artifact",
     "save_artifact",
@@ -440,6 +441,30 @@ def validate_artifact(
         raise ArtifactError(
             f"{where}: controller does not stabilize its design plant (closed-loop spectral "
             f"radius {rho_cl:.6g}); check the signs of B and D"
+        )
+
+
+def check_plant_hash(art: ControllerArtifact, plant_hash: str, where: str = "artifact") -> None:
+    """Refuse an artifact designed for other plant parameters than the runtime's.
+
+    The runtime controller inverts the plant (NDI) and takes its trim with its own
+    parameters; ``plant_hash`` is theirs (``TRMSParams.hash()``). The artifact must carry
+    the same hash: a missing one cannot be checked and is refused as well.
+
+    Raises
+    ------
+    ArtifactError
+        One line naming both hashes.
+    """
+    if not art.plant_hash:
+        raise ArtifactError(
+            f"{where}: field 'plant_hash' is empty: cannot check that the controller was "
+            f"designed for the runtime's plant parameters (sha256 {plant_hash[:12]}...)"
+        )
+    if art.plant_hash != plant_hash:
+        raise ArtifactError(
+            f"{where}: field 'plant_hash' {art.plant_hash[:12]}... is not the runtime's "
+            f"plant parameters {plant_hash[:12]}... (the NDI would invert another plant)"
         )
 
 

@@ -33,8 +33,11 @@ from trms_hil.runtime.state import (
     TunableChange,
     Tunables,
 )
+from trms_hil.telemetry.rows import LoopRow
 
 NAN = math.nan
+#: the measurement columns of a cycle without any sensor frame yet
+_NO_MEASUREMENT = SensorFrame(0, 0, NAN, NAN, NAN, NAN, NAN, NAN, 0)
 # plain ints for the per-cycle flag tests (IntFlag arithmetic costs ~1 µs per operation)
 _FAULT = int(StatusFlags.FAULT)
 _MOTOR_CUT = int(StatusFlags.MOTOR_CUT_TIMEOUT)
@@ -52,7 +55,7 @@ class ControllerLike(Protocol):
 
 
 class RecorderLike(Protocol):
-    def record(self, row: tuple[Any, ...]) -> bool: ...
+    def record(self, row: LoopRow) -> bool: ...
 
     def record_event(self, t_s: float, kind: str, text: str = "") -> bool: ...
 
@@ -387,16 +390,21 @@ class ServiceLoop:
         if self.recorder is not None:
             m = meas
             lc = self.link.counters
-            self.recorder.record((
-                t_rel, ref[0], ref[1],
-                NAN if m is None else m.pitch_rad, NAN if m is None else m.yaw_rad,
-                NAN if m is None else m.pitch_rate_rad_s, NAN if m is None else m.yaw_rate_rad_s,
-                NAN if m is None else m.main_rotor_rad_s, NAN if m is None else m.tail_rotor_rad_s,
-                float(u_cmd[0]), float(u_cmd[1]), float(u[0]), float(u[1]),
-                float(v[0]), float(v[1]),
-                period_meas, compute_s, latency_s, int(sm.state), echo,
-                lc.rx_frames, self.link.bad_frames(), sc.duplicates + sc.stale + sc.seq_jumps,
-                lc.tx_frames, self._overruns(), int(sm.reason),
+            if m is None:
+                m = _NO_MEASUREMENT
+            self.recorder.record(LoopRow(
+                t_s=t_rel, ref_pitch_rad=ref[0], ref_yaw_rad=ref[1],
+                pitch_rad=m.pitch_rad, yaw_rad=m.yaw_rad,
+                pitch_rate_rad_s=m.pitch_rate_rad_s, yaw_rate_rad_s=m.yaw_rate_rad_s,
+                main_rotor_rad_s=m.main_rotor_rad_s, tail_rotor_rad_s=m.tail_rotor_rad_s,
+                u1_cmd_v=float(u_cmd[0]), u2_cmd_v=float(u_cmd[1]),
+                u1_v=float(u[0]), u2_v=float(u[1]), ndi_v1=float(v[0]), ndi_v2=float(v[1]),
+                period_s=period_meas, compute_s=compute_s, latency_s=latency_s,
+                state=int(sm.state), sensor_seq=echo,
+                rx_frames=lc.rx_frames, rx_bad=self.link.bad_frames(),
+                rx_dropped_stale=sc.duplicates + sc.stale + sc.seq_jumps,
+                tx_frames=lc.tx_frames, overruns=self._overruns(),
+                failsafe_reason=int(sm.reason),
             ))  # fmt: skip
         return frame
 

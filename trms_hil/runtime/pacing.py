@@ -163,6 +163,8 @@ class LockstepPacer:
         always sleep; see ``docs/service.md``).
     silent_s : float
         The rig is gone when nothing new came for this long (default ``2 * timeout_s``).
+    startup_s : float
+        How long to wait for the rig's first sample (default 30 s).
     idle : callable, optional
         Called at least every ``idle_period_s`` while waiting (the runner's heartbeats).
     clock : callable
@@ -179,6 +181,7 @@ class LockstepPacer:
         timeout_s: float = 1.0,
         spin_s: float = 0.002,
         silent_s: float | None = None,
+        startup_s: float = 30.0,
         idle: Callable[[], object] | None = None,
         idle_period_s: float = 0.1,
         clock: Callable[[], float] = time.perf_counter,
@@ -190,6 +193,7 @@ class LockstepPacer:
         self.timeout_s = timeout_s
         self.spin_s = spin_s
         self.silent_s = 2.0 * timeout_s if silent_s is None else silent_s
+        self.startup_s = startup_s
         self.idle = idle
         self.idle_period_s = idle_period_s
         self.clock = clock
@@ -252,7 +256,7 @@ class LockstepPacer:
                 dups = seq.duplicates
                 self._resend()
             if now >= deadline:
-                if now - start >= self.silent_s:
+                if now - start >= (self.silent_s if self._last_s is not None else self.startup_s):
                     return None
                 self._resend()
                 deadline = now + self.timeout_s

@@ -263,7 +263,8 @@ def run_service(
     pacer: RealTimePacer | LockstepPacer
     if lockstep:
         pacer = LockstepPacer(period, loop.resend_last, timeout_s=config.loop.lockstep_timeout_s,
-                              spin_s=config.loop.lockstep_spin_s, idle=beats.poll)  # fmt: skip
+                              spin_s=config.loop.lockstep_spin_s, idle=beats.poll,
+                              startup_s=config.loop.startup_timeout_s)  # fmt: skip
     else:
         pacer = RealTimePacer(period)
     loop.set_overrun_source(lambda: pacer.stats.overruns)

@@ -16,7 +16,7 @@ from firmware_iface.errors import WireError
 from firmware_iface.mavlink.signing import SigningConfig
 from sim.model import TRMSParams
 from sim.scenario import Scenario
-from trms_hil.control.artifact import artifact_to_dict, load_artifact
+from trms_hil.control.artifact import artifact_to_dict, check_plant_hash, load_artifact
 from trms_hil.control.controller import Controller
 from trms_hil.core.errors import ConfigError
 from trms_hil.links.base import Link
@@ -27,10 +27,15 @@ from trms_hil.runtime.service import LinkSection, RunSummary, ServiceConfig, run
 DEFAULT_CONTROLLER = Path(__file__).resolve().parents[1] / "controllers" / "moi.json"
 
 
-def build_controller(path: str | Path, config: ServiceConfig) -> tuple[Controller, Any]:
-    """Load and validate an artifact for the loop period; build the runtime controller."""
+def build_controller(
+    path: str | Path, config: ServiceConfig, params: TRMSParams | None = None
+) -> tuple[Controller, Any]:
+    """Load and validate an artifact for the loop period, check that it was designed for
+    the runtime's plant parameters (``plant_hash``), build the runtime controller."""
+    params = params if params is not None else TRMSParams()
     art = load_artifact(path, expected_Ts=config.period_s)
-    return Controller(art, TRMSParams(), saturation_v=config.saturation_v), art
+    check_plant_hash(art, params.hash(), str(path))
+    return Controller(art, params, saturation_v=config.saturation_v), art
 
 
 def config_for_scenario(

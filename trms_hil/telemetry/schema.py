@@ -1,10 +1,13 @@
 """The documented telemetry row schema.
 
-One row per control cycle. A row is a plain tuple whose values follow
-:data:`LOOP_SCHEMA` column by column; the recorder never looks inside it, the writer
-thread turns batches of rows into columns. Every column has an Arrow/numpy type, a unit
-(SI, radians) and a description, and the archive embeds them in its Arrow schema so a
-file describes itself.
+One row per control cycle. The loop builds it as a typed record,
+:class:`trms_hil.telemetry.rows.LoopRow`, generated from :data:`LOOP_SCHEMA` by
+:meth:`TelemetrySchema.record_source` (``python tools/gen_telemetry_rows.py``; a test
+checks the committed module is current): a ``NamedTuple`` built by keyword, one field per
+column in column order, so the recorder and the writer thread still see a tuple and turn
+batches of rows into columns. Every column has an Arrow/numpy type, a unit (SI, radians)
+and a description, and the archive embeds them in its Arrow schema so a file describes
+itself.
 
 Events (state changes, failsafe reasons, operator commands) are a separate small stream
 of ``(t_s, kind, text)`` triples, see :data:`EVENT_COLUMNS`.
@@ -170,6 +173,38 @@ class TelemetrySchema:
             "trms_hil.run": json.dumps(dict(metadata or {}), default=json_default),
         }
         return pa.schema(fields, metadata=meta)
+
+    def record_source(self, class_name: str, schema_name: str) -> str:
+        """Python source of a typed row record for this schema (a ``NamedTuple``).
+
+        ``schema_name`` is the module-level name of the schema the record is made from
+        (written into the generated module's docstring).
+        """
+        py = {"float": "float", "int": "int", "bool": "bool"}
+        lines = [
+            f'"""Typed telemetry rows: generated from trms_hil.telemetry.schema.{schema_name}.',
+            "",
+            "Do not edit: run ``python tools/gen_telemetry_rows.py`` after changing the schema",
+            "(tests/telemetry check that this file is current).",
+            '"""',
+            "",
+            "from __future__ import annotations",
+            "",
+            "from typing import NamedTuple",
+            "",
+            f'__all__ = ["{class_name}"]',
+            "",
+            "",
+            f"class {class_name}(NamedTuple):",
+            f'    """One row of ``{schema_name}``: build it by keyword, one field per column."""',
+            "",
+        ]
+        for c in self.columns:
+            kind = "float" if c.is_float else ("bool" if c.dtype == "bool" else "int")
+            lines.append(f"    {c.name}: {py[kind]}")
+            unit = "" if c.unit in ("", "1") else f" [{c.unit}]"
+            lines.append(f'    """{c.description}{unit}"""')
+        return "\n".join(lines) + "\n"
 
     def to_markdown(self) -> str:
         """The schema as a Markdown table (name, type, unit, description)."""

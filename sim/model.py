@@ -20,7 +20,8 @@ Variant 6 keeps only the high-frequency gain of the reaction torque, ``M_R = (T0
 Variant 7 keeps the lead-lag of Eq. 9, ``M_R = kc*(T0 s + 1)/(Tp s + 1) M1``, realised as
 ``Tp*z' = M1 - z``, ``M_R = kc*((T0/Tp)*M1 + (1 - T0/Tp)*z)``, and adds Coulomb friction
 ``B2th*sign(th')`` and ``B2phi*sign(phi')``, regularised as ``B2*tanh(rate/width)`` with
-``width = coulomb_width_rad_s`` (0.01 rad/s) so that fixed-step RK4 does not chatter.
+``width = coulomb_width_rad_s`` (0.01 rad/s) so that fixed-step RK4 does not chatter
+(:func:`coulomb_tanh`).
 
 The single-trajectory RK4 works on plain Python floats (faster than numpy for 6 states,
 see ``tools/bench_sim.py``); :class:`BatchPlant` steps N parameter sets at once with numpy.
@@ -251,13 +252,17 @@ def inverse_thrust(a: float, b: float, moment: float) -> float:
 
 
 def coulomb_tanh(x: float) -> float:
-    """``tanh(x)`` of the regularised Coulomb friction; ±1 exactly for ``|x| >= 20``
-    (where ``math.tanh`` already rounds to ±1) without calling it."""
+    """``tanh(x)`` of the regularised Coulomb friction, as ``1 - 2/(exp(2x) + 1)``.
+
+    Within 3e-16 of ``math.tanh`` (absolute) and about twice as fast in compiled code,
+    where it is the RK4's costliest term; ±1 exactly for ``|x| >= 20`` (where tanh rounds
+    to ±1). The batched engine's kernel evaluates the same expression.
+    """
     if x >= 20.0:
         return 1.0
     if x <= -20.0:
         return -1.0
-    return math.tanh(x)
+    return 1.0 - 2.0 / (math.exp(2.0 * x) + 1.0)
 
 
 # ------------------------------------------------------------------ single plant

@@ -6,12 +6,17 @@
 - ``python_control_ms``: the same problem the python-control way, in the same run:
   ``control.interconnect`` of the named blocks (G, Wp, Wu, Wn, M, Gd, summing
   junctions) + ``control.hinfsyn`` (slycot sb10ad from γ = 1e100); median of a few runs.
-- ``speedup_vs_python_control``: the ratio.
-- ``moi_design_s``: the default MOI design (``run_moi`` on trms_hil/controllers/moi.toml
-  with 2 worker processes; the search starts from the spec's start point and stops at
-  its target), wall time; ``moi_evaluations`` and ``moi_objective`` beside it.
+- ``speedup_vs_python_control``: the ratio (same run).
+- ``synthesis_unverified_ms``: our synthesis without the verification (what a search
+  candidate could skip; every shipped artifact is verified), for reference.
+- ``moi_default_search_s``: the shipped spec's full search (``run_moi`` on
+  trms_hil/controllers/moi.toml: scipy DE, its 500-candidate budget, the nominal plant and
+  32 box plants incl. the slow and fast corners per candidate on the engine, LocalCluster
+  of 2 workers), wall time; ``moi_evaluations`` (candidates designed and evaluated),
+  ``moi_plants`` (evaluation plants of the perturbed group), ``moi_nonlinear_loops``
+  (candidate x plant runs after linear screening), ``moi_objective`` beside it.
 - ``candidate_eval_s``: one candidate's full evaluation (design + linear + nominal
-  nonlinear + perturbed plants), single process.
+  nonlinear + the 32 box plants), in process.
 
 Set ``TRMS_BENCH_DESIGN_QUICK=1`` to skip the MOI design (the slow part).
 """
@@ -42,13 +47,14 @@ def _weights_and_model() -> tuple[Any, Any, Any]:
     return spec, ws, design_model(spec.options.structure).G
 
 
-def _ours(G: Any, ws: Any, spec: Any) -> float:
+def _ours(G: Any, ws: Any, spec: Any, verify: bool = True) -> float:
     from trms_hil.design.plant import build_generalized_plant
     from trms_hil.design.synthesis import hinf_synthesize
 
     o = spec.options
     gp = build_generalized_plant(G, ws)
-    r = hinf_synthesize(gp.P, gp.ny, gp.nu, o.gamma_min, o.gamma_max, o.gamma_rtol, o.backoff)
+    r = hinf_synthesize(gp.P, gp.ny, gp.nu, o.gamma_min, o.gamma_max, o.gamma_rtol, o.backoff,
+                        verify=verify)  # fmt: skip
     assert r.verification.ok
     return r.gamma
 
@@ -101,6 +107,12 @@ def run() -> dict[str, Any]:
             times.append(time.perf_counter() - t)
         out["synthesis_ms"] = round(1e3 * statistics.median(times), 3)
         out["gamma"] = round(g_ours, 6)
+        times = []
+        for _ in range(30):
+            t = time.perf_counter()
+            _ours(G, ws, spec, verify=False)
+            times.append(time.perf_counter() - t)
+        out["synthesis_unverified_ms"] = round(1e3 * statistics.median(times), 3)
         _python_control(G, ws)  # warm-up
         pc = []
         for _ in range(3):
@@ -123,8 +135,10 @@ def run() -> dict[str, Any]:
 
     t = time.perf_counter()
     res = run_moi(mspec, workers=2)
-    out["moi_design_s"] = round(time.perf_counter() - t, 2)
+    out["moi_default_search_s"] = round(time.perf_counter() - t, 2)
     out["moi_evaluations"] = res.evaluations
+    out["moi_plants"] = res.plants
+    out["moi_nonlinear_loops"] = res.loops_run
     out["moi_objective"] = round(res.objective, 4)
     out["moi_satisfied"] = res.satisfied
     out["cores"] = os.cpu_count()

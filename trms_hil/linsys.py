@@ -16,6 +16,7 @@ interconnection is assembled from matrices.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import scipy.linalg as sla
@@ -24,6 +25,7 @@ from numpy.typing import NDArray
 __all__ = [
     "IllPosedLoop",
     "StateSpace",
+    "blas_single_thread",
     "discrete_loop",
     "feedback_lft",
     "step_response",
@@ -31,6 +33,28 @@ __all__ = [
 ]
 
 FloatArray = NDArray[np.float64]
+
+
+_POOLS: list[Any] = []
+
+
+def blas_single_thread() -> Any:
+    """A context manager that limits BLAS/OpenMP pools to one thread (OpenBLAS threading
+    makes small dense linear algebra ~100x slower here).
+
+    One ``threadpoolctl.ThreadpoolController`` is built on first use (after numpy, scipy
+    and slycot are loaded) and reused: ``threadpool_limits(1)`` rescans the loaded
+    libraries on every call, ~0.5 ms, which is more than a Riccati solve.
+    """
+    if not _POOLS:
+        import importlib.util
+
+        from threadpoolctl import ThreadpoolController
+
+        if importlib.util.find_spec("slycot") is not None:
+            import slycot  # noqa: F401  (its BLAS must be in the controller's list)
+        _POOLS.append(ThreadpoolController())
+    return _POOLS[0].limit(limits=1)
 
 
 class IllPosedLoop(ValueError):

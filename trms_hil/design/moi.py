@@ -79,12 +79,11 @@ def objective_of(spec: MOISpec, values: dict[str, float]) -> float:
 
 
 def _design(spec: MOISpec, point: dict[str, float]) -> tuple[Any, float | None, str]:
-    from threadpoolctl import threadpool_limits
-
     from trms_hil.core.errors import TrmsError
     from trms_hil.design.candidates import design_from_spec
+    from trms_hil.linsys import blas_single_thread
 
-    with threadpool_limits(1):
+    with blas_single_thread():
         try:
             art, gamma = design_from_spec(spec, point)
         except (TrmsError, np.linalg.LinAlgError, ValueError) as exc:

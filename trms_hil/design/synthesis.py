@@ -21,10 +21,10 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.linalg as sla
 from scipy.linalg import lapack
-from threadpoolctl import threadpool_limits
 
 from trms_hil.core.errors import TrmsError
 from trms_hil.design.lti import StateSpace, feedback_lft
+from trms_hil.linsys import blas_single_thread
 
 __all__ = [
     "HinfResult",
@@ -408,7 +408,7 @@ def hinf_synthesize(
         raise SynthesisError(
             f"H-infinity synthesis: need 0 < gamma_min < gamma_max (got {gamma_min}, {gamma_max})"
         )
-    with threadpool_limits(1):
+    with blas_single_thread():
         _check_ranks(P, ny, nu)
         Pb = P
         parts = _parts(Pb, ny, nu)

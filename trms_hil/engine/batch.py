@@ -36,6 +36,7 @@ requests, loop/rig configurations other than the defaults.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -105,6 +106,7 @@ class Schedule:
         return int(self.t_s.size)
 
 
+@functools.lru_cache(maxsize=16)
 def schedule(
     scenario: Scenario,
     duration_s: float | None = None,
@@ -116,6 +118,8 @@ def schedule(
     A replay of :class:`~trms_hil.runtime.loop.ServiceLoop`'s bookkeeping (rig-clock
     gaps, fresh streak, arm request and retry, sensor timeout) and of
     :class:`~sim.rig.RigCore`'s (arming, command timeout), which depend only on time.
+    Cached per arguments (a worker running many batches of one scenario builds it once);
+    the arrays are shared: do not modify them.
     """
     cfg = loop or LoopConfig(period_s=scenario.period_s)
     rcfg = rig or RigConfig(pacing="lockstep")

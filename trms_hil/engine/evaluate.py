@@ -134,9 +134,9 @@ def _table5(tr: LoopTrace) -> dict[str, float]:
         # commanded and applied peaks of this axis's motor over its measured steps
         pk = cmd = 0.0
         for st in am.steps:
-            sel = (tr.t_s >= st.t_start_s) & (tr.t_s <= st.t_end_s)
-            pk = max(pk, float(np.max(np.abs(tr.u[sel, i]))))
-            cmd = max(cmd, float(np.max(np.abs(tr.u_cmd[sel, i]))))
+            a, b = np.searchsorted(tr.t_s, (st.t_start_s, st.t_end_s), side="left")
+            pk = max(pk, float(np.max(np.abs(tr.u[a : b + 1, i]))))
+            cmd = max(cmd, float(np.max(np.abs(tr.u_cmd[a : b + 1, i]))))
         out[p + "u_peak_v"] = pk
         out[p + "u_cmd_peak_v"] = cmd
         if am.n_unsettled or am.n_no_rise:
@@ -233,11 +233,11 @@ LOOP_METRICS.register("stability", _stability,
 def loop_task(payload: tuple[Any, ...]) -> list[tuple[int, dict[str, float]]]:
     """One batch of loops on a worker (or here): ``(controllers, scenario, params, seeds,
     controller_index, ids[, duration_s])`` -> ``[(id, figures), ...]``."""
-    from threadpoolctl import threadpool_limits
+    from trms_hil.linsys import blas_single_thread
 
     controllers, scenario, params, seeds, cidx, ids = payload[:6]
     duration = payload[6] if len(payload) > 6 else None
-    with threadpool_limits(1):
+    with blas_single_thread():
         recs = evaluate_loops(controllers, scenario, params, controller_index=cidx, seeds=seeds,
                               duration_s=duration)  # fmt: skip
     return [(ids[r.index], r.values) for r in recs]

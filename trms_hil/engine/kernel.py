@@ -54,7 +54,7 @@ def _tnh(x):  # type: ignore[no-untyped-def]
         return 1.0
     if x <= -20.0:
         return -1.0
-    return math.tanh(x)
+    return 1.0 - 2.0 / (math.exp(2.0 * x) + 1.0)
 
 
 @_jit

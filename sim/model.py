@@ -265,6 +265,191 @@ def coulomb_tanh(x: float) -> float:
     return 1.0 - 2.0 / (math.exp(2.0 * x) + 1.0)
 
 
+def rk4_step6(
+    c: Sequence[float], th: float, thd: float, ph: float, phd: float, t1: float, t2: float,
+    u1: float, u2: float, dt_s: float, substeps: int, dp: float, dy: float,
+) -> tuple[float, float, float, float, float, float]:
+    """RK4 of variant 6 over ``dt_s``, fully inlined on plain floats (the hot path;
+    ``c``: :attr:`Plant._c`). Compiled as it is by the batched engine, like
+    :func:`rk4_step7`."""
+    a1, b1, a2, b2, iI1, iI2, Mg, hc = c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]
+    B1t, B1p, kgy, r1, g1, r2, g2, kr = c[8], c[9], c[10], c[11], c[12], c[13], c[14], c[15]
+    h = dt_s / substeps
+    h2 = 0.5 * h
+    h6 = h / 6.0
+    # The rotor-state equations are linear in tau and decoupled from the rest;
+    # their inputs are constant over the step, so their RK4 stages are cheap.
+    e1 = g1 * u1
+    e2 = g2 * u2
+    for _ in range(substeps):
+        # stage 1
+        m1 = a1 * t1 * abs(t1) + b1 * t1
+        k1a = thd
+        sn = math.sin(th)
+        cs = math.cos(th)
+        k1b = (m1 - Mg * sn + 2.0 * hc * sn * cs * phd * phd - B1t * thd
+               - kgy * cs * phd * m1 + dp) * iI1  # fmt: skip
+        k1c = phd
+        k1d = (a2 * t2 * abs(t2) + b2 * t2 - B1p * phd - kr * m1 + dy) * iI2
+        k1e = e1 - r1 * t1
+        k1f = e2 - r2 * t2
+        # stage 2
+        sth = th + h2 * k1a
+        sthd = thd + h2 * k1b
+        sphd = phd + h2 * k1d
+        st1 = t1 + h2 * k1e
+        st2 = t2 + h2 * k1f
+        m1 = a1 * st1 * abs(st1) + b1 * st1
+        sn = math.sin(sth)
+        cs = math.cos(sth)
+        k2a = sthd
+        k2b = (m1 - Mg * sn + 2.0 * hc * sn * cs * sphd * sphd - B1t * sthd
+               - kgy * cs * sphd * m1 + dp) * iI1  # fmt: skip
+        k2c = sphd
+        k2d = (a2 * st2 * abs(st2) + b2 * st2 - B1p * sphd - kr * m1 + dy) * iI2
+        k2e = e1 - r1 * st1
+        k2f = e2 - r2 * st2
+        # stage 3
+        sth = th + h2 * k2a
+        sthd = thd + h2 * k2b
+        sphd = phd + h2 * k2d
+        st1 = t1 + h2 * k2e
+        st2 = t2 + h2 * k2f
+        m1 = a1 * st1 * abs(st1) + b1 * st1
+        sn = math.sin(sth)
+        cs = math.cos(sth)
+        k3a = sthd
+        k3b = (m1 - Mg * sn + 2.0 * hc * sn * cs * sphd * sphd - B1t * sthd
+               - kgy * cs * sphd * m1 + dp) * iI1  # fmt: skip
+        k3c = sphd
+        k3d = (a2 * st2 * abs(st2) + b2 * st2 - B1p * sphd - kr * m1 + dy) * iI2
+        k3e = e1 - r1 * st1
+        k3f = e2 - r2 * st2
+        # stage 4
+        sth = th + h * k3a
+        sthd = thd + h * k3b
+        sphd = phd + h * k3d
+        st1 = t1 + h * k3e
+        st2 = t2 + h * k3f
+        m1 = a1 * st1 * abs(st1) + b1 * st1
+        sn = math.sin(sth)
+        cs = math.cos(sth)
+        k4a = sthd
+        k4b = (m1 - Mg * sn + 2.0 * hc * sn * cs * sphd * sphd - B1t * sthd
+               - kgy * cs * sphd * m1 + dp) * iI1  # fmt: skip
+        k4c = sphd
+        k4d = (a2 * st2 * abs(st2) + b2 * st2 - B1p * sphd - kr * m1 + dy) * iI2
+        k4e = e1 - r1 * st1
+        k4f = e2 - r2 * st2
+        th += h6 * (k1a + 2.0 * (k2a + k3a) + k4a)
+        thd += h6 * (k1b + 2.0 * (k2b + k3b) + k4b)
+        ph += h6 * (k1c + 2.0 * (k2c + k3c) + k4c)
+        phd += h6 * (k1d + 2.0 * (k2d + k3d) + k4d)
+        t1 += h6 * (k1e + 2.0 * (k2e + k3e) + k4e)
+        t2 += h6 * (k1f + 2.0 * (k2f + k3f) + k4f)
+    return th, thd, ph, phd, t1, t2
+
+
+def rk4_step7(
+    c: Sequence[float], th: float, thd: float, ph: float, phd: float, t1: float, t2: float,
+    z: float, u1: float, u2: float, dt_s: float, substeps: int, dp: float, dy: float,
+) -> tuple[float, float, float, float, float, float, float]:
+    """RK4 of variant 7 over ``dt_s`` on plain floats (``c``: :attr:`Plant._c`).
+
+    Plain arithmetic and ``math`` only, so that the batched engine compiles this very
+    function with numba (``trms_hil.engine.kernel``): one source, the same bits. The
+    Coulomb tanh is :func:`coulomb_tanh`, written out (a compiled function cannot call a
+    plain one).
+    """
+    a1, b1, a2, b2, iI1, iI2, Mg, hc = c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]
+    B1t, B1p, kgy, r1, g1, r2, g2 = c[8], c[9], c[10], c[11], c[12], c[13], c[14]
+    kr, kz, iTp, B2t, B2p, iw = c[15], c[16], c[17], c[18], c[19], c[20]
+    h = dt_s / substeps
+    h2 = 0.5 * h
+    h6 = h / 6.0
+    e1 = g1 * u1
+    e2 = g2 * u2
+    for _ in range(substeps):
+        # stage 1
+        m1 = a1 * t1 * abs(t1) + b1 * t1
+        sn = math.sin(th)
+        cs = math.cos(th)
+        k1a = thd
+        k1b = (m1 - Mg * sn + 2.0 * hc * sn * cs * phd * phd - B1t * thd
+               - kgy * cs * phd * m1 - B2t * (1.0 if thd * iw >= 20.0 else (-1.0 if thd * iw <= -20.0 else 1.0 - 2.0 / (math.exp(2.0 * thd * iw) + 1.0))) + dp) * iI1  # fmt: skip
+        k1c = phd
+        k1d = (a2 * t2 * abs(t2) + b2 * t2 - B1p * phd - kr * m1 - kz * z
+               - B2p * (1.0 if phd * iw >= 20.0 else (-1.0 if phd * iw <= -20.0 else 1.0 - 2.0 / (math.exp(2.0 * phd * iw) + 1.0))) + dy) * iI2  # fmt: skip
+        k1e = e1 - r1 * t1
+        k1f = e2 - r2 * t2
+        k1g = (m1 - z) * iTp
+        # stage 2
+        sth = th + h2 * k1a
+        sthd = thd + h2 * k1b
+        sphd = phd + h2 * k1d
+        st1 = t1 + h2 * k1e
+        st2 = t2 + h2 * k1f
+        sz = z + h2 * k1g
+        m1 = a1 * st1 * abs(st1) + b1 * st1
+        sn = math.sin(sth)
+        cs = math.cos(sth)
+        k2a = sthd
+        k2b = (m1 - Mg * sn + 2.0 * hc * sn * cs * sphd * sphd - B1t * sthd
+               - kgy * cs * sphd * m1 - B2t * (1.0 if sthd * iw >= 20.0 else (-1.0 if sthd * iw <= -20.0 else 1.0 - 2.0 / (math.exp(2.0 * sthd * iw) + 1.0))) + dp) * iI1  # fmt: skip
+        k2c = sphd
+        k2d = (a2 * st2 * abs(st2) + b2 * st2 - B1p * sphd - kr * m1 - kz * sz
+               - B2p * (1.0 if sphd * iw >= 20.0 else (-1.0 if sphd * iw <= -20.0 else 1.0 - 2.0 / (math.exp(2.0 * sphd * iw) + 1.0))) + dy) * iI2  # fmt: skip
+        k2e = e1 - r1 * st1
+        k2f = e2 - r2 * st2
+        k2g = (m1 - sz) * iTp
+        # stage 3
+        sth = th + h2 * k2a
+        sthd = thd + h2 * k2b
+        sphd = phd + h2 * k2d
+        st1 = t1 + h2 * k2e
+        st2 = t2 + h2 * k2f
+        sz = z + h2 * k2g
+        m1 = a1 * st1 * abs(st1) + b1 * st1
+        sn = math.sin(sth)
+        cs = math.cos(sth)
+        k3a = sthd
+        k3b = (m1 - Mg * sn + 2.0 * hc * sn * cs * sphd * sphd - B1t * sthd
+               - kgy * cs * sphd * m1 - B2t * (1.0 if sthd * iw >= 20.0 else (-1.0 if sthd * iw <= -20.0 else 1.0 - 2.0 / (math.exp(2.0 * sthd * iw) + 1.0))) + dp) * iI1  # fmt: skip
+        k3c = sphd
+        k3d = (a2 * st2 * abs(st2) + b2 * st2 - B1p * sphd - kr * m1 - kz * sz
+               - B2p * (1.0 if sphd * iw >= 20.0 else (-1.0 if sphd * iw <= -20.0 else 1.0 - 2.0 / (math.exp(2.0 * sphd * iw) + 1.0))) + dy) * iI2  # fmt: skip
+        k3e = e1 - r1 * st1
+        k3f = e2 - r2 * st2
+        k3g = (m1 - sz) * iTp
+        # stage 4
+        sth = th + h * k3a
+        sthd = thd + h * k3b
+        sphd = phd + h * k3d
+        st1 = t1 + h * k3e
+        st2 = t2 + h * k3f
+        sz = z + h * k3g
+        m1 = a1 * st1 * abs(st1) + b1 * st1
+        sn = math.sin(sth)
+        cs = math.cos(sth)
+        k4a = sthd
+        k4b = (m1 - Mg * sn + 2.0 * hc * sn * cs * sphd * sphd - B1t * sthd
+               - kgy * cs * sphd * m1 - B2t * (1.0 if sthd * iw >= 20.0 else (-1.0 if sthd * iw <= -20.0 else 1.0 - 2.0 / (math.exp(2.0 * sthd * iw) + 1.0))) + dp) * iI1  # fmt: skip
+        k4c = sphd
+        k4d = (a2 * st2 * abs(st2) + b2 * st2 - B1p * sphd - kr * m1 - kz * sz
+               - B2p * (1.0 if sphd * iw >= 20.0 else (-1.0 if sphd * iw <= -20.0 else 1.0 - 2.0 / (math.exp(2.0 * sphd * iw) + 1.0))) + dy) * iI2  # fmt: skip
+        k4e = e1 - r1 * st1
+        k4f = e2 - r2 * st2
+        k4g = (m1 - sz) * iTp
+        th += h6 * (k1a + 2.0 * (k2a + k3a) + k4a)
+        thd += h6 * (k1b + 2.0 * (k2b + k3b) + k4b)
+        ph += h6 * (k1c + 2.0 * (k2c + k3c) + k4c)
+        phd += h6 * (k1d + 2.0 * (k2d + k3d) + k4d)
+        t1 += h6 * (k1e + 2.0 * (k2e + k3e) + k4e)
+        t2 += h6 * (k1f + 2.0 * (k2f + k3f) + k4f)
+        z += h6 * (k1g + 2.0 * (k2g + k3g) + k4g)
+    return th, thd, ph, phd, t1, t2, z
+
+
 # ------------------------------------------------------------------ single plant
 class Plant:
     """The nonlinear TRMS for one parameter set, stepped with fixed-step RK4.
@@ -390,101 +575,9 @@ class Plant:
         dp: float,
         dy: float,
     ) -> list[float]:
-        """RK4 for variant 7, inlined on plain floats like :meth:`_step6`.
-
-        The batched engine's kernel (``trms_hil.engine.kernel``) repeats these expressions
-        in the same order, so both give the same bits.
-        """
-        (a1, b1, a2, b2, iI1, iI2, Mg, hc, B1t, B1p, kgy, r1, g1, r2, g2, kr, kz, iTp,
-         B2t, B2p, iw) = self._c  # fmt: skip
-        sin = math.sin
-        cos = math.cos
-        tnh = coulomb_tanh
-        h = dt_s / substeps
-        h2 = 0.5 * h
-        h6 = h / 6.0
-        th, thd, ph, phd, t1, t2, z = x[0], x[1], x[2], x[3], x[4], x[5], x[6]
-        e1 = g1 * u1
-        e2 = g2 * u2
-        for _ in range(substeps):
-            # stage 1
-            m1 = a1 * t1 * abs(t1) + b1 * t1
-            sn = sin(th)
-            cs = cos(th)
-            k1a = thd
-            k1b = (m1 - Mg * sn + 2.0 * hc * sn * cs * phd * phd - B1t * thd
-                   - kgy * cs * phd * m1 - B2t * tnh(thd * iw) + dp) * iI1  # fmt: skip
-            k1c = phd
-            k1d = (a2 * t2 * abs(t2) + b2 * t2 - B1p * phd - kr * m1 - kz * z
-                   - B2p * tnh(phd * iw) + dy) * iI2  # fmt: skip
-            k1e = e1 - r1 * t1
-            k1f = e2 - r2 * t2
-            k1g = (m1 - z) * iTp
-            # stage 2
-            sth = th + h2 * k1a
-            sthd = thd + h2 * k1b
-            sphd = phd + h2 * k1d
-            st1 = t1 + h2 * k1e
-            st2 = t2 + h2 * k1f
-            sz = z + h2 * k1g
-            m1 = a1 * st1 * abs(st1) + b1 * st1
-            sn = sin(sth)
-            cs = cos(sth)
-            k2a = sthd
-            k2b = (m1 - Mg * sn + 2.0 * hc * sn * cs * sphd * sphd - B1t * sthd
-                   - kgy * cs * sphd * m1 - B2t * tnh(sthd * iw) + dp) * iI1  # fmt: skip
-            k2c = sphd
-            k2d = (a2 * st2 * abs(st2) + b2 * st2 - B1p * sphd - kr * m1 - kz * sz
-                   - B2p * tnh(sphd * iw) + dy) * iI2  # fmt: skip
-            k2e = e1 - r1 * st1
-            k2f = e2 - r2 * st2
-            k2g = (m1 - sz) * iTp
-            # stage 3
-            sth = th + h2 * k2a
-            sthd = thd + h2 * k2b
-            sphd = phd + h2 * k2d
-            st1 = t1 + h2 * k2e
-            st2 = t2 + h2 * k2f
-            sz = z + h2 * k2g
-            m1 = a1 * st1 * abs(st1) + b1 * st1
-            sn = sin(sth)
-            cs = cos(sth)
-            k3a = sthd
-            k3b = (m1 - Mg * sn + 2.0 * hc * sn * cs * sphd * sphd - B1t * sthd
-                   - kgy * cs * sphd * m1 - B2t * tnh(sthd * iw) + dp) * iI1  # fmt: skip
-            k3c = sphd
-            k3d = (a2 * st2 * abs(st2) + b2 * st2 - B1p * sphd - kr * m1 - kz * sz
-                   - B2p * tnh(sphd * iw) + dy) * iI2  # fmt: skip
-            k3e = e1 - r1 * st1
-            k3f = e2 - r2 * st2
-            k3g = (m1 - sz) * iTp
-            # stage 4
-            sth = th + h * k3a
-            sthd = thd + h * k3b
-            sphd = phd + h * k3d
-            st1 = t1 + h * k3e
-            st2 = t2 + h * k3f
-            sz = z + h * k3g
-            m1 = a1 * st1 * abs(st1) + b1 * st1
-            sn = sin(sth)
-            cs = cos(sth)
-            k4a = sthd
-            k4b = (m1 - Mg * sn + 2.0 * hc * sn * cs * sphd * sphd - B1t * sthd
-                   - kgy * cs * sphd * m1 - B2t * tnh(sthd * iw) + dp) * iI1  # fmt: skip
-            k4c = sphd
-            k4d = (a2 * st2 * abs(st2) + b2 * st2 - B1p * sphd - kr * m1 - kz * sz
-                   - B2p * tnh(sphd * iw) + dy) * iI2  # fmt: skip
-            k4e = e1 - r1 * st1
-            k4f = e2 - r2 * st2
-            k4g = (m1 - sz) * iTp
-            th += h6 * (k1a + 2.0 * (k2a + k3a) + k4a)
-            thd += h6 * (k1b + 2.0 * (k2b + k3b) + k4b)
-            ph += h6 * (k1c + 2.0 * (k2c + k3c) + k4c)
-            phd += h6 * (k1d + 2.0 * (k2d + k3d) + k4d)
-            t1 += h6 * (k1e + 2.0 * (k2e + k3e) + k4e)
-            t2 += h6 * (k1f + 2.0 * (k2f + k3f) + k4f)
-            z += h6 * (k1g + 2.0 * (k2g + k3g) + k4g)
-        return [th, thd, ph, phd, t1, t2, z]
+        """RK4 for variant 7 (:func:`rk4_step7`)."""
+        return list(rk4_step7(self._c, x[0], x[1], x[2], x[3], x[4], x[5], x[6], u1, u2,
+                              dt_s, substeps, dp, dy))  # fmt: skip
 
     def _step6(
         self,
@@ -496,86 +589,9 @@ class Plant:
         dp: float,
         dy: float,
     ) -> list[float]:
-        """RK4 for variant 6, fully inlined on plain floats (the hot path)."""
-        (a1, b1, a2, b2, iI1, iI2, Mg, hc, B1t, B1p, kgy, r1, g1, r2, g2, kr, _kz, _iTp,
-         _B2t, _B2p, _iw) = self._c  # fmt: skip
-        sin = math.sin
-        cos = math.cos
-        h = dt_s / substeps
-        h2 = 0.5 * h
-        h6 = h / 6.0
-        th, thd, ph, phd, t1, t2 = x[0], x[1], x[2], x[3], x[4], x[5]
-        # The rotor-state equations are linear in tau and decoupled from the rest;
-        # their inputs are constant over the step, so their RK4 stages are cheap.
-        e1 = g1 * u1
-        e2 = g2 * u2
-        for _ in range(substeps):
-            # stage 1
-            m1 = a1 * t1 * abs(t1) + b1 * t1
-            k1a = thd
-            sn = sin(th)
-            cs = cos(th)
-            k1b = (m1 - Mg * sn + 2.0 * hc * sn * cs * phd * phd - B1t * thd
-                   - kgy * cs * phd * m1 + dp) * iI1  # fmt: skip
-            k1c = phd
-            k1d = (a2 * t2 * abs(t2) + b2 * t2 - B1p * phd - kr * m1 + dy) * iI2
-            k1e = e1 - r1 * t1
-            k1f = e2 - r2 * t2
-            # stage 2
-            sth = th + h2 * k1a
-            sthd = thd + h2 * k1b
-            sphd = phd + h2 * k1d
-            st1 = t1 + h2 * k1e
-            st2 = t2 + h2 * k1f
-            m1 = a1 * st1 * abs(st1) + b1 * st1
-            sn = sin(sth)
-            cs = cos(sth)
-            k2a = sthd
-            k2b = (m1 - Mg * sn + 2.0 * hc * sn * cs * sphd * sphd - B1t * sthd
-                   - kgy * cs * sphd * m1 + dp) * iI1  # fmt: skip
-            k2c = sphd
-            k2d = (a2 * st2 * abs(st2) + b2 * st2 - B1p * sphd - kr * m1 + dy) * iI2
-            k2e = e1 - r1 * st1
-            k2f = e2 - r2 * st2
-            # stage 3
-            sth = th + h2 * k2a
-            sthd = thd + h2 * k2b
-            sphd = phd + h2 * k2d
-            st1 = t1 + h2 * k2e
-            st2 = t2 + h2 * k2f
-            m1 = a1 * st1 * abs(st1) + b1 * st1
-            sn = sin(sth)
-            cs = cos(sth)
-            k3a = sthd
-            k3b = (m1 - Mg * sn + 2.0 * hc * sn * cs * sphd * sphd - B1t * sthd
-                   - kgy * cs * sphd * m1 + dp) * iI1  # fmt: skip
-            k3c = sphd
-            k3d = (a2 * st2 * abs(st2) + b2 * st2 - B1p * sphd - kr * m1 + dy) * iI2
-            k3e = e1 - r1 * st1
-            k3f = e2 - r2 * st2
-            # stage 4
-            sth = th + h * k3a
-            sthd = thd + h * k3b
-            sphd = phd + h * k3d
-            st1 = t1 + h * k3e
-            st2 = t2 + h * k3f
-            m1 = a1 * st1 * abs(st1) + b1 * st1
-            sn = sin(sth)
-            cs = cos(sth)
-            k4a = sthd
-            k4b = (m1 - Mg * sn + 2.0 * hc * sn * cs * sphd * sphd - B1t * sthd
-                   - kgy * cs * sphd * m1 + dp) * iI1  # fmt: skip
-            k4c = sphd
-            k4d = (a2 * st2 * abs(st2) + b2 * st2 - B1p * sphd - kr * m1 + dy) * iI2
-            k4e = e1 - r1 * st1
-            k4f = e2 - r2 * st2
-            th += h6 * (k1a + 2.0 * (k2a + k3a) + k4a)
-            thd += h6 * (k1b + 2.0 * (k2b + k3b) + k4b)
-            ph += h6 * (k1c + 2.0 * (k2c + k3c) + k4c)
-            phd += h6 * (k1d + 2.0 * (k2d + k3d) + k4d)
-            t1 += h6 * (k1e + 2.0 * (k2e + k3e) + k4e)
-            t2 += h6 * (k1f + 2.0 * (k2f + k3f) + k4f)
-        return [th, thd, ph, phd, t1, t2]
+        """RK4 for variant 6 (:func:`rk4_step6`)."""
+        return list(rk4_step6(self._c, x[0], x[1], x[2], x[3], x[4], x[5], u1, u2, dt_s,
+                              substeps, dp, dy))  # fmt: skip
 
 
 # ------------------------------------------------------------------ batched plant

@@ -5,7 +5,7 @@ Keys
 rk4_steps_per_s : one trajectory, 6 states, plain-float RK4 (``Plant.step``), steps of 1 ms.
 rk4_numpy_steps_per_s : the same trajectory stepped with numpy (``BatchPlant`` with N = 1),
     the alternative the plain-float version was chosen over.
-rk4_variant7_steps_per_s : the 7-state truth variant (generic RK4 over ``Plant.deriv``).
+rk4_variant7_steps_per_s : the 7-state truth variant (``rk4_step7``, inlined like variant 6).
 batch_plant_steps_per_s : ``BatchPlant`` with N = 1000 parameter sets, plant-steps per second.
 """
 

@@ -3,8 +3,8 @@
 One call advances N closed loops over a range of rig samples. Every formula mirrors, in the
 same operation order, the single-run harness it replaces:
 
-- plant: :meth:`sim.model.Plant.step` (the inlined 6-state RK4, the generic 7-state one),
-  the rig's sample-and-hold input (:class:`sim.faults.ActuatorModel`: saturation, then the
+- plant: :func:`sim.model.rk4_step6` / :func:`sim.model.rk4_step7` themselves, compiled
+  (the functions :meth:`sim.model.Plant.step` calls), the rig's sample-and-hold input (:class:`sim.faults.ActuatorModel`: saturation, then the
   disturbance voltage and torque of the interval's start);
 - sensors: :meth:`sim.sensors.SensorModel.measure` (noise from the loop's own seeded
   generator, drawn by the caller, quantization, delay) and the rig's wire-range clamp with
@@ -28,6 +28,8 @@ import math
 import numba as nb
 import numpy as np
 
+from sim.model import rk4_step6, rk4_step7
+
 # phase codes of the schedule
 DISARMED = 0
 START = 1
@@ -47,198 +49,9 @@ R_RIG_FAULT = 5
 _jit = nb.njit(cache=True, nogil=True, error_model="numpy")
 
 
-@_jit
-def _tnh(x):  # type: ignore[no-untyped-def]
-    """sim.model.coulomb_tanh."""
-    if x >= 20.0:
-        return 1.0
-    if x <= -20.0:
-        return -1.0
-    return 1.0 - 2.0 / (math.exp(2.0 * x) + 1.0)
-
-
-@_jit
-def _step7(c, x, u1, u2, dt_s, substeps, dp, dy):  # type: ignore[no-untyped-def]
-    """sim.model.Plant._step7 (the inlined 7-state RK4), in place on ``x``."""
-    a1, b1, a2, b2 = c[0], c[1], c[2], c[3]
-    iI1, iI2, Mg, hc = c[4], c[5], c[6], c[7]
-    B1t, B1p, kgy = c[8], c[9], c[10]
-    r1, g1, r2, g2 = c[11], c[12], c[13], c[14]
-    kr, kz, iTp, B2t, B2p, iw = c[15], c[16], c[17], c[18], c[19], c[20]
-    h = dt_s / substeps
-    h2 = 0.5 * h
-    h6 = h / 6.0
-    th, thd, ph, phd, t1, t2, z = x[0], x[1], x[2], x[3], x[4], x[5], x[6]
-    e1 = g1 * u1
-    e2 = g2 * u2
-    for _ in range(substeps):
-        # stage 1
-        m1 = a1 * t1 * abs(t1) + b1 * t1
-        sn = math.sin(th)
-        cs = math.cos(th)
-        k1a = thd
-        k1b = (m1 - Mg * sn + 2.0 * hc * sn * cs * phd * phd - B1t * thd
-               - kgy * cs * phd * m1 - B2t * _tnh(thd * iw) + dp) * iI1  # fmt: skip
-        k1c = phd
-        k1d = (a2 * t2 * abs(t2) + b2 * t2 - B1p * phd - kr * m1 - kz * z
-               - B2p * _tnh(phd * iw) + dy) * iI2  # fmt: skip
-        k1e = e1 - r1 * t1
-        k1f = e2 - r2 * t2
-        k1g = (m1 - z) * iTp
-        # stage 2
-        sth = th + h2 * k1a
-        sthd = thd + h2 * k1b
-        sphd = phd + h2 * k1d
-        st1 = t1 + h2 * k1e
-        st2 = t2 + h2 * k1f
-        sz = z + h2 * k1g
-        m1 = a1 * st1 * abs(st1) + b1 * st1
-        sn = math.sin(sth)
-        cs = math.cos(sth)
-        k2a = sthd
-        k2b = (m1 - Mg * sn + 2.0 * hc * sn * cs * sphd * sphd - B1t * sthd
-               - kgy * cs * sphd * m1 - B2t * _tnh(sthd * iw) + dp) * iI1  # fmt: skip
-        k2c = sphd
-        k2d = (a2 * st2 * abs(st2) + b2 * st2 - B1p * sphd - kr * m1 - kz * sz
-               - B2p * _tnh(sphd * iw) + dy) * iI2  # fmt: skip
-        k2e = e1 - r1 * st1
-        k2f = e2 - r2 * st2
-        k2g = (m1 - sz) * iTp
-        # stage 3
-        sth = th + h2 * k2a
-        sthd = thd + h2 * k2b
-        sphd = phd + h2 * k2d
-        st1 = t1 + h2 * k2e
-        st2 = t2 + h2 * k2f
-        sz = z + h2 * k2g
-        m1 = a1 * st1 * abs(st1) + b1 * st1
-        sn = math.sin(sth)
-        cs = math.cos(sth)
-        k3a = sthd
-        k3b = (m1 - Mg * sn + 2.0 * hc * sn * cs * sphd * sphd - B1t * sthd
-               - kgy * cs * sphd * m1 - B2t * _tnh(sthd * iw) + dp) * iI1  # fmt: skip
-        k3c = sphd
-        k3d = (a2 * st2 * abs(st2) + b2 * st2 - B1p * sphd - kr * m1 - kz * sz
-               - B2p * _tnh(sphd * iw) + dy) * iI2  # fmt: skip
-        k3e = e1 - r1 * st1
-        k3f = e2 - r2 * st2
-        k3g = (m1 - sz) * iTp
-        # stage 4
-        sth = th + h * k3a
-        sthd = thd + h * k3b
-        sphd = phd + h * k3d
-        st1 = t1 + h * k3e
-        st2 = t2 + h * k3f
-        sz = z + h * k3g
-        m1 = a1 * st1 * abs(st1) + b1 * st1
-        sn = math.sin(sth)
-        cs = math.cos(sth)
-        k4a = sthd
-        k4b = (m1 - Mg * sn + 2.0 * hc * sn * cs * sphd * sphd - B1t * sthd
-               - kgy * cs * sphd * m1 - B2t * _tnh(sthd * iw) + dp) * iI1  # fmt: skip
-        k4c = sphd
-        k4d = (a2 * st2 * abs(st2) + b2 * st2 - B1p * sphd - kr * m1 - kz * sz
-               - B2p * _tnh(sphd * iw) + dy) * iI2  # fmt: skip
-        k4e = e1 - r1 * st1
-        k4f = e2 - r2 * st2
-        k4g = (m1 - sz) * iTp
-        th += h6 * (k1a + 2.0 * (k2a + k3a) + k4a)
-        thd += h6 * (k1b + 2.0 * (k2b + k3b) + k4b)
-        ph += h6 * (k1c + 2.0 * (k2c + k3c) + k4c)
-        phd += h6 * (k1d + 2.0 * (k2d + k3d) + k4d)
-        t1 += h6 * (k1e + 2.0 * (k2e + k3e) + k4e)
-        t2 += h6 * (k1f + 2.0 * (k2f + k3f) + k4f)
-        z += h6 * (k1g + 2.0 * (k2g + k3g) + k4g)
-    x[0] = th
-    x[1] = thd
-    x[2] = ph
-    x[3] = phd
-    x[4] = t1
-    x[5] = t2
-    x[6] = z
-
-
-@_jit
-def _step6(c, x, u1, u2, dt_s, substeps, dp, dy):  # type: ignore[no-untyped-def]
-    """sim.model.Plant._step6 (the inlined 6-state RK4), in place on ``x``."""
-    a1, b1, a2, b2 = c[0], c[1], c[2], c[3]
-    iI1, iI2, Mg, hc = c[4], c[5], c[6], c[7]
-    B1t, B1p, kgy = c[8], c[9], c[10]
-    r1, g1, r2, g2, kr = c[11], c[12], c[13], c[14], c[15]
-    h = dt_s / substeps
-    h2 = 0.5 * h
-    h6 = h / 6.0
-    th, thd, ph, phd, t1, t2 = x[0], x[1], x[2], x[3], x[4], x[5]
-    e1 = g1 * u1
-    e2 = g2 * u2
-    for _ in range(substeps):
-        m1 = a1 * t1 * abs(t1) + b1 * t1
-        k1a = thd
-        sn = math.sin(th)
-        cs = math.cos(th)
-        k1b = (m1 - Mg * sn + 2.0 * hc * sn * cs * phd * phd - B1t * thd
-               - kgy * cs * phd * m1 + dp) * iI1  # fmt: skip
-        k1c = phd
-        k1d = (a2 * t2 * abs(t2) + b2 * t2 - B1p * phd - kr * m1 + dy) * iI2
-        k1e = e1 - r1 * t1
-        k1f = e2 - r2 * t2
-        sth = th + h2 * k1a
-        sthd = thd + h2 * k1b
-        sphd = phd + h2 * k1d
-        st1 = t1 + h2 * k1e
-        st2 = t2 + h2 * k1f
-        m1 = a1 * st1 * abs(st1) + b1 * st1
-        sn = math.sin(sth)
-        cs = math.cos(sth)
-        k2a = sthd
-        k2b = (m1 - Mg * sn + 2.0 * hc * sn * cs * sphd * sphd - B1t * sthd
-               - kgy * cs * sphd * m1 + dp) * iI1  # fmt: skip
-        k2c = sphd
-        k2d = (a2 * st2 * abs(st2) + b2 * st2 - B1p * sphd - kr * m1 + dy) * iI2
-        k2e = e1 - r1 * st1
-        k2f = e2 - r2 * st2
-        sth = th + h2 * k2a
-        sthd = thd + h2 * k2b
-        sphd = phd + h2 * k2d
-        st1 = t1 + h2 * k2e
-        st2 = t2 + h2 * k2f
-        m1 = a1 * st1 * abs(st1) + b1 * st1
-        sn = math.sin(sth)
-        cs = math.cos(sth)
-        k3a = sthd
-        k3b = (m1 - Mg * sn + 2.0 * hc * sn * cs * sphd * sphd - B1t * sthd
-               - kgy * cs * sphd * m1 + dp) * iI1  # fmt: skip
-        k3c = sphd
-        k3d = (a2 * st2 * abs(st2) + b2 * st2 - B1p * sphd - kr * m1 + dy) * iI2
-        k3e = e1 - r1 * st1
-        k3f = e2 - r2 * st2
-        sth = th + h * k3a
-        sthd = thd + h * k3b
-        sphd = phd + h * k3d
-        st1 = t1 + h * k3e
-        st2 = t2 + h * k3f
-        m1 = a1 * st1 * abs(st1) + b1 * st1
-        sn = math.sin(sth)
-        cs = math.cos(sth)
-        k4a = sthd
-        k4b = (m1 - Mg * sn + 2.0 * hc * sn * cs * sphd * sphd - B1t * sthd
-               - kgy * cs * sphd * m1 + dp) * iI1  # fmt: skip
-        k4c = sphd
-        k4d = (a2 * st2 * abs(st2) + b2 * st2 - B1p * sphd - kr * m1 + dy) * iI2
-        k4e = e1 - r1 * st1
-        k4f = e2 - r2 * st2
-        th += h6 * (k1a + 2.0 * (k2a + k3a) + k4a)
-        thd += h6 * (k1b + 2.0 * (k2b + k3b) + k4b)
-        ph += h6 * (k1c + 2.0 * (k2c + k3c) + k4c)
-        phd += h6 * (k1d + 2.0 * (k2d + k3d) + k4d)
-        t1 += h6 * (k1e + 2.0 * (k2e + k3e) + k4e)
-        t2 += h6 * (k1f + 2.0 * (k2f + k3f) + k4f)
-    x[0] = th
-    x[1] = thd
-    x[2] = ph
-    x[3] = phd
-    x[4] = t1
-    x[5] = t2
+# the plant's own RK4 (sim.model), compiled: the same source, hence the same bits
+_rk6 = _jit(rk4_step6)
+_rk7 = _jit(rk4_step7)
 
 
 # nominal NDI constants (packed by trms_hil.engine.batch.ndi_constants)
@@ -367,10 +180,18 @@ def run_loops(
                         ub = -sat
                     ua = ua + dist_v[k - 1, 0]
                     ub = ub + dist_v[k - 1, 1]
+                    dq0 = dist_t[k - 1, 0]
+                    dq1 = dist_t[k - 1, 1]
                     if variant == 6:
-                        _step6(c, xi, ua, ub, dt[k], substeps, dist_t[k - 1, 0], dist_t[k - 1, 1])
+                        r6 = _rk6(c, xi[0], xi[1], xi[2], xi[3], xi[4], xi[5], ua, ub, dt[k],
+                                  substeps, dq0, dq1)  # fmt: skip
+                        for j in range(6):
+                            xi[j] = r6[j]
                     else:
-                        _step7(c, xi, ua, ub, dt[k], substeps, dist_t[k - 1, 0], dist_t[k - 1, 1])
+                        r7 = _rk7(c, xi[0], xi[1], xi[2], xi[3], xi[4], xi[5], xi[6], ua, ub,
+                                  dt[k], substeps, dq0, dq1)  # fmt: skip
+                        for j in range(7):
+                            xi[j] = r7[j]
                     finite = True
                     for j in range(variant):
                         if not math.isfinite(xi[j]):

@@ -35,26 +35,27 @@ __all__ = [
 FloatArray = NDArray[np.float64]
 
 
-_POOLS: list[Any] = []
+_POOLS: dict[tuple[bool, ...], Any] = {}
+_BLAS_MODULES = ("numpy", "scipy.linalg", "slycot", "numba")
 
 
 def blas_single_thread() -> Any:
     """A context manager that limits BLAS/OpenMP pools to one thread (OpenBLAS threading
     makes small dense linear algebra ~100x slower here).
 
-    One ``threadpoolctl.ThreadpoolController`` is built on first use (after numpy, scipy
-    and slycot are loaded) and reused: ``threadpool_limits(1)`` rescans the loaded
-    libraries on every call, ~0.5 ms, which is more than a Riccati solve.
+    ``threadpool_limits(1)`` rescans the loaded libraries on every call (~0.5 ms, more
+    than a Riccati solve); here one ``threadpoolctl.ThreadpoolController`` is kept per set
+    of loaded BLAS-carrying packages (numpy, scipy, slycot, numba) and reused.
     """
-    if not _POOLS:
-        import importlib.util
+    import sys
 
+    key = tuple(m in sys.modules for m in _BLAS_MODULES)
+    pool = _POOLS.get(key)
+    if pool is None:
         from threadpoolctl import ThreadpoolController
 
-        if importlib.util.find_spec("slycot") is not None:
-            import slycot  # noqa: F401  (its BLAS must be in the controller's list)
-        _POOLS.append(ThreadpoolController())
-    return _POOLS[0].limit(limits=1)
+        pool = _POOLS[key] = ThreadpoolController()
+    return pool.limit(limits=1)
 
 
 class IllPosedLoop(ValueError):

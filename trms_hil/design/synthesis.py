@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.linalg as sla
+import slycot
 from scipy.linalg import lapack
 
 from trms_hil.core.errors import TrmsError
@@ -270,7 +271,6 @@ def _coupling(P: StateSpace, ny: int, nu: int, gamma: float, _p: _Parts | None) 
 
 
 def _sb10fd(P: StateSpace, ny: int, nu: int, gamma: float):
-    import slycot
     from slycot.exceptions import SlycotError
 
     n, m, p = P.nstates, P.ninputs, P.noutputs
@@ -330,7 +330,6 @@ def verify_controller(
     (Verification, StateSpace)
         The check and the closed loop Fl(P, K).
     """
-    import slycot
 
     cl = feedback_lft(P, K, ny, nu)
     poles = np.linalg.eigvals(cl.A)

@@ -17,8 +17,8 @@ from typing import Any
 
 import numpy as np
 
-from sim.errors import ConfigError
 from sim.scenario import Scenario
+from sim.validate import check_fields, integer, number
 
 
 @dataclass(frozen=True, slots=True)
@@ -104,15 +104,13 @@ class WireFaultSpec:
         Seed of the generator that draws the faults.
     """
 
-    drop_probability: float = 0.0
-    corrupt_probability: float = 0.0
-    seed: int = 0
+    drop_probability: float = number(0.0, unit="1", lo=0.0, hi=1.0, doc="a frame is not sent")
+    corrupt_probability: float = number(0.0, unit="1", lo=0.0, hi=1.0,
+                                        doc="one random bit of a frame is flipped")  # fmt: skip
+    seed: int = integer(0, lo=0, hi=2**63 - 1, doc="seed of the faults' generator")
 
     def __post_init__(self) -> None:
-        for name in ("drop_probability", "corrupt_probability"):
-            v = getattr(self, name)
-            if not (0.0 <= v <= 1.0):
-                raise ConfigError(f"faults.{name}: {v!r} not in [0, 1]")
+        check_fields(self, "faults")
 
     @property
     def active(self) -> bool:

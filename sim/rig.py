@@ -26,11 +26,12 @@ Imports :mod:`firmware_iface` and :mod:`sim` only.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -60,6 +61,7 @@ from sim.model import Plant, TRMSParams
 from sim.scenario import Scenario
 from sim.sensors import SensorModel
 from sim.tomlfile import read_toml
+from sim.validate import check_fields, flag, from_table, integer, number, text
 
 PACINGS = ("lockstep", "realtime")
 
@@ -105,45 +107,35 @@ class RigConfig:
         Injected wire faults on outgoing frames.
     """
 
-    rate_hz: float | None = None
-    pacing: str = "lockstep"
-    system_id: int = 1
-    component_id: int = 1
-    host_system: int | None = None
-    command_timeout_s: float = 0.1
-    heartbeat_period_s: float = 1.0
-    heartbeat_timeout_s: float = 3.0
-    idle_timeout_s: float = 2.0
-    startup_timeout_s: float = 30.0
-    resend_s: float = 0.25
-    signing_key_file: str | None = None
-    signing: str = "auto"
-    duration_s: float = 0.0
-    start_armed: bool = False
+    rate_hz: float | None = number(None, unit="Hz", lo=0.0, hi=10_000.0, lo_open=True,
+                                   optional=True, doc="sample rate (absent: the scenario's)")  # fmt: skip
+    pacing: str = text("lockstep", choices=PACINGS, doc="lockstep or realtime")
+    system_id: int = integer(1, lo=1, hi=255, doc="MAVLink system id (CAN node id)")
+    component_id: int = integer(1, lo=1, hi=255, doc="MAVLink component id")
+    host_system: int | None = integer(None, lo=1, hi=255, optional=True,
+                                      doc="listen only to this host system (absent: any)")  # fmt: skip
+    command_timeout_s: float = number(0.1, unit="s", lo=0.0, hi=10.0, lo_open=True,
+                                      doc="motor cut when no actuator frame came for this long")  # fmt: skip
+    heartbeat_period_s: float = number(1.0, unit="s", lo=0.0, hi=60.0, lo_open=True,
+                                       doc="rig heartbeat period (wall clock)")  # fmt: skip
+    heartbeat_timeout_s: float = number(3.0, unit="s", lo=0.0, hi=60.0, lo_open=True,
+                                        doc="armed and no host heartbeat this long: disarm")  # fmt: skip
+    idle_timeout_s: float = number(2.0, unit="s", lo=0.0, hi=3600.0, lo_open=True,
+                                   doc="lockstep: exit (motors cut) after this much silence")  # fmt: skip
+    startup_timeout_s: float = number(30.0, unit="s", lo=0.0, hi=3600.0, lo_open=True,
+                                      doc="lockstep: wait this long for the host's first frame")  # fmt: skip
+    resend_s: float = number(0.25, unit="s", lo=0.0, hi=60.0, lo_open=True,
+                             doc="lockstep: resend the current sample after this silence")  # fmt: skip
+    signing_key_file: str | None = text(None, max_len=4096, optional=True,
+                                        doc="MAVLink 2 key file, relative to the config file")  # fmt: skip
+    signing: str = text("auto", choices=("auto", "on", "off"),
+                        doc="auto: on with a key, required off loopback; on; off")  # fmt: skip
+    duration_s: float = number(0.0, unit="s", lo=0.0, hi=1e7, doc="stop after this rig time (0: never)")
+    start_armed: bool = flag(False, doc="start armed (tests, open loop)")
     faults: WireFaultSpec = field(default_factory=WireFaultSpec)
 
     def __post_init__(self) -> None:
-        if self.pacing not in PACINGS:
-            raise ConfigError(f"rig.pacing: {self.pacing!r} not one of {', '.join(PACINGS)}")
-        if self.rate_hz is not None and not (0.0 < self.rate_hz <= 10_000.0):
-            raise ConfigError(f"rig.rate_hz: {self.rate_hz!r} not in (0, 10000]")
-        for name in ("system_id", "component_id"):
-            v = getattr(self, name)
-            if not 1 <= v <= 255:
-                raise ConfigError(f"rig.{name}: {v!r} not in 1..255")
-        if self.host_system is not None and not 1 <= self.host_system <= 255:
-            raise ConfigError(f"rig.host_system: {self.host_system!r} not in 1..255")
-        for name in ("command_timeout_s", "heartbeat_period_s", "idle_timeout_s",
-                     "startup_timeout_s", "resend_s"):  # fmt: skip
-            v = getattr(self, name)
-            if not (math.isfinite(v) and v > 0.0):
-                raise ConfigError(f"rig.{name}: {v!r} must be a positive number of seconds")
-        if not (math.isfinite(self.heartbeat_timeout_s) and 0.0 < self.heartbeat_timeout_s <= 60.0):
-            raise ConfigError(f"rig.heartbeat_timeout_s: {self.heartbeat_timeout_s!r} not in (0, 60] s")
-        if not (math.isfinite(self.duration_s) and self.duration_s >= 0.0):
-            raise ConfigError(f"rig.duration_s: {self.duration_s!r} must be >= 0 seconds")
-        if self.signing not in ("auto", "on", "off"):
-            raise ConfigError(f"rig.signing: {self.signing!r} not one of auto, on, off")
+        check_fields(self, "rig")
 
     @property
     def host_timeout_s(self) -> float:
@@ -152,16 +144,7 @@ class RigConfig:
 
     def replace(self, **changes: Any) -> RigConfig:
         """A copy with some fields changed (validated again)."""
-        d = {f.name: getattr(self, f.name) for f in fields(self)}
-        d.update(changes)
-        return RigConfig(**d)
-
-
-_FLOAT_KEYS = {
-    "rate_hz", "command_timeout_s", "heartbeat_period_s", "heartbeat_timeout_s",
-    "idle_timeout_s", "startup_timeout_s", "resend_s", "duration_s",
-}  # fmt: skip
-_INT_KEYS = {"system_id", "component_id", "host_system"}
+        return dataclasses.replace(self, **changes)
 
 
 def parse_rig_config(
@@ -180,40 +163,18 @@ def parse_rig_config(
     rig = data.get("rig", {})
     if not isinstance(rig, dict):
         raise ConfigError(f"{where}: [rig] must be a table")
-    kw: dict[str, Any] = {}
-    known = {f.name for f in fields(RigConfig)} - {"faults"}
-    for key, value in rig.items():
-        if key not in known:
-            raise ConfigError(f"{where}: rig.{key}: unknown key")
-        if key in _FLOAT_KEYS:
-            if isinstance(value, bool) or not isinstance(value, int | float):
-                raise ConfigError(f"{where}: rig.{key}: expected a number, got {value!r}")
-            value = float(value)
-        elif key in _INT_KEYS:
-            if isinstance(value, bool) or not isinstance(value, int):
-                raise ConfigError(f"{where}: rig.{key}: expected an integer, got {value!r}")
-        elif key == "start_armed":
-            if not isinstance(value, bool):
-                raise ConfigError(f"{where}: rig.{key}: expected true/false, got {value!r}")
-        elif not isinstance(value, str):
-            raise ConfigError(f"{where}: rig.{key}: expected a string, got {value!r}")
-        if key == "signing_key_file" and base_dir is not None:
-            value = str((base_dir / value).resolve()) if not Path(value).is_absolute() else value
-        kw[key] = value
-    faults = data.get("faults", {})
-    if not isinstance(faults, dict):
-        raise ConfigError(f"{where}: [faults] must be a table")
-    fkw: dict[str, Any] = {}
-    for key, value in faults.items():
-        if key not in ("drop_probability", "corrupt_probability", "seed"):
-            raise ConfigError(f"{where}: faults.{key}: unknown key")
-        if isinstance(value, bool) or not isinstance(value, int | float):
-            raise ConfigError(f"{where}: faults.{key}: expected a number, got {value!r}")
-        fkw[key] = int(value) if key == "seed" else float(value)
-    try:
-        return RigConfig(faults=WireFaultSpec(**fkw), **kw)
-    except ConfigError as exc:
-        raise ConfigError(f"{where}: {exc}") from None
+    if "faults" in rig:
+        raise ConfigError(f"{where}.rig: unknown field 'faults'")
+
+    def key_path(value: str) -> str:
+        if base_dir is None or Path(value).is_absolute():
+            return value
+        return str((base_dir / value).resolve())
+
+    table = dict(rig)
+    if "faults" in data:
+        table["faults"] = data["faults"]
+    return from_table(RigConfig, table, f"{where}: rig", convert={"signing_key_file": key_path})
 
 
 def load_rig_config(path: str | os.PathLike[str]) -> RigConfig:

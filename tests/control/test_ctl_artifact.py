@@ -93,7 +93,7 @@ def test_refuses_nan(tmp_path: Path, lqi_ndi: ControllerArtifact) -> None:
     _refused(tmp_path, d, r"design_plant.B.*non-finite")
     d = _base(lqi_ndi)
     d["Ts"] = float("nan")
-    _refused(tmp_path, d, "'Ts': non-finite")
+    _refused(tmp_path, d, "'Ts': not a finite number")
 
 
 def test_refuses_unstable_controller(tmp_path: Path, lqi_ndi: ControllerArtifact) -> None:

@@ -26,7 +26,9 @@ Format (schema 1), keys in this order::
     created_utc   ISO 8601 time
     (any further keys are kept verbatim in ``extra``)
 
-Loading refuses, with one line naming file and field: unreadable or non-JSON files, an
+Loading refuses, with one line naming file and field: unreadable or non-JSON files, files
+over 4 MiB or nested deeper than 32 levels (``sim.validate.read_json``), controllers of
+more than 64 states (checked before anything is computed), an
 unknown schema, a Ts that differs from the loop period, non-finite numbers, wrong shapes,
 an unstable controller (spectral radius of A >= 1; for a "pid" block, integrators on the
 unit circle are allowed, > 1 is refused), an anti-windup gain that does not make
@@ -47,6 +49,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from firmware_iface.units import VOLTAGE_MAX_V
+from sim.errors import ConfigError
+from sim.validate import FieldSpec, read_json
 from trms_hil.control.pid import PIDParams
 from trms_hil.control.statespace import spectral_radius
 from trms_hil.core.errors import ArtifactError
@@ -74,6 +79,12 @@ STRUCTURES = ("ndi", "linear")
 N_IN = 4  # [r_pitch, r_yaw, y_pitch, y_yaw]
 N_OUT = 2  # [u1, u2]
 TS_RTOL = 1e-9
+#: Largest controller and design-plant order accepted (the shipped ones have 4..16).
+MAX_STATES = 64
+#: Field specs of the artifact's scalars (the validation layer, sim.validate).
+_TS_SPEC = FieldSpec("float", "s", 0.0, 1.0, lo_open=True, doc="sampling period")
+_GAMMA_SPEC = FieldSpec("float", "1", 0.0, 1e6, lo_open=True, doc="achieved H-infinity norm")
+_U0_SPEC = FieldSpec("float", "V", -VOLTAGE_MAX_V, VOLTAGE_MAX_V, doc="trim voltage")
 PID_MARGIN = 1e-9  # integrators of a PID realization sit at 1 (to rounding)
 
 FloatArray = NDArray[np.float64]
@@ -187,14 +198,32 @@ def _d(v: int | None) -> str:
     return "n" if v is None else str(v)
 
 
-def _number(value: Any, where: str, name: str, *, positive: bool = False) -> float:
+def _number(value: Any, where: str, name: str, *, positive: bool = False,
+            spec: FieldSpec | None = None) -> float:  # fmt: skip
+    if spec is not None:
+        try:
+            return float(spec.check(value, f"{where}: field {name!r}"))
+        except ConfigError as exc:
+            raise ArtifactError(str(exc)) from None
     if isinstance(value, bool) or not isinstance(value, int | float):
         raise ArtifactError(f"{where}: field {name!r}: expected a number, got {value!r}")
-    if not math.isfinite(value):
+    try:
+        v = float(value)
+    except OverflowError:
+        raise ArtifactError(f"{where}: field {name!r}: number too large") from None
+    if not math.isfinite(v):
         raise ArtifactError(f"{where}: field {name!r}: non-finite value {value!r}")
-    if positive and value <= 0:
+    if positive and v <= 0:
         raise ArtifactError(f"{where}: field {name!r}: must be > 0, got {value!r}")
-    return float(value)
+    return v
+
+
+def _order(value: Any, where: str, name: str) -> None:
+    """Refuse a matrix of more than MAX_STATES rows before parsing it."""
+    if isinstance(value, list) and len(value) > MAX_STATES:
+        raise ArtifactError(
+            f"{where}: field {name!r}: {len(value)} states, at most {MAX_STATES} are accepted"
+        )
 
 
 def _object(value: Any, where: str, name: str) -> dict[str, Any]:
@@ -247,7 +276,8 @@ def artifact_from_dict(
         raise ArtifactError(
             f"{where}: field 'kind': must be one of {', '.join(KINDS)}; got {kind!r}"
         )
-    Ts = _number(data["Ts"], where, "Ts", positive=True)
+    Ts = _number(data["Ts"], where, "Ts", spec=_TS_SPEC)
+    _order(data["A"], where, "A")
     A = _matrix(data["A"], where, "A", (None, None))
     n = A.shape[0]
     if A.shape != (n, n):
@@ -264,6 +294,7 @@ def artifact_from_dict(
     for key in ("A", "B", "C", "D"):
         if key not in dp_raw:
             raise ArtifactError(f"{where}: missing field 'design_plant.{key}'")
+    _order(dp_raw["A"], where, "design_plant.A")
     pA = _matrix(dp_raw["A"], where, "design_plant.A", (None, None))
     m = pA.shape[0]
     if pA.shape != (m, m):
@@ -276,7 +307,7 @@ def artifact_from_dict(
     )
 
     gamma_raw = data.get("gamma")
-    gamma = None if gamma_raw is None else _number(gamma_raw, where, "gamma", positive=True)
+    gamma = None if gamma_raw is None else _number(gamma_raw, where, "gamma", spec=_GAMMA_SPEC)
     structure = data.get("structure", "ndi")
     if structure not in STRUCTURES:
         raise ArtifactError(
@@ -285,7 +316,8 @@ def artifact_from_dict(
     u0_raw = data.get("u0", [0.0, 0.0])
     if not isinstance(u0_raw, list) or len(u0_raw) != 2:
         raise ArtifactError(f"{where}: field 'u0': expected [u1, u2], got {u0_raw!r}")
-    u0 = (_number(u0_raw[0], where, "u0[0]"), _number(u0_raw[1], where, "u0[1]"))
+    u0 = (_number(u0_raw[0], where, "u0[0]", spec=_U0_SPEC),
+          _number(u0_raw[1], where, "u0[1]", spec=_U0_SPEC))  # fmt: skip
 
     aw_raw = _object(data.get("antiwindup"), where, "antiwindup")
     method = aw_raw.get("method", "observer")
@@ -553,16 +585,5 @@ def load_artifact(path: str | Path, expected_Ts: float | None = None) -> Control
         One clear line for every refusal (see the module docstring).
     """
     path = Path(path)
-    try:
-        text = path.read_text()
-    except FileNotFoundError:
-        raise ArtifactError(f"{path}: controller artifact not found") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ArtifactError(f"{path}: cannot read artifact: {exc}") from None
-    try:
-        data = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise ArtifactError(
-            f"{path}: not valid JSON ({exc.msg} at line {exc.lineno} column {exc.colno})"
-        ) from None
+    data = read_json(path, "controller artifact", ArtifactError)
     return artifact_from_dict(data, str(path), expected_Ts)

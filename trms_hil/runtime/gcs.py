@@ -39,8 +39,9 @@ from firmware_iface.link import ReadBudget
 from firmware_iface.mavlink.codec import MAV, MavlinkCodec
 from firmware_iface.mavlink.signing import SigningConfig
 from firmware_iface.transport import UdpInEndpoint, open_endpoint, parse_link_url
+from sim.validate import spec_of
 from trms_hil.core.errors import LinkError
-from trms_hil.runtime.state import State, Tunables
+from trms_hil.runtime.state import State, Tunables, max_timeout_periods
 
 DEFAULT_GCS_URL = "mavlink:udpout:127.0.0.1:14550"
 #: The usual ground-station system id (QGroundControl, MAVProxy).
@@ -330,23 +331,23 @@ def _param_name(raw: Any) -> str:
     return name.rstrip("\x00")
 
 
-def max_timeout_periods(period_s: float) -> int:
-    """Largest sensor timeout in periods: 1000, and at most 1 s of loop time."""
-    return max(1, min(1000, int(1.0 / period_s + 1e-9)))
-
-
 def standard_params(loop: Any) -> list[Param]:
     """The PARAM table: reference amplitudes (gains on the scenario's steps), angle limits
-    and the failsafe timeout, with the bounds of the configuration file."""
-    from trms_hil.runtime.state import PITCH_LIMIT_MAX_RAD, YAW_LIMIT_MAX_RAD
+    and the failsafe timeout. The bounds are the Tunables' field specs, i.e. those of the
+    configuration file; the timeout is also held to 1 s of loop time at this rate."""
+
+    def param(name: str, field: str, hi: float | None = None, integer: bool = False) -> Param:
+        spec = spec_of(Tunables, field)
+        assert spec.lo is not None and spec.hi is not None
+        return Param(name, field, spec.lo, spec.hi if hi is None else hi, integer)
 
     return [
-        Param("REF_PITCH_GAIN", "ref_pitch_gain", 0.0, 2.0),
-        Param("REF_YAW_GAIN", "ref_yaw_gain", 0.0, 2.0),
-        Param("LIM_PITCH_RAD", "pitch_limit_rad", 0.05, PITCH_LIMIT_MAX_RAD),
-        Param("LIM_YAW_RAD", "yaw_limit_rad", 0.05, YAW_LIMIT_MAX_RAD),
-        Param("FS_TIMEOUT_PER", "sensor_timeout_periods", 1,
-              max_timeout_periods(loop.config.period_s), integer=True),
+        param("REF_PITCH_GAIN", "ref_pitch_gain"),
+        param("REF_YAW_GAIN", "ref_yaw_gain"),
+        param("LIM_PITCH_RAD", "pitch_limit_rad"),
+        param("LIM_YAW_RAD", "yaw_limit_rad"),
+        param("FS_TIMEOUT_PER", "sensor_timeout_periods",
+              hi=max_timeout_periods(loop.config.period_s), integer=True),
     ]
 
 

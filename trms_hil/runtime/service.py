@@ -18,64 +18,101 @@ from pathlib import Path
 from typing import Any
 
 from firmware_iface.frames import ArmCommand, NodeState, SensorFrame
-from sim.tomlfile import read_toml
+from firmware_iface.link import SIGNING_MODES
+from firmware_iface.units import VOLTAGE_MAX_V
+from sim.errors import ConfigError as _BaseConfigError
+from sim.validate import (
+    check_fields,
+    flag,
+    from_table,
+    integer,
+    integers,
+    number,
+    read_toml,
+    text,
+)
 from trms_hil.core.errors import ConfigError, LinkError
 from trms_hil.links.base import Link
 from trms_hil.runtime.loop import ServiceLoop
 from trms_hil.runtime.pacing import LockstepPacer, RealTimePacer
-from trms_hil.runtime.state import SafetyLimits, State
+from trms_hil.runtime.state import SafetyLimits, State, max_timeout_periods
 
+PACINGS = ("realtime", "lockstep")
 
 # ------------------------------------------------------------------ configuration
+# Every field has its unit, default and bounds in its spec (sim.validate, the one
+# validation layer): the file, code that builds a section and the ground station all
+# meet the same bounds. docs/service.md shows the tables (field_table of each section).
 @dataclass(frozen=True)
 class LoopSection:
-    """``[loop]``: rate_hz (Hz, 1..1000, default 100), pacing ("realtime" | "lockstep"),
-    lockstep_timeout_s (s, wall time to wait for the rig's answer, default 1.0),
-    lockstep_spin_s (s, poll without blocking this long before sleeping, default 0.002;
-    0 when the rig is a thread of this process, where spinning only fights for the GIL),
-    startup_timeout_s (s, real time: how long to wait for the rig's first sensor frame,
-    which starts the loop's clock; default 30), arm_timeout_s (s of loop time an arm
-    request waits for the rig before it expires; default 3)."""
+    """``[loop]``: rate, pacing and the loop's timeouts."""
 
-    rate_hz: float = 100.0
-    pacing: str = "realtime"
-    lockstep_timeout_s: float = 1.0
-    lockstep_spin_s: float = 0.002
-    startup_timeout_s: float = 30.0
-    arm_timeout_s: float = 3.0
+    rate_hz: float = number(100.0, unit="Hz", lo=1.0, hi=1000.0, doc="control rate")
+    pacing: str = text("realtime", choices=PACINGS,
+                       doc="realtime (monotonic deadlines) or lockstep (virtual rig)")  # fmt: skip
+    lockstep_timeout_s: float = number(1.0, unit="s", lo=0.001, hi=60.0,
+                                       doc="wall time to wait for the rig's answer before resending")  # fmt: skip
+    lockstep_spin_s: float = number(0.002, unit="s", lo=0.0, hi=0.1,
+                                    doc="poll without blocking this long before sleeping (0: always sleep)")  # fmt: skip
+    startup_timeout_s: float = number(30.0, unit="s", lo=0.1, hi=3600.0,
+                                      doc="wait this long for the rig's first sensor frame (else exit 3)")  # fmt: skip
+    arm_timeout_s: float = number(3.0, unit="s", lo=0.1, hi=30.0,
+                                  doc="an arm request the rig has not confirmed by then expires")  # fmt: skip
+
+    def __post_init__(self) -> None:
+        check_fields(self, "loop")
 
 
 @dataclass(frozen=True)
 class GcsSection:
-    """``[gcs]``: url (default udpout 127.0.0.1:14550; "" disables), attitude_rate_hz (20),
-    system_id (1), ground_station_ids (system ids whose commands are taken; [255])."""
+    """``[gcs]``: the ground-station link."""
 
-    url: str = "mavlink:udpout:127.0.0.1:14550"
-    attitude_rate_hz: float = 20.0
-    system_id: int = 1
-    ground_station_ids: tuple[int, ...] = (255,)
+    url: str = text("mavlink:udpout:127.0.0.1:14550", max_len=256,
+                    doc='MAVLink URL of the ground station ("" disables it)')  # fmt: skip
+    attitude_rate_hz: float = number(20.0, unit="Hz", lo=0.0, hi=100.0, doc="ATTITUDE rate (0: none)")
+    system_id: int = integer(1, lo=1, hi=254, doc="our system id towards the ground station")
+    ground_station_ids: tuple[int, ...] = integers((255,), lo=1, hi=255, max_len=16,
+                                                   doc="system ids whose commands are taken")  # fmt: skip
+
+    def __post_init__(self) -> None:
+        check_fields(self, "gcs")
 
 
 @dataclass(frozen=True)
 class LinkSection:
-    """``[link]``: signing_key (path to a 32-byte key file), signing ("auto": on with a
-    key, required on a link that is not loopback; "on"; "off"), signing_window_s (a new
-    signed stream must be within this of our clock; 5 s), raw_log (write the .tlog /
-    candump .log into the run directory)."""
+    """``[link]``: signing and raw traffic logs."""
 
-    signing_key: str = ""
-    signing: str = "auto"
-    signing_window_s: float = 5.0
-    raw_log: bool = False
+    signing_key: str = text("", max_len=4096, doc="32-byte MAVLink 2 key file (mode 600)")
+    signing: str = text("auto", choices=SIGNING_MODES,
+                        doc="auto: on with a key, required off loopback; on; off")  # fmt: skip
+    signing_window_s: float = number(5.0, unit="s", lo=0.0, hi=60.0, lo_open=True,
+                                     doc="a new signed stream must be this close to our clock")  # fmt: skip
+    raw_log: bool = flag(False, doc="traffic.tlog / traffic.log in the run directory")
+
+    def __post_init__(self) -> None:
+        check_fields(self, "link")
 
 
 @dataclass(frozen=True)
 class TelemetrySection:
-    """``[telemetry]``: rerun (save the .rrd beside the archive), viewer (none | spawn |
-    web | connect URL)."""
+    """``[telemetry]``: Rerun recording and live viewer."""
 
-    rerun: bool = True
-    viewer: str = "none"
+    rerun: bool = flag(True, doc="save telemetry.rrd beside the archive")
+    viewer: str = text("none", max_len=256, doc="none | spawn | web | connect [URL] (127.0.0.1)")
+
+    def __post_init__(self) -> None:
+        check_fields(self, "telemetry")
+
+
+@dataclass(frozen=True)
+class ActuatorsSection:
+    """``[actuators]``: the controller's voltage limit."""
+
+    saturation_v: float = number(2.5, unit="V", lo=0.0, hi=VOLTAGE_MAX_V, lo_open=True,
+                                 doc="symmetric motor-voltage limit (at most what the wire carries)")  # fmt: skip
+
+    def __post_init__(self) -> None:
+        check_fields(self, "actuators")
 
 
 @dataclass(frozen=True)
@@ -90,96 +127,45 @@ class ServiceConfig:
     gcs: GcsSection = field(default_factory=GcsSection)
     link: LinkSection = field(default_factory=LinkSection)
     telemetry: TelemetrySection = field(default_factory=TelemetrySection)
-    saturation_v: float = 2.5
+    actuators: ActuatorsSection = field(default_factory=ActuatorsSection)
+
+    def __post_init__(self) -> None:
+        top = max_timeout_periods(self.period_s)
+        if self.safety.sensor_timeout_periods > top:
+            raise ConfigError(
+                f"safety.sensor_timeout_periods: {self.safety.sensor_timeout_periods} periods "
+                f"is more than 1 s at {self.loop.rate_hz:g} Hz (at most {top})"
+            )
 
     @property
     def period_s(self) -> float:
         return 1.0 / self.loop.rate_hz
 
+    @property
+    def saturation_v(self) -> float:
+        """``[actuators] saturation_v``."""
+        return self.actuators.saturation_v
 
-def _section(cls: type, data: Any, where: str) -> Any:
-    if data is None:
-        return cls()
-    if not isinstance(data, dict):
-        raise ConfigError(f"{where}: expected a table")
-    fields = {f.name: f for f in cls.__dataclass_fields__.values()}  # type: ignore[attr-defined]
-    kwargs = {}
-    for key, value in data.items():
-        if key not in fields:
-            raise ConfigError(f"{where}: unknown field {key!r}")
-        default = getattr(cls(), key)
-        if isinstance(default, tuple):
-            ok = isinstance(value, list) and all(
-                isinstance(v, int) and not isinstance(v, bool) for v in value
-            )
-            value = tuple(value) if ok else value
-        elif isinstance(default, bool):
-            ok = isinstance(value, bool)
-        elif isinstance(default, int):
-            ok = isinstance(value, int) and not isinstance(value, bool)
-        elif isinstance(default, float):
-            ok = isinstance(value, int | float) and not isinstance(value, bool)
-            if ok and not math.isfinite(value):
-                raise ConfigError(f"{where}.{key}: not a finite number ({value!r})")
-            value = float(value) if ok else value
-        else:
-            ok = isinstance(value, str)
-        if not ok:
-            raise ConfigError(f"{where}.{key}: expected {type(default).__name__}, got {value!r}")
-        kwargs[key] = value
-    return cls(**kwargs)
+
+SECTIONS = ("loop", "safety", "gcs", "link", "telemetry", "actuators")
 
 
 def parse_service_config(data: dict[str, Any], where: str = "config") -> ServiceConfig:
-    """Validate a parsed TOML document into :class:`ServiceConfig`."""
-    known = {"loop", "safety", "gcs", "link", "telemetry", "actuators"}
+    """Validate a parsed TOML document into :class:`ServiceConfig` (one line per error)."""
     for key in data:
-        if key not in known:
+        if key not in SECTIONS:
             raise ConfigError(f"{where}: unknown table [{key}]")
-    loop = _section(LoopSection, data.get("loop"), f"{where}.loop")
-    if not 1.0 <= loop.rate_hz <= 1000.0:
-        raise ConfigError(f"{where}.loop.rate_hz: must be in [1, 1000], got {loop.rate_hz}")
-    if loop.pacing not in ("realtime", "lockstep"):
-        raise ConfigError(f"{where}.loop.pacing: must be realtime or lockstep, got {loop.pacing!r}")
-    if not loop.lockstep_timeout_s > 0:
-        raise ConfigError(f"{where}.loop.lockstep_timeout_s: must be > 0")
-    if not loop.startup_timeout_s > 0:
-        raise ConfigError(f"{where}.loop.startup_timeout_s: must be > 0")
-    if not 0 <= loop.lockstep_spin_s <= 0.1:
-        raise ConfigError(f"{where}.loop.lockstep_spin_s: must be in [0, 0.1] s")
-    safety = _section(SafetyLimits, data.get("safety"), f"{where}.safety")
-    if safety.sensor_timeout_periods < 1:
-        raise ConfigError(f"{where}.safety.sensor_timeout_periods: must be >= 1")
-    for name in ("pitch_limit_rad", "yaw_limit_rad", "rate_limit_rad_s", "rotor_limit_rad_s"):
-        if getattr(safety, name) <= 0:
-            raise ConfigError(f"{where}.safety.{name}: must be > 0")
-    gcs = _section(GcsSection, data.get("gcs"), f"{where}.gcs")
-    if gcs.system_id in (0, 255) or not 1 <= gcs.system_id <= 254:
-        raise ConfigError(f"{where}.gcs.system_id: must be in 1..254, got {gcs.system_id}")
-    if not gcs.ground_station_ids or not all(1 <= v <= 255 for v in gcs.ground_station_ids):
-        raise ConfigError(f"{where}.gcs.ground_station_ids: system ids in 1..255, at least one")
-    if not 0.1 <= loop.arm_timeout_s <= 30:
-        raise ConfigError(f"{where}.loop.arm_timeout_s: must be in [0.1, 30] s")
-    link = _section(LinkSection, data.get("link"), f"{where}.link")
-    if link.signing not in ("auto", "on", "off"):
-        raise ConfigError(f"{where}.link.signing: must be auto, on or off, got {link.signing!r}")
-    if not 0 < link.signing_window_s <= 60:
-        raise ConfigError(f"{where}.link.signing_window_s: must be in (0, 60] s")
-    tel = _section(TelemetrySection, data.get("telemetry"), f"{where}.telemetry")
+    try:
+        cfg = from_table(ServiceConfig, data, where)
+    except _BaseConfigError as exc:  # the layer's own class: the service's is exit code 2 too
+        raise ConfigError(str(exc)) from None
     from trms_hil.telemetry.rerun_sink import parse_viewer
 
     try:
-        parse_viewer(tel.viewer)
+        parse_viewer(cfg.telemetry.viewer)
     except ConfigError as exc:
         raise ConfigError(f"{where}.telemetry.viewer: {exc}") from None
-    act = data.get("actuators") or {}
-    if not isinstance(act, dict) or set(act) - {"saturation_v"}:
-        raise ConfigError(f"{where}.actuators: only saturation_v is allowed")
-    sat = act.get("saturation_v", 2.5)
-    if isinstance(sat, bool) or not isinstance(sat, int | float) or not (0 < sat <= 10):
-        raise ConfigError(f"{where}.actuators.saturation_v: must be in (0, 10] V, got {sat!r}")
-    return ServiceConfig(loop=loop, safety=safety, gcs=gcs, link=link, telemetry=tel,
-                         saturation_v=float(sat))  # fmt: skip
+    return cfg
 
 
 def load_service_config(path: str | Path | None) -> ServiceConfig:

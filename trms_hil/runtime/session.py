@@ -48,8 +48,8 @@ def config_for_scenario(
     loop = dataclasses.replace(config.loop, rate_hz=scenario.rate_hz, pacing=pacing,
                                lockstep_spin_s=config.loop.lockstep_spin_s if spin else 0.0)  # fmt: skip
     telemetry = dataclasses.replace(config.telemetry, rerun=config.telemetry.rerun and rerun)
-    return dataclasses.replace(config, loop=loop, telemetry=telemetry,
-                               saturation_v=scenario.actuators.saturation_v)  # fmt: skip
+    actuators = dataclasses.replace(config.actuators, saturation_v=scenario.actuators.saturation_v)
+    return dataclasses.replace(config, loop=loop, telemetry=telemetry, actuators=actuators)
 
 
 def choose_viewer(words: list[str] | None, configured: str) -> Any:

@@ -15,7 +15,10 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
+from firmware_iface.units import RATE_MAX_RAD_S, ROTOR_MAX_RAD_S
+from sim.validate import check_fields, integer, number
 from trms_hil.core.types import FailsafeReason, State
 
 __all__ = [
@@ -32,11 +35,36 @@ __all__ = [
 #: Largest configurable angle limits (rad): the beam's mechanical range, the yaw cable.
 PITCH_LIMIT_MAX_RAD = 1.5
 YAW_LIMIT_MAX_RAD = 3.2
+#: Largest sensor timeout: this many periods, and at most 1 s of loop time.
+TIMEOUT_MAX_PERIODS = 1000
+TIMEOUT_MAX_S = 1.0
+
+
+def max_timeout_periods(period_s: float) -> int:
+    """Largest sensor timeout in periods at ``period_s``: 1000, and at most 1 s."""
+    return max(1, min(TIMEOUT_MAX_PERIODS, int(TIMEOUT_MAX_S / period_s + 1e-9)))
+
+
+# One spec per limit, shared by the configuration ([safety]) and the ground station
+# (Tunables, the PARAM table): the same bounds everywhere (sim.validate).
+def _timeout(default: int) -> Any:
+    return integer(default, lo=1, hi=TIMEOUT_MAX_PERIODS, unit="periods",
+                   doc="FAILSAFE after this many periods without a new sensor frame (at most 1 s)")  # fmt: skip
+
+
+def _pitch(default: float) -> Any:
+    return number(default, unit="rad", lo=0.05, hi=PITCH_LIMIT_MAX_RAD,
+                  doc="FAILSAFE beyond this pitch (the beam's range is about ±1 rad)")  # fmt: skip
+
+
+def _yaw(default: float) -> Any:
+    return number(default, unit="rad", lo=0.05, hi=YAW_LIMIT_MAX_RAD,
+                  doc="FAILSAFE beyond this yaw (the cable allows about ±2.8 rad)")  # fmt: skip
 
 
 @dataclass(frozen=True)
 class SafetyLimits:
-    """Limits checked every cycle (all SI).
+    """Limits checked every cycle (all SI), ``[safety]``.
 
     Attributes
     ----------
@@ -46,16 +74,21 @@ class SafetyLimits:
         FAILSAFE beyond these angles (the TRMS beam's mechanical range is about ±1 rad in
         pitch; yaw is limited by its cable, about ±2.8 rad).
     rate_limit_rad_s : float
-        Rates beyond this are treated as sensor faults.
+        Rates beyond this are treated as sensor faults (at most what the wire carries).
     rotor_limit_rad_s : float
-        Rotor speeds beyond this are treated as sensor faults.
+        Rotor speeds beyond this are treated as sensor faults (at most the wire's range).
     """
 
-    sensor_timeout_periods: int = 3
-    pitch_limit_rad: float = 1.0
-    yaw_limit_rad: float = 2.8
-    rate_limit_rad_s: float = 20.0
-    rotor_limit_rad_s: float = 1000.0
+    sensor_timeout_periods: int = _timeout(3)
+    pitch_limit_rad: float = _pitch(1.0)
+    yaw_limit_rad: float = _yaw(2.8)
+    rate_limit_rad_s: float = number(20.0, unit="rad/s", lo=0.0, hi=RATE_MAX_RAD_S, lo_open=True,
+                                     doc="rates beyond this are a sensor fault")  # fmt: skip
+    rotor_limit_rad_s: float = number(1000.0, unit="rad/s", lo=0.0, hi=ROTOR_MAX_RAD_S,
+                                      lo_open=True, doc="rotor speeds beyond this are a sensor fault")  # fmt: skip
+
+    def __post_init__(self) -> None:
+        check_fields(self, "safety")
 
 
 @dataclass(frozen=True)
@@ -73,14 +106,19 @@ class Tunables:
         Sensor timeout in periods (the bounds of ``[safety]``).
     """
 
-    ref_pitch_gain: float = 1.0
-    ref_yaw_gain: float = 1.0
-    pitch_limit_rad: float = 1.0
-    yaw_limit_rad: float = 2.8
-    sensor_timeout_periods: int = 3
+    ref_pitch_gain: float = number(1.0, unit="1", lo=0.0, hi=2.0,
+                                   doc="amplitude of the scenario's pitch steps")  # fmt: skip
+    ref_yaw_gain: float = number(1.0, unit="1", lo=0.0, hi=2.0,
+                                 doc="amplitude of the scenario's yaw steps")  # fmt: skip
+    pitch_limit_rad: float = _pitch(1.0)
+    yaw_limit_rad: float = _yaw(2.8)
+    sensor_timeout_periods: int = _timeout(3)
 
     #: Fields whose increase loosens a failsafe (refused while armed).
     SAFETY_FIELDS = ("pitch_limit_rad", "yaw_limit_rad", "sensor_timeout_periods")
+
+    def __post_init__(self) -> None:
+        check_fields(self, "tunables")
 
     @classmethod
     def from_limits(cls, limits: SafetyLimits) -> Tunables:

@@ -20,9 +20,11 @@ from typing import Any
 
 import numpy as np
 
+from firmware_iface.units import VOLTAGE_MAX_V
 from sim.errors import ConfigError
 from sim.model import VARIANTS, TRMSParams, load_params
 from sim.tomlfile import read_toml
+from sim.validate import MAX_INT, FieldSpec
 
 __all__ = [
     "ActuatorSpec",
@@ -68,25 +70,13 @@ class _Table:
         hi: float | None = None,
         lo_open: bool = False,
     ) -> float:
-        v = self._get(key, default)
-        if isinstance(v, bool) or not isinstance(v, int | float):
-            raise ConfigError(f"{self.where}.{key}: expected a number, got {v!r}")
-        v = float(v)
-        if not math.isfinite(v):
-            raise ConfigError(f"{self.where}.{key}: not a finite number ({v!r})")
-        if lo is not None and (v <= lo if lo_open else v < lo):
-            raise ConfigError(f"{self.where}.{key}: must be {'>' if lo_open else '>='} {lo}, got {v}")
-        if hi is not None and v > hi:
-            raise ConfigError(f"{self.where}.{key}: must be <= {hi}, got {v}")
-        return v
+        # the one validation layer (sim.validate) checks type, finiteness and bounds
+        spec = FieldSpec("float", "", lo, hi, lo_open)
+        return float(spec.check(self._get(key, default), f"{self.where}.{key}"))
 
     def integer(self, key: str, default: int, *, lo: int | None = None) -> int:
-        v = self._get(key, default)
-        if isinstance(v, bool) or not isinstance(v, int):
-            raise ConfigError(f"{self.where}.{key}: expected an integer, got {v!r}")
-        if lo is not None and v < lo:
-            raise ConfigError(f"{self.where}.{key}: must be >= {lo}, got {v}")
-        return v
+        spec = FieldSpec("int", "", lo, MAX_INT)
+        return int(spec.check(self._get(key, default), f"{self.where}.{key}"))
 
     def string(self, key: str, default: str, choices: tuple[str, ...] | None = None) -> str:
         v = self._get(key, default)
@@ -415,7 +405,9 @@ def parse_scenario(
     se.done()
 
     ac = root.table("actuators")
-    actuators = ActuatorSpec(saturation_v=ac.number("saturation_v", 2.5, lo=0.0, lo_open=True))
+    actuators = ActuatorSpec(
+        saturation_v=ac.number("saturation_v", 2.5, lo=0.0, lo_open=True, hi=VOLTAGE_MAX_V)
+    )
     ac.done()
 
     disturbances = []

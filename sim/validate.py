@@ -213,7 +213,7 @@ class FieldSpec:
     def bounds_text(self) -> str:
         """The range as text, e.g. ``(0, 8.191]``."""
         if self.choices is not None:
-            return " | ".join(self.choices)
+            return ", ".join(self.choices)
         if self.lo is None and self.hi is None:
             return ""
         left = "(" if self.lo_open else "["
@@ -221,6 +221,17 @@ class FieldSpec:
         lo = "-inf" if self.lo is None else f"{self.lo:g}"
         hi = "inf" if self.hi is None else f"{self.hi:g}"
         return f"{left}{lo}, {hi}{right}"
+
+    def range_error(self, where: str, shown: str) -> ConfigError:
+        """The one-line error for a value outside the bounds."""
+        unit = f" {self.unit}" if self.unit not in ("", "1") else ""
+        if self.lo is not None and self.hi is not None:
+            need = f"in {self.bounds_text()}{unit}"
+        elif self.lo is not None:
+            need = f"{'>' if self.lo_open else '>='} {self.lo:g}{unit}"
+        else:
+            need = f"{'<' if self.hi_open else '<='} {self.hi:g}{unit}"
+        return ConfigError(f"{where}: must be {need}, got {shown}")
 
     def _in_range(self, v: float) -> bool:
         if self.lo is not None and (v <= self.lo if self.lo_open else v < self.lo):
@@ -262,7 +273,7 @@ class FieldSpec:
             if not math.isfinite(v):
                 raise ConfigError(f"{where}: not a finite number ({v!r})")
             if not self._in_range(v):
-                raise ConfigError(f"{where}: {v:g} {self.unit} outside {self.bounds_text()}".replace("  ", " "))
+                raise self.range_error(where, f"{v:g}")
             return v
         raise TypeError(f"unknown field kind {k!r}")  # pragma: no cover - programming error
 
@@ -272,7 +283,7 @@ class FieldSpec:
         if not -MAX_INT - 1 <= value <= MAX_INT:
             raise ConfigError(f"{where}: integer too large")
         if not self._in_range(value):
-            raise ConfigError(f"{where}: {value} outside {self.bounds_text()}")
+            raise self.range_error(where, str(value))
         return int(value)
 
 
@@ -409,5 +420,6 @@ def field_table(cls: Any) -> str:
             shown = "[" + ", ".join(str(v) for v in default) + "]"
         else:
             shown = "" if default is None else f"{default:g}" if isinstance(default, float) else str(default)
-        lines.append(f"| `{f.name}` | {spec.unit} | {shown} | {spec.bounds_text()} | {spec.doc} |")
+        cells = (f"`{f.name}`", spec.unit, shown, spec.bounds_text(), spec.doc)
+        lines.append("| " + " | ".join(c.replace("|", "\\|") for c in cells) + " |")
     return "\n".join(lines) + "\n"

@@ -26,7 +26,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from sim.errors import ConfigError as _BaseConfigError
 from sim.tomlfile import read_toml
+from sim.validate import FieldSpec
 from trms_hil.core.errors import ConfigError
 from trms_hil.design.evaluate import EvalSettings, known_metrics
 from trms_hil.design.pipeline import DesignOptions
@@ -158,11 +160,11 @@ class MOISpec:
 
 # ------------------------------------------------------------------ parsing
 def _num(where: str, value: Any, *, positive: bool = False) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise ConfigError(f"{where}: not a finite number ({value!r})")
-    if positive and value <= 0:
-        raise ConfigError(f"{where}: must be > 0 (got {value!r})")
-    return float(value)
+    # the one validation layer (sim.validate): type, finiteness (a huge integer too), bound
+    try:
+        return float(FieldSpec("float", "", 0.0 if positive else None, lo_open=True).check(value, where))
+    except _BaseConfigError as exc:
+        raise ConfigError(str(exc)) from None
 
 
 def _set_path(d: Any, path: str, value: float, where: str) -> None:

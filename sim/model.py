@@ -43,6 +43,9 @@ from numpy.typing import NDArray
 
 from sim.errors import ConfigError
 from sim.tomlfile import read_toml
+from sim.validate import FieldSpec
+
+_NUMBER = FieldSpec("float")
 
 __all__ = [
     "BatchPlant",
@@ -141,11 +144,8 @@ class TRMSParams:
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
-            v = getattr(self, f.name)
-            if isinstance(v, bool) or not isinstance(v, int | float):
-                raise ConfigError(f"field {f.name!r}: expected a number, got {v!r}")
-            if not math.isfinite(v):
-                raise ConfigError(f"field {f.name!r}: not a finite number ({v!r})")
+            # the one validation layer (sim.validate): a number, finite (a huge int too)
+            v = _NUMBER.check(getattr(self, f.name), f"field {f.name!r}")
             object.__setattr__(self, f.name, float(v))
         for name in ("I1", "I2", "T11", "T10", "T21", "T20", "Tp", "k1", "k2", "coulomb_width_rad_s"):
             if getattr(self, name) <= 0.0:

@@ -156,3 +156,19 @@ def test_the_configuration_tables_in_docs_are_the_specs():
     for cls in (LoopSection, SafetyLimits, GcsSection, LinkSection, TelemetrySection,
                 ActuatorsSection):  # fmt: skip
         assert field_table(cls) in doc, cls.__name__
+
+
+def test_a_parameter_file_with_a_huge_number_is_one_line(tmp_path):
+    import dataclasses
+
+    from sim.errors import ConfigError
+    from sim.model import TRMSParams, load_params
+
+    names = [f.name for f in dataclasses.fields(TRMSParams)]
+    lines = ["[params]"] + [f"{n} = {'9' * 4000 if n == 'I1' else getattr(TRMSParams(), n)!r}"
+                            for n in names]  # fmt: skip
+    path = tmp_path / "params.toml"
+    path.write_text("\n".join(lines) + "\n")
+    with pytest.raises(ConfigError) as info:
+        load_params(path)
+    assert "I1" in str(info.value) and "\n" not in str(info.value)

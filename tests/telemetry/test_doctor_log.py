@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import random
 import socket
 import subprocess
 import sys
@@ -213,7 +214,7 @@ def test_dump_survives_corruption_and_truncation(tlog: Path, tmp_path: Path, cap
 @pytest.mark.parametrize(
     ("name", "content", "msg"),
     [
-        ("noise.tlog", os.urandom(64) * 4, "nothing decodable"),
+        ("noise.tlog", random.Random(12).randbytes(64) * 4, "nothing decodable"),
         ("x.bin", b"abc", "unknown log type"),
         ("missing.tlog", None, "no such file"),
     ],
@@ -262,3 +263,15 @@ def test_mavlogdump_decodes_the_trms_messages_after_dialect_install(tlog: Path, 
     rows = [json.loads(ln) for ln in proc.stdout.splitlines() if ln.startswith("{")]
     assert len(rows) == 20 and rows[5]["data"]["pitch"] == 105_000
     assert rows[0]["meta"]["type"] == "TRMS_SENSOR"
+
+
+def test_random_bytes_never_dump_as_messages(tmp_path: Path) -> None:
+    """Random bytes used to pass as ``UNKNOWN_<id>`` frames (pymavlink cannot check the CRC
+    of an id outside the dialect): 3 of 7 runs of the noise case above failed that way."""
+    from trms_hil.cli.log import dump_tlog
+
+    for seed in range(200):
+        p = tmp_path / f"n{seed}.tlog"
+        p.write_bytes(random.Random(seed).randbytes(64) * 4)
+        res = dump_tlog(p, None, None)
+        assert sum(res.counts.values()) == 0, (seed, dict(res.counts))

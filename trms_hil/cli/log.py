@@ -72,6 +72,9 @@ class DumpResult:
     messages: list[dict[str, Any]] = field(default_factory=list)
     counts: Counter[str] = field(default_factory=Counter)
     bad: int = 0
+    #: frames with a message id outside the dialect: pymavlink cannot check their CRC
+    #: (no CRC_EXTRA), so they are counted and not shown (random bytes often look like one)
+    unknown_ids: int = 0
     truncated_tail: bool = False
     notes: list[str] = field(default_factory=list)
 
@@ -83,6 +86,7 @@ class DumpResult:
             "n_messages": sum(self.counts.values()),
             "counts": dict(sorted(self.counts.items())),
             "bad_records": self.bad,
+            "unknown_id_frames": self.unknown_ids,
             "truncated_tail": self.truncated_tail,
             "notes": self.notes,
             "messages": self.messages,
@@ -203,6 +207,9 @@ def dump_tlog(path: Path, types: set[str] | None, limit: int | None) -> DumpResu
         if name == "BAD_DATA":
             res.bad += 1
             continue
+        if name.startswith("UNKNOWN_"):
+            res.unknown_ids += 1
+            continue
         res.counts[name] += 1
         if types is not None and name not in types:
             continue
@@ -309,7 +316,10 @@ def _dump(args: argparse.Namespace) -> int:
     total = sum(res.counts.values())
     if total == 0 and (res.bad or res.truncated_tail or path.stat().st_size):
         what = "MAVLink tlog" if res.kind == "tlog" else "candump log of TRMS frames"
-        raise TrmsError(f"{path}: nothing decodable ({res.bad} bad records): not a {what}?")
+        unknown = f", {res.unknown_ids} with unknown ids" if res.unknown_ids else ""
+        raise TrmsError(
+            f"{path}: nothing decodable ({res.bad} bad records{unknown}): not a {what}?"
+        )
     if args.json:
         print(json.dumps(res.to_json(path), allow_nan=False))
         return 0
@@ -317,6 +327,8 @@ def _dump(args: argparse.Namespace) -> int:
         print(_text_line(e))
     summary = ", ".join(f"{k} {v}" for k, v in sorted(res.counts.items()))
     extra = f"; {res.bad} bad record(s) skipped" if res.bad else ""
+    if res.unknown_ids:
+        extra += f"; {res.unknown_ids} frame(s) with ids outside the dialect skipped"
     print(f"-- {total} message(s): {summary}{extra}", file=sys.stderr)
     for n in res.notes:
         print(f"-- note: {n}", file=sys.stderr)

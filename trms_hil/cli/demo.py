@@ -38,7 +38,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-rerun", action="store_true", help="do not write the .rrd")
     parser.add_argument("--gcs", metavar="URL", default="",
                         help="also serve a ground station, e.g. mavlink:udpout:127.0.0.1:14550")
-    parser.add_argument("--out", metavar="DIR", help="run directory (default runs/demo-TIME)")
+    parser.add_argument("--out", metavar="DIR", help="run directory, created new (default runs/demo-TIME)")
+    parser.add_argument("--force", action="store_true",
+                        help="reuse an existing --out directory (its run files are removed first)")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
 
 
@@ -57,15 +59,17 @@ def run(args: argparse.Namespace) -> int:
     from trms_hil.core.errors import TrmsError
     from trms_hil.links.base import open_link
     from trms_hil.metrics import format_table, metrics_from_run
-    from trms_hil.runtime.service import load_service_config
+    from trms_hil.runtime.service import EXIT_TELEMETRY, load_service_config
     from trms_hil.runtime.session import (
         DEFAULT_CONTROLLER,
+        build_controller,
         choose_viewer,
         config_for_scenario,
         run_session,
         signing_for,
     )
     from trms_hil.telemetry.archive import read_run
+    from trms_hil.telemetry.rundir import RunDir, RunDirError
 
     wall0 = time.perf_counter()
     scenario = load_scenario(args.scenario)
@@ -76,7 +80,9 @@ def run(args: argparse.Namespace) -> int:
                               spin=args.link != "can")  # fmt: skip
     viewer = choose_viewer(args.viewer, cfg.telemetry.viewer)
     controller = Path(args.controller) if args.controller else DEFAULT_CONTROLLER
-    run_dir = Path(args.out) if args.out else Path("runs") / time.strftime("demo-%Y%m%d-%H%M%S")
+    run_path = Path(args.out) if args.out else Path("runs") / time.strftime("demo-%Y%m%d-%H%M%S")
+    build_controller(controller, cfg)  # a bad artifact is refused before anything starts
+    run_dir = RunDir.create(run_path, force=args.force)
     rig_proc: subprocess.Popen[str] | None = None
     rig_thread: threading.Thread | None = None
     rig_runner = None
@@ -152,26 +158,38 @@ def run(args: argparse.Namespace) -> int:
             rig_summary = json.loads(out.strip().splitlines()[-1]) if out.strip() else None
         except json.JSONDecodeError:
             rig_summary = None
-    run = read_run(run_dir)
+    run = read_run(run_dir.path)
+    metrics = None
     try:  # RUNNING windows only; the scenario's duration is the run's intended end
         metrics = metrics_from_run(run)
     except (KeyError, ValueError) as exc:
-        raise TrmsError(f"{run_dir}: no metrics: {exc}") from None
-    mjson = metrics.to_json()
-    (run_dir / "metrics.json").write_text(json.dumps(mjson, indent=2) + "\n")
+        if not summary.telemetry_errors:
+            raise TrmsError(f"{run_dir.path}: no metrics: {exc}") from None
+        print(f"trms-hil: warning: no metrics from an incomplete archive: {exc}", file=sys.stderr)
+    mjson = metrics.to_json() if metrics is not None else None
+    if mjson is not None:
+        try:
+            run_dir.write_text("metrics.json", json.dumps(mjson, indent=2) + "\n")
+        except RunDirError as exc:
+            summary.telemetry_errors.append(str(exc))
+            print(f"trms-hil: telemetry write error: {exc}", file=sys.stderr)
+    run_dir.close()
     wall = time.perf_counter() - wall0
     counters = dict(summary.counters)
     if rig_summary is not None:
         counters["rig"] = rig_summary
-    result = {"run_dir": str(run_dir), "metrics": mjson, "counters": counters,
+    result = {"run_dir": str(run_dir.path), "metrics": mjson, "counters": counters,
               "wall_s": round(wall, 3)}  # fmt: skip
     if args.json:
         print(json.dumps(result))
     else:
         _print_table(scenario.name, args.link, controller, summary, wall)
-        print(format_table(metrics, source="simulation"))
+        if metrics is not None:
+            print(format_table(metrics, source="simulation"))
         if summary.failsafe_reason != "NONE":
             print(f"  FAILSAFE: {summary.failsafe_reason}")
+    if summary.telemetry_errors:
+        return EXIT_TELEMETRY
     return 0 if summary.failsafe_reason == "NONE" else 1
 
 

@@ -30,7 +30,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     # it pulls in numpy and pyarrow, and every command's arguments are built at start-up)
     parser.add_argument("--viewer", nargs="+", metavar="MODE",
                         help="live Rerun viewer: spawn | web | connect [URL] (127.0.0.1 only)")
-    parser.add_argument("--out", metavar="DIR", help="run directory (default runs/serve-TIME)")
+    parser.add_argument("--out", metavar="DIR", help="run directory, created new (default runs/serve-TIME)")
+    parser.add_argument("--force", action="store_true",
+                        help="reuse an existing --out directory (its run files are removed first)")
     parser.add_argument("--json", action="store_true", help="print the summary as JSON")
 
 
@@ -39,26 +41,33 @@ def run(args: argparse.Namespace) -> int:
 
     from sim.scenario import load_scenario
     from trms_hil.links.base import open_link
-    from trms_hil.runtime.service import load_service_config
-    from trms_hil.runtime.session import choose_viewer, run_session, signing_for
+    from trms_hil.runtime.service import EXIT_TELEMETRY, load_service_config
+    from trms_hil.runtime.session import build_controller, choose_viewer, run_session, signing_for
+    from trms_hil.telemetry.rundir import RunDir
 
     cfg = load_service_config(args.config)
     if args.lockstep:
         cfg = dataclasses.replace(cfg, loop=dataclasses.replace(cfg.loop, pacing="lockstep"))
     scenario = load_scenario(args.scenario)
     viewer = choose_viewer(args.viewer, cfg.telemetry.viewer)
-    run_dir = Path(args.out) if args.out else Path("runs") / time.strftime("serve-%Y%m%d-%H%M%S")
+    run_path = Path(args.out) if args.out else Path("runs") / time.strftime("serve-%Y%m%d-%H%M%S")
     options: dict[str, object] = {}
     signing = signing_for(args.link, cfg.link, "host")
     if signing is not None:
         options["signing"] = signing
+    build_controller(args.controller, cfg)  # a bad artifact is refused before anything starts
+    run_dir = RunDir.create(run_path, force=args.force)
     if cfg.link.raw_log:
-        run_dir.mkdir(parents=True, exist_ok=True)
         if args.link.startswith("mavlink:"):
             options["tlog"] = str(run_dir / "traffic.tlog")
         elif args.link.startswith("can:"):
             options["candump"] = str(run_dir / "traffic.log")
-    with open_link(args.link, **options) as link:
+    try:
+        link = open_link(args.link, **options)
+    except BaseException:
+        run_dir.discard_if_empty()
+        raise
+    with link:
         summary = run_session(
             link,
             controller_path=args.controller,
@@ -70,9 +79,10 @@ def run(args: argparse.Namespace) -> int:
             viewer=viewer,
             gcs_url=args.gcs,
         )
+    run_dir.close()
     if args.json:
         print(json.dumps(summary.to_json()))
     else:
         print(f"trms-hil serve: {summary.cycles} cycles, {summary.sim_s:.2f} s, final state "
               f"{summary.final_state}, exit: {summary.exit_reason}; run directory {summary.run_dir}")  # fmt: skip
-    return 0
+    return EXIT_TELEMETRY if summary.telemetry_errors else 0

@@ -11,8 +11,10 @@ import gc
 import json
 import math
 import signal
+import sys
 import threading
 import time
+from collections import deque
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -36,6 +38,7 @@ from trms_hil.links.base import Link
 from trms_hil.runtime.loop import ServiceLoop
 from trms_hil.runtime.pacing import LockstepPacer, RealTimePacer
 from trms_hil.runtime.state import SafetyLimits, State, max_timeout_periods
+from trms_hil.telemetry.rundir import RunDir, RunDirError
 
 PACINGS = ("realtime", "lockstep")
 
@@ -178,7 +181,12 @@ def load_service_config(path: str | Path | None) -> ServiceConfig:
 # ------------------------------------------------------------------ running
 @dataclass
 class RunSummary:
-    """What a run did; also written as ``summary.json``."""
+    """What a run did; also written as ``summary.json``.
+
+    ``telemetry_errors`` lists the archive's write failures (one line each, at most the
+    first 20); a run with any is not a complete record (``trms-hil serve``/``demo`` exit
+    with code 4).
+    """
 
     run_dir: str
     wall_s: float
@@ -189,9 +197,50 @@ class RunSummary:
     transitions: list[dict[str, Any]]
     counters: dict[str, Any]
     exit_reason: str
+    telemetry_errors: list[str] = field(default_factory=list)
 
     def to_json(self) -> dict[str, Any]:
         return asdict(self)
+
+
+#: Exit code of serve/demo when telemetry could not be written completely.
+EXIT_TELEMETRY = 4
+
+
+class TelemetryAlarm:
+    """Telemetry write errors, surfaced at once: a line on stderr (the first one, then at
+    most one every ``period_s`` with a count), a STATUSTEXT through the ground station,
+    and the list in the summary. ``report`` is called from the recorder's writer thread;
+    the loop thread drains the STATUSTEXT queue (a deque: no lock on the loop's side)."""
+
+    def __init__(self, period_s: float = 5.0, clock: Any = time.monotonic,
+                 stream: Any = None) -> None:  # fmt: skip
+        self.period_s = period_s
+        self.clock = clock
+        self.stream = stream
+        self.errors: list[str] = []
+        self.count = 0
+        self._next_print = -math.inf
+        self._pending: deque[str] = deque(maxlen=8)
+
+    def report(self, message: str) -> None:
+        self.count += 1
+        if len(self.errors) < 20:
+            self.errors.append(message)
+        now = self.clock()
+        if now >= self._next_print:
+            self._next_print = now + self.period_s
+            more = f" ({self.count} so far)" if self.count > 1 else ""
+            print(f"trms-hil: telemetry write error{more}: {message}; the loop keeps "
+                  "controlling, rows are being lost", file=self.stream or sys.stderr, flush=True)  # fmt: skip
+            self._pending.append(f"TELEMETRY ERROR: {message}")
+
+    def drain(self, gcs: Any) -> None:
+        """Loop thread: send the queued STATUSTEXTs."""
+        while self._pending:
+            text = self._pending.popleft()
+            if gcs is not None:
+                gcs.statustext(text, 2)
 
 
 class _StopFlag:
@@ -212,13 +261,14 @@ def run_service(
     loop: ServiceLoop,
     config: ServiceConfig,
     *,
-    run_dir: Path,
+    run_dir: Path | RunDir,
     recorder: Any,
     duration_s: float | None = None,
     arm: bool = True,
     gcs: Any = None,
     stop: threading.Event | None = None,
     install_signals: bool = True,
+    alarm: TelemetryAlarm | None = None,
 ) -> RunSummary:
     """Run the loop on ``link`` until done; see the module docstring.
 
@@ -293,6 +343,8 @@ def run_service(
             loop.ingest(tick.frames)
             loop.cycle(tick.now_s, tick.t_read)
             beats.poll()
+            if alarm is not None and alarm.count:
+                alarm.drain(gcs)
             if gcs is not None:
                 gcs.poll(tick.now_s)
             t_sim = tick.now_s
@@ -316,6 +368,8 @@ def run_service(
             signal.signal(sig, h)
     wall = time.perf_counter() - wall0
     rec_stats = recorder.close() if recorder is not None else None
+    if alarm is not None:
+        alarm.drain(gcs)
     if gcs is not None:
         gcs.close()
     sm = loop.sm
@@ -342,9 +396,18 @@ def run_service(
         ],
         counters=counters,
         exit_reason=exit_reason,
+        telemetry_errors=list(alarm.errors) if alarm is not None else [],
     )
-    run_dir.mkdir(parents=True, exist_ok=True)
-    (run_dir / "summary.json").write_text(json.dumps(summary.to_json(), indent=2) + "\n")
+    text = json.dumps(summary.to_json(), indent=2) + "\n"
+    try:
+        if isinstance(run_dir, RunDir):
+            run_dir.write_text("summary.json", text)
+        else:
+            with RunDir.open_existing(run_dir) as rd:
+                rd.write_text("summary.json", text)
+    except RunDirError as exc:
+        summary.telemetry_errors.append(str(exc))
+        print(f"trms-hil: telemetry write error: {exc}", file=sys.stderr, flush=True)
     if error is not None:
         raise error
     return summary

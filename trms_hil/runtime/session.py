@@ -21,7 +21,14 @@ from trms_hil.control.controller import Controller
 from trms_hil.core.errors import ConfigError
 from trms_hil.links.base import Link
 from trms_hil.runtime.loop import LoopConfig, ServiceLoop
-from trms_hil.runtime.service import LinkSection, RunSummary, ServiceConfig, run_service
+from trms_hil.runtime.service import (
+    LinkSection,
+    RunSummary,
+    ServiceConfig,
+    TelemetryAlarm,
+    run_service,
+)
+from trms_hil.telemetry.rundir import RunDir
 
 #: The controller the demo runs by default.
 DEFAULT_CONTROLLER = Path(__file__).resolve().parents[1] / "controllers" / "moi.json"
@@ -66,19 +73,21 @@ def run_session(
     controller_path: str | Path,
     scenario: Scenario,
     config: ServiceConfig,
-    run_dir: Path,
+    run_dir: Path | RunDir,
     duration_s: float | None,
     arm: bool = True,
     viewer: Any = None,
     gcs_url: str | None = None,
     metadata_extra: dict[str, Any] | None = None,
 ) -> RunSummary:
-    """Run the service loop on ``link`` with telemetry into ``run_dir``."""
+    """Run the service loop on ``link`` with telemetry into ``run_dir`` (a
+    :class:`~trms_hil.telemetry.rundir.RunDir`, or a path created new here)."""
     from trms_hil.telemetry.archive import run_metadata
     from trms_hil.telemetry.session import open_recorder
 
     controller, art = build_controller(controller_path, config)
-    run_dir.mkdir(parents=True, exist_ok=True)
+    if not isinstance(run_dir, RunDir):
+        run_dir = RunDir.create(run_dir)
     meta = run_metadata(
         config=_jsonable(asdict(config)),
         scenario=_jsonable(asdict(scenario)),
@@ -88,9 +97,11 @@ def run_session(
         extra=metadata_extra,
     )
     lockstep = config.loop.pacing == "lockstep"
+    alarm = TelemetryAlarm()
     recorder = open_recorder(run_dir, metadata=meta, rerun=config.telemetry.rerun, viewer=viewer,
                              saturation_v=config.saturation_v,
-                             capacity=1 << 17 if lockstep else 1 << 16)  # fmt: skip
+                             capacity=1 << 17 if lockstep else 1 << 16,
+                             on_error=alarm.report)  # fmt: skip
     loop = ServiceLoop(
         link,
         controller,
@@ -114,7 +125,7 @@ def run_session(
             recorder.close()
             raise
     return run_service(link, loop, config, run_dir=run_dir, recorder=recorder,
-                       duration_s=duration_s, arm=arm, gcs=gcs)  # fmt: skip
+                       duration_s=duration_s, arm=arm, gcs=gcs, alarm=alarm)  # fmt: skip
 
 
 def signing_for(url: str, link: LinkSection, name: str) -> SigningConfig | None:

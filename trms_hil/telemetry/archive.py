@@ -10,10 +10,24 @@ A run directory holds
     recorder.json      the recorder's final counters (rows written/dropped/bad, sink
                        errors), written on a clean close only.
 
-Every batch is written and the file object flushed to the kernel at once, so a process
-killed by SIGKILL leaves every batch it handed over (the writer hands one over at least
-every 100 ms). A clean close writes the end-of-stream marker. No fsync is done: the data
-survive a killed process, not a power cut (pass ``fsync_period_s`` for that).
+Every batch is serialised in memory and handed to the kernel with ``write(2)`` at once
+(no user-space buffer), so a process killed by SIGKILL leaves every batch it handed over
+(the writer hands one over every 50 ms, at most 100 ms). A clean close writes the
+end-of-stream marker. No fsync is done: the data survive a killed process, not a power
+cut (pass ``fsync_period_s`` for that).
+
+Nothing is lost or faked silently:
+
+- The files are created through :class:`~trms_hil.telemetry.rundir.RunDir` (new files
+  only, no symlink followed).
+- A batch whose write fails (a full disk, an I/O error) is cut off again
+  (``ftruncate`` to the end of the last good batch, so the stream stays readable), the
+  sink raises, and the recorder counts and reports it; ``rows_written`` counts only rows
+  that reached the file.
+- Every batch carries a CRC-32 (custom metadata ``trms.crc32``) over the schema message
+  and the batch's buffers. :func:`read_run` checks it and reports corrupted batches
+  (``Run.corrupt_batches``, and a note) instead of returning their rows; it reads message
+  by message and resynchronises on the next message after a damaged one.
 
 :func:`read_run` reads a directory or either file and tolerates a file truncated at any
 byte: it returns the complete batches before the cut and says so (``Run.truncated``).
@@ -21,15 +35,18 @@ byte: it returns the complete batches before the cut and says so (``Run.truncate
 
 from __future__ import annotations
 
+import contextlib
+import errno
 import json
 import os
 import platform
 import sys
 import time
+import zlib
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, BinaryIO
+from typing import Any
 
 import numpy as np
 
@@ -120,27 +137,103 @@ def _event_schema() -> Any:
     )
 
 
+CRC_KEY = "trms.crc32"
+_EOS = _IPC_CONTINUATION + b"\x00\x00\x00\x00"
+
+
+def batch_crc(schema_bytes: bytes, batch: Any) -> int:
+    """CRC-32 of a record batch: the schema message, the row count, and for every column
+    its length, null count, offset and buffers."""
+    crc = zlib.crc32(schema_bytes)
+    crc = zlib.crc32(batch.num_rows.to_bytes(8, "little"), crc)
+    for col in batch.columns:
+        head = (len(col), col.null_count, col.offset)
+        crc = zlib.crc32(b"".join(v.to_bytes(8, "little", signed=True) for v in head), crc)
+        for buf in col.buffers():
+            crc = zlib.crc32(b"\0" if buf is None else buf, crc)
+    return crc
+
+
+class _Collector:
+    """A write-only file object collecting what pyarrow writes (in memory)."""
+
+    closed = False
+
+    def __init__(self) -> None:
+        self.parts: list[bytes] = []
+
+    def write(self, data: Any) -> int:
+        self.parts.append(bytes(data))
+        return len(data)
+
+    def flush(self) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+    def take(self) -> bytes:
+        out = b"".join(self.parts)
+        self.parts.clear()
+        return out
+
+
+def _serialize(schema: Any, batch: Any = None, metadata: dict[str, str] | None = None) -> bytes:
+    """The IPC stream bytes of ``schema`` [+ ``batch``] without the end-of-stream marker."""
+    import pyarrow as pa
+
+    c = _Collector()
+    w = pa.ipc.new_stream(pa.PythonFile(c, mode="w"), schema)
+    if batch is not None:
+        w.write_batch(batch, custom_metadata=metadata)
+    w.close()
+    data = c.take()
+    return data[: -len(_EOS)] if data.endswith(_EOS) else data
+
+
 class _StreamFile:
-    """One Arrow IPC stream file, flushed to the kernel after every batch."""
+    """One Arrow IPC stream file written with ``write(2)``: every batch whole, or cut off.
 
-    def __init__(self, path: Path, schema: Any, fsync_period_s: float | None) -> None:
-        import pyarrow as pa
+    ``write`` raises OSError when the bytes did not all reach the file; the file is then
+    truncated back to the end of the last complete batch, so later batches can follow.
+    """
 
+    def __init__(self, fd: int, path: Path, schema: Any, fsync_period_s: float | None) -> None:
         self.path = path
-        self._fh: BinaryIO = open(path, "wb")
-        self._writer = pa.ipc.new_stream(self._fh, schema)
-        self._fh.flush()
+        self._fd = fd
+        self.schema = schema
+        self.schema_bytes = _serialize(schema)
+        self._good = 0
         self._fsync_period_s = fsync_period_s
         self._last_sync = time.monotonic()
         self._closed = False
+        self.errors = 0
+        self._write_all(self.schema_bytes)  # an error here is an error at open
+
+    def _write_all(self, data: bytes) -> None:
+        view = memoryview(data)
+        try:
+            while view:
+                n = os.write(self._fd, view)
+                if n <= 0:  # pragma: no cover - write(2) returns >= 1 or raises
+                    raise OSError(errno.EIO, "short write")
+                view = view[n:]
+        except OSError:
+            self.errors += 1
+            with contextlib.suppress(OSError):
+                os.ftruncate(self._fd, self._good)
+                os.lseek(self._fd, self._good, os.SEEK_SET)
+            raise
+        self._good += len(data)
 
     def write(self, batch: Any) -> None:
-        self._writer.write_batch(batch)
-        self._fh.flush()
+        crc = batch_crc(self.schema_bytes, batch)
+        data = _serialize(self.schema, batch, {CRC_KEY: f"{crc:08x}"})
+        self._write_all(data[len(self.schema_bytes) :])
         if self._fsync_period_s is not None:
             now = time.monotonic()
             if now - self._last_sync >= self._fsync_period_s:
-                os.fsync(self._fh.fileno())
+                os.fsync(self._fd)
                 self._last_sync = now
 
     def close(self) -> None:
@@ -148,12 +241,11 @@ class _StreamFile:
             return
         self._closed = True
         try:
-            self._writer.close()
-            self._fh.flush()
+            self._write_all(_EOS)
             if self._fsync_period_s is not None:
-                os.fsync(self._fh.fileno())
+                os.fsync(self._fd)
         finally:
-            self._fh.close()
+            os.close(self._fd)
 
 
 class ArchiveSink:
@@ -161,9 +253,9 @@ class ArchiveSink:
 
     Parameters
     ----------
-    run_dir : path
-        Created if missing; ``telemetry.arrows`` and ``events.arrows`` are written in it
-        (overwritten if present).
+    run_dir : RunDir or path
+        The run directory; a path is created as a new :class:`RunDir` (an existing one
+        is refused). ``telemetry.arrows`` and ``events.arrows`` are created new in it.
     schema : TelemetrySchema
         Row layout, must match the recorder's.
     metadata : mapping, optional
@@ -183,19 +275,29 @@ class ArchiveSink:
     ) -> None:
         import pyarrow as pa
 
+        from trms_hil.telemetry.rundir import RunDir, RunDirError
+
         self._pa = pa
-        self.run_dir = Path(run_dir)
-        self.run_dir.mkdir(parents=True, exist_ok=True)
+        self._own_dir = not isinstance(run_dir, RunDir)
+        self.dir: RunDir = run_dir if isinstance(run_dir, RunDir) else RunDir.create(run_dir)
+        self.run_dir = self.dir.path
         self.schema = schema
         self._arrow_schema = schema.arrow_schema(metadata)
-        self._telemetry = _StreamFile(
-            self.run_dir / TELEMETRY_FILE, self._arrow_schema, fsync_period_s
-        )
         self._event_arrow_schema = _event_schema()
-        self._events = _StreamFile(
-            self.run_dir / EVENTS_FILE, self._event_arrow_schema, fsync_period_s
-        )
+        try:
+            self._telemetry = _StreamFile(self.dir.open_fd(TELEMETRY_FILE),
+                                          self.run_dir / TELEMETRY_FILE,
+                                          self._arrow_schema, fsync_period_s)  # fmt: skip
+            self._events = _StreamFile(self.dir.open_fd(EVENTS_FILE), self.run_dir / EVENTS_FILE,
+                                       self._event_arrow_schema, fsync_period_s)  # fmt: skip
+        except OSError as exc:
+            raise RunDirError(f"{self.run_dir}: cannot start the archive ({exc.strerror})") from None
+        #: rows that reached the file (a failed batch is not counted)
         self.rows_written = 0
+        #: rows handed over whose write failed
+        self.rows_lost = 0
+        #: the recorder never detaches this sink: it is the source of truth
+        self.primary = True
 
     @property
     def path(self) -> Path:
@@ -207,7 +309,11 @@ class ArchiveSink:
         pa = self._pa
         arrays = [pa.array(columns[c.name], type=c.arrow_type()) for c in self.schema]
         batch = pa.RecordBatch.from_arrays(arrays, schema=self._arrow_schema)
-        self._telemetry.write(batch)
+        try:
+            self._telemetry.write(batch)
+        except OSError:
+            self.rows_lost += batch.num_rows
+            raise
         self.rows_written += batch.num_rows
 
     def write_events(self, events: list[Event]) -> None:
@@ -228,14 +334,18 @@ class ArchiveSink:
     def write_summary(self, stats: Any) -> None:
         """Write the recorder's final counters to ``recorder.json`` (called by the recorder)."""
         data = stats.to_json() if hasattr(stats, "to_json") else dict(stats)
-        (self.run_dir / SUMMARY_FILE).write_text(json.dumps(data, indent=1) + "\n")
+        self.dir.write_text(SUMMARY_FILE, json.dumps(data, indent=1) + "\n")
 
     def close(self) -> None:
         """Write the end-of-stream markers and close both files (idempotent)."""
         try:
             self._telemetry.close()
         finally:
-            self._events.close()
+            try:
+                self._events.close()
+            finally:
+                if self._own_dir:
+                    self.dir.close()
 
     def __enter__(self) -> ArchiveSink:
         return self
@@ -266,9 +376,13 @@ class Run:
         True if the file ended without an end-of-stream marker or inside a batch
         (a killed writer); the data are the complete batches before the cut.
     notes : tuple of str
-        What the reader noticed (header cut short, unreadable events ...).
+        What the reader noticed (header cut short, corrupted batches, unreadable
+        events ...).
     recorder_stats : dict or None
         ``recorder.json`` (the recorder's final counters) if the run closed cleanly.
+    corrupt_batches : int
+        Batches whose CRC failed or that did not parse; their rows are not in
+        ``columns`` (a reader of the run should say so).
     """
 
     columns: dict[str, np.ndarray]
@@ -280,6 +394,7 @@ class Run:
     truncated: bool
     notes: tuple[str, ...] = field(default=())
     recorder_stats: dict[str, Any] | None = None
+    corrupt_batches: int = 0
 
     @property
     def n_rows(self) -> int:
@@ -311,10 +426,19 @@ class _Stream:
     schema: Any
     batches: list[Any]
     truncated: bool
+    corrupt: int = 0
+    unchecked: int = 0
+    notes: tuple[str, ...] = ()
 
 
 def _read_stream(path: Path) -> _Stream:
-    """Read the complete batches of an IPC stream file, tolerating truncation."""
+    """Read an IPC stream file message by message: complete batches whose CRC holds.
+
+    A file cut off inside a message is ``truncated`` (a killed writer). A batch whose CRC
+    does not match, or a region that does not parse, is counted in ``corrupt`` and
+    skipped; reading goes on at the next message start. Batches without a CRC (archives
+    of older versions) are kept and counted in ``unchecked``.
+    """
     import pyarrow as pa
 
     data = path.read_bytes()
@@ -322,30 +446,79 @@ def _read_stream(path: Path) -> _Stream:
         return _Stream(None, [], True)
     if not data.startswith(_IPC_CONTINUATION[: len(data)]):
         raise ArchiveError(f"{path}: not an Arrow IPC stream (bad magic)")
+    buf = pa.py_buffer(data)
+    reader = pa.BufferReader(buf)
     try:
-        reader = pa.ipc.open_stream(pa.BufferReader(data))
-    except (pa.ArrowInvalid, OSError) as exc:
-        # A header cut short reads as "Expected to read N bytes" or similar; garbage
-        # after a valid continuation marker is a corrupt file.
+        head = pa.ipc.read_message(reader)
+    except (pa.ArrowInvalid, OSError, EOFError) as exc:
         if len(data) < 8 or _is_short_read(exc):
             return _Stream(None, [], True)
         raise ArchiveError(f"{path}: unreadable Arrow stream: {_one_line(exc)}") from exc
-    batches = []
+    if head.type != "schema":
+        raise ArchiveError(f"{path}: the stream does not start with a schema")
+    schema_bytes = data[: reader.tell()]
+    try:
+        schema = pa.ipc.read_schema(head)
+        schema.names  # noqa: B018 - decodes every field name (a damaged one fails here)
+    except Exception as exc:  # a damaged schema message can fail in many ways
+        raise ArchiveError(f"{path}: unreadable schema: {_one_line(exc)}") from exc
+    batches: list[Any] = []
+    corrupt = unchecked = 0
+    notes: list[str] = []
     truncated = False
-    while True:
+    pos = reader.tell()
+    n = len(data)
+    while pos < n:
+        if data.startswith(_EOS, pos) and pos + len(_EOS) == n:
+            break  # a clean end
+        reader.seek(pos)
         try:
-            batch = reader.read_next_batch()
-        except StopIteration:
-            break
-        except (pa.ArrowInvalid, OSError):
-            truncated = True
-            break
+            msg = pa.ipc.read_message(reader)
+            end = reader.tell()
+            if msg.type != "record batch":
+                raise pa.ArrowInvalid(f"unexpected {msg.type} message")
+            one = pa.ipc.open_stream(pa.py_buffer(schema_bytes + data[pos:end] + _EOS))
+            batch, meta = one.read_next_batch_with_custom_metadata()
+        except (pa.ArrowInvalid, OSError, EOFError, StopIteration, ValueError) as exc:
+            nxt = data.find(_IPC_CONTINUATION, pos + 1)
+            if nxt < 0:
+                if _is_short_read(exc) or isinstance(exc, EOFError):
+                    truncated = True  # the writer was killed inside this message
+                else:
+                    corrupt += 1
+                    notes.append(f"unreadable data from byte {pos} to the end")
+                break
+            corrupt += 1
+            notes.append(f"unreadable message at byte {pos}: {_one_line(exc)[:80]}")
+            pos = nxt
+            continue
+        pos = end
+        want = None if meta is None else meta.get(CRC_KEY.encode())
+        if want is None:
+            unchecked += 1
+            batches.append(batch)
+            continue
+        if not _intact(batch, want, schema_bytes):
+            corrupt += 1
+            continue
         batches.append(batch)
-    if not truncated:
-        # A clean close writes an end-of-stream marker (0xFFFFFFFF 0x00000000); a stream
-        # that simply stops after a batch was killed between batches.
-        truncated = not data.endswith(_IPC_CONTINUATION + b"\x00\x00\x00\x00")
-    return _Stream(reader.schema, batches, truncated)
+    else:
+        truncated = True  # no end-of-stream marker: killed between batches
+    if corrupt:
+        notes.insert(0, f"{corrupt} corrupted batch(es) skipped (CRC or structure)")
+    return _Stream(schema, batches, truncated, corrupt, unchecked, tuple(notes))
+
+
+def _intact(batch: Any, want: bytes, schema_bytes: bytes) -> bool:
+    """The CRC holds, the batch is structurally sound and has no nulls (every archive
+    column is non-nullable). Any failure to even look at it is damage too."""
+    try:
+        if want != f"{batch_crc(schema_bytes, batch):08x}".encode():
+            return False
+        batch.validate(full=True)
+        return all(col.null_count == 0 for col in batch.columns)
+    except Exception:  # a damaged batch can fail in pyarrow (or decode) in many ways
+        return False
 
 
 def _is_short_read(exc: BaseException) -> bool:
@@ -399,15 +572,18 @@ def read_run(path: str | os.PathLike[str]) -> Run:
 
     tel_path, ev_path = _resolve(path)
     stream = _read_stream(tel_path)
-    notes: list[str] = []
+    notes: list[str] = list(stream.notes)
     if stream.schema is None:
         schema = LOOP_SCHEMA
         metadata: dict[str, Any] = {}
         columns = schema.empty_columns()
         notes.append("file ends inside the stream header: no data")
     else:
-        schema = TelemetrySchema.from_arrow(stream.schema)
-        metadata = _metadata(stream.schema)
+        try:
+            schema = TelemetrySchema.from_arrow(stream.schema)
+            metadata = _metadata(stream.schema)
+        except Exception as exc:  # a damaged schema that still parsed
+            raise ArchiveError(f"{tel_path}: unreadable schema: {_one_line(exc)}") from exc
         if stream.batches:
             table = pa.Table.from_batches(stream.batches, schema=stream.schema)
             columns = {name: table.column(name).to_numpy() for name in stream.schema.names}
@@ -428,6 +604,8 @@ def read_run(path: str | os.PathLike[str]) -> Run:
         except ArchiveError as exc:
             notes.append(f"events unreadable: {exc}")
         else:
+            if ev.corrupt:
+                notes.append(f"events: {ev.corrupt} corrupted batch(es) skipped")
             evs: list[Event] = []
             for b in ev.batches:
                 d = b.to_pydict()
@@ -446,6 +624,7 @@ def read_run(path: str | os.PathLike[str]) -> Run:
         truncated=stream.truncated,
         notes=tuple(notes),
         recorder_stats=recorder_stats,
+        corrupt_batches=stream.corrupt,
     )
 
 

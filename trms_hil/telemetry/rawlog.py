@@ -36,6 +36,25 @@ __all__ = ["BackgroundWriter", "CandumpWriter", "TlogWriter"]
 _TLOG_TS = struct.Struct(">Q")
 
 
+def _create(path: Path) -> int:
+    """A new file (never an existing one, never through a symlink); its fd.
+
+    Raises
+    ------
+    trms_hil.telemetry.rundir.RunDirError
+        It exists or cannot be created (one line).
+    """
+    from trms_hil.telemetry.rundir import RunDirError
+
+    flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0)
+    try:
+        return os.open(path, flags, 0o644)
+    except FileExistsError:
+        raise RunDirError(f"{path}: exists (a run file is never overwritten)") from None
+    except OSError as exc:
+        raise RunDirError(f"{path}: cannot create it ({exc.strerror})") from None
+
+
 class TlogWriter:
     """Append MAVLink frames to a ``.tlog`` file.
 
@@ -47,8 +66,7 @@ class TlogWriter:
 
     def __init__(self, path: str | os.PathLike[str]) -> None:
         self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._fh = open(self.path, "wb")
+        self._fh = os.fdopen(_create(self.path), "wb")
         self.frames = 0
 
     def write(self, frame: bytes, t_unix_s: float | None = None) -> None:
@@ -85,9 +103,9 @@ class CandumpWriter:
         if not channel or any(c.isspace() for c in channel):
             raise ValueError(f"channel {channel!r} must be a non-empty word")
         self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
+
         self.channel = channel
-        self._fh = open(self.path, "w", encoding="ascii", newline="\n")
+        self._fh = os.fdopen(_create(self.path), "w", encoding="ascii", newline="\n")
         self.frames = 0
 
     @staticmethod

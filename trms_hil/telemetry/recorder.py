@@ -16,15 +16,19 @@ the queue, converts the batch to typed numpy columns and hands it to every sink:
     sink.write_summary(stats: RecorderStats) -> None     (optional, once, before close)
     sink.close() -> None
 
-A failing sink is counted (``sink_errors``) and the others keep receiving data; a sink
-that failed :data:`MAX_SINK_FAILURES` times in a row is detached.
+A failing sink is counted (``sink_errors``), reported at once through ``on_error`` (the
+service prints it and tells the ground station) and the others keep receiving data; a
+sink that failed :data:`MAX_SINK_FAILURES` times in a row is detached, except the
+*primary* one (``sink.primary``, the archive: the source of truth), which is tried again
+with every batch (a full disk may free up). ``rows_written`` counts the rows the primary
+sink reports as stored (``sink.rows_written``), not the rows handed to it.
 """
 
 from __future__ import annotations
 
 import threading
 from collections import deque
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol
 
@@ -69,7 +73,10 @@ class RecorderStats:
     rows_dropped : int
         Rows refused because the queue was full.
     rows_written : int
-        Rows handed to the sinks.
+        Rows that reached the archive file (the primary sink's count; without one, rows
+        handed to the sinks).
+    rows_lost : int
+        Rows handed to the archive whose write failed (a full disk ...).
     rows_bad : int
         Rows dropped by the writer because they did not fit the schema.
     events_recorded, events_dropped : int
@@ -89,6 +96,7 @@ class RecorderStats:
     rows_recorded: int
     rows_dropped: int
     rows_written: int
+    rows_lost: int
     rows_bad: int
     events_recorded: int
     events_dropped: int
@@ -119,6 +127,8 @@ class Recorder:
     start : bool
         Start the writer thread now (False: call :meth:`flush` yourself, e.g. in tests
         and lockstep runs that want determinism).
+    on_error : callable, optional
+        Called (from the writer thread) with a one-line message for every sink failure.
 
     Examples
     --------
@@ -135,13 +145,16 @@ class Recorder:
         event_capacity: int = 4096,
         flush_period_s: float = 0.05,
         start: bool = True,
+        on_error: Callable[[str], None] | None = None,
     ) -> None:
         if capacity < 1 or event_capacity < 1:
             raise ValueError("capacity must be >= 1")
         if not 0.0 < flush_period_s <= 0.1:
             raise ValueError(f"flush_period_s must be in (0, 0.1], got {flush_period_s}")
         self.schema = schema
+        self.on_error = on_error
         self._sinks: list[Sink] = list(sinks)
+        self._primary = next((k for k in self._sinks if getattr(k, "primary", False)), None)
         self._failures = [0] * len(self._sinks)
         self._capacity = capacity
         self._event_capacity = event_capacity
@@ -254,7 +267,7 @@ class Recorder:
 
     def _dispatch(self, method: str, payload: Any) -> None:
         for i, sink in enumerate(self._sinks):
-            if self._failures[i] >= MAX_SINK_FAILURES:
+            if self._failures[i] >= MAX_SINK_FAILURES and sink is not self._primary:
                 continue
             try:
                 getattr(sink, method)(payload)
@@ -266,7 +279,12 @@ class Recorder:
 
     def _note_error(self, where: str, exc: BaseException) -> None:
         self._sink_errors += 1
-        self._last_error = f"{where}: " + " ".join(str(exc).split())
+        self._last_error = f"{where}: " + (" ".join(str(exc).split()) or type(exc).__name__)
+        if self.on_error is not None:
+            try:
+                self.on_error(self._last_error)
+            except Exception:  # a broken reporter must not stop the writer
+                pass
 
     # ---------------------------------------------------------------- lifecycle
     def close(self) -> RecorderStats:
@@ -301,10 +319,12 @@ class Recorder:
 
     def stats(self) -> RecorderStats:
         """A snapshot of the counters."""
+        prim = self._primary
         return RecorderStats(
             rows_recorded=self._recorded,
             rows_dropped=self._dropped,
-            rows_written=self._written,
+            rows_written=self._written if prim is None else int(getattr(prim, "rows_written", 0)),
+            rows_lost=0 if prim is None else int(getattr(prim, "rows_lost", 0)),
             rows_bad=self._bad,
             events_recorded=self._events_recorded,
             events_dropped=self._events_dropped,

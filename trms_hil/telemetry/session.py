@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import argparse
 import os
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 from trms_hil.telemetry.archive import ArchiveSink
@@ -32,13 +32,14 @@ def open_recorder(
     flush_period_s: float = 0.05,
     extra_sinks: Sequence[Sink] = (),
     start: bool = True,
+    on_error: Callable[[str], None] | None = None,
 ) -> Recorder:
     """A :class:`Recorder` writing ``run_dir/telemetry.arrows`` (+ ``telemetry.rrd``).
 
     Parameters
     ----------
-    run_dir : path
-        Run directory (created).
+    run_dir : RunDir or path
+        Run directory (a path is created new: an existing one is refused).
     metadata : mapping, optional
         Run metadata (:func:`~trms_hil.telemetry.archive.run_metadata`).
     rerun : bool
@@ -53,14 +54,18 @@ def open_recorder(
         ``flush()`` themselves).
     extra_sinks : sequence
         More sinks (closed by the recorder).
+    on_error : callable, optional
+        Told every sink failure at once (one line).
     """
     sinks: list[Sink] = [ArchiveSink(run_dir, schema, metadata)]
     if rerun or viewer is not None:
         from trms_hil.telemetry.rerun_sink import RerunSink
 
-        sinks.append(RerunSink(run_dir, schema, saturation_v=saturation_v, viewer=viewer))
+        sinks.append(RerunSink(os.fspath(run_dir), schema, saturation_v=saturation_v,
+                               viewer=viewer))
     sinks.extend(extra_sinks)
-    return Recorder(schema, sinks, capacity=capacity, flush_period_s=flush_period_s, start=start)
+    return Recorder(schema, sinks, capacity=capacity, flush_period_s=flush_period_s, start=start,
+                    on_error=on_error)
 
 
 def add_viewer_argument(parser: argparse.ArgumentParser) -> None:

@@ -471,6 +471,9 @@ def _read_stream(path: Path) -> _Stream:
     while pos < n:
         if data.startswith(_EOS, pos) and pos + len(_EOS) == n:
             break  # a clean end
+        if n - pos < len(_EOS) and _EOS.startswith(data[pos:]):
+            truncated = True  # cut inside the end-of-stream marker
+            break
         reader.seek(pos)
         try:
             msg = pa.ipc.read_message(reader)

@@ -1,12 +1,18 @@
 """Design benchmarks (``python tools/bench.py design --json``).
 
-- ``synthesis_ms``: median wall time of generalized-plant assembly + γ iteration +
-  slycot controller + verification (closed-loop poles and H∞ norm) for the default MOI
-  spec at its recorded optimum (trms_hil/controllers/moi.json).
+- ``synthesis_ms``: median wall time of generalized-plant assembly + split into
+  independent blocks + γ search + central controller + verification (closed-loop poles
+  and slycot ab13dd H∞ norm) for the default MOI spec at its recorded optimum
+  (trms_hil/controllers/moi.json), i.e. ``hinf_synthesize`` as every design runs it.
 - ``python_control_ms``: the same problem the python-control way, in the same run:
   ``control.interconnect`` of the named blocks (G, Wp, Wu, Wn, M, Gd, summing
   junctions) + ``control.hinfsyn`` (slycot sb10ad from γ = 1e100); median of a few runs.
+  ``gamma`` and ``python_control_gamma`` beside it (they agree to python-control's
+  bisection tolerance).
 - ``speedup_vs_python_control``: the ratio (same run).
+- ``synthesis_coupled_ms``, ``python_control_coupled_ms``,
+  ``speedup_coupled_vs_python_control``: the same weights on the ``linear`` design model
+  (coupled axes: the problem does not split into one per axis), same run.
 - ``synthesis_unverified_ms``: our synthesis without the verification (what a search
   candidate could skip; every shipped artifact is verified), for reference.
 - ``moi_default_search_s``: the shipped spec's full search (``run_moi`` on
@@ -122,6 +128,25 @@ def run() -> dict[str, Any]:
         out["python_control_ms"] = round(1e3 * statistics.median(pc), 3)
         out["python_control_gamma"] = round(g_pc, 6)
         out["speedup_vs_python_control"] = round(out["python_control_ms"] / out["synthesis_ms"], 1)
+        from trms_hil.design.pipeline import design_model
+
+        Gc = design_model("linear").G
+        _ours(Gc, ws, spec)
+        times = []
+        for _ in range(30):
+            t = time.perf_counter()
+            _ours(Gc, ws, spec)
+            times.append(time.perf_counter() - t)
+        out["synthesis_coupled_ms"] = round(1e3 * statistics.median(times), 3)
+        pc = []
+        for _ in range(3):
+            t = time.perf_counter()
+            _python_control(Gc, ws)
+            pc.append(time.perf_counter() - t)
+        out["python_control_coupled_ms"] = round(1e3 * statistics.median(pc), 3)
+        out["speedup_coupled_vs_python_control"] = round(
+            out["python_control_coupled_ms"] / out["synthesis_coupled_ms"], 1
+        )
 
         from trms_hil.design.moi import evaluate_point, load_spec
 

@@ -191,3 +191,149 @@ def test_discrete_loop_check() -> None:
         0.01,
     )
     assert not check_discrete_loop(flipped, Gd).stable
+
+
+# ---------------------------------------------------------------- the γ search and blocks
+def _one_block(P: StateSpace, ny: int, nu: int) -> list:
+    """The whole plant as a single sub-problem (no split)."""
+    from trms_hil.design import synthesis as S
+
+    idx = (np.arange(P.nstates), np.arange(P.ninputs), np.arange(P.noutputs))
+    return [S._Block(*idx, P, ny, nu, S._parts(P, ny, nu))]
+
+
+@pytest.mark.parametrize(("structure", "ws"), CASES)
+def test_gamma_is_the_smallest_feasible_grid_point(structure: str, ws: WeightSet) -> None:
+    """γ lies on the grid (1 + rtol)^k, is feasible on the whole (unsplit) plant and the
+    grid point below it is not: whatever path the root-finder took."""
+    gp = build_generalized_plant(design_model(structure).G, ws)
+    rtol = 1e-3
+    r = hinf_synthesize(gp.P, 4, 2, gamma_min=0.01, gamma_max=100.0, rtol=rtol)
+    k = np.log(r.gamma) / np.log1p(rtol)
+    assert abs(k - round(k)) < 1e-6
+    assert gamma_feasible(gp.P, 4, 2, r.gamma)
+    assert not gamma_feasible(gp.P, 4, 2, r.gamma / (1 + rtol) * (1 + 1e-12))
+    assert r.gamma_lower == pytest.approx(r.gamma / (1 + rtol), rel=1e-12)
+    # a different bracket (another search path) lands on the same grid point
+    r2 = hinf_synthesize(gp.P, 4, 2, gamma_min=0.2, gamma_max=7.0, rtol=rtol)
+    assert r2.gamma == r.gamma
+
+
+def test_split_into_axes_equals_the_whole_problem(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The NDI design plant splits into one problem per axis; γ and the controller's
+    frequency response equal those of the unsplit problem (and of slycot sb10fd at that
+    γ on the whole plant)."""
+    from trms_hil.design import synthesis as S
+
+    gp = build_generalized_plant(design_model("ndi").G, _weights())
+    blocks = S._blocks(gp.P, 4, 2)
+    assert len(blocks) == 2
+    assert sorted(int(b.P.nstates) for b in blocks) == [8, 8]
+    split = hinf_synthesize(gp.P, 4, 2)
+    with monkeypatch.context() as m:
+        m.setattr(S, "_blocks", _one_block)
+        whole = hinf_synthesize(gp.P, 4, 2)
+    assert whole.gamma == split.gamma and whole.gamma_lower == split.gamma_lower
+    K_sb, _ = S._sb10fd(gp.P, 4, 2, split.gamma)
+    w = np.logspace(-2, 4, 60)
+    ref = freqresp(K_sb, w)
+    for K in (split.K, whole.K):
+        err = np.max(np.abs(freqresp(K, w) - ref)) / np.max(np.abs(ref))
+        assert err < 1e-7
+    # the split controller is block diagonal: u1 sees only [r1, y1], u2 only [r2, y2]
+    Kw = freqresp(split.K, np.array([1.0, 30.0]))
+    assert np.all(Kw[:, 0, [1, 3]] == 0) and np.all(Kw[:, 1, [0, 2]] == 0)
+
+
+def test_central_controller_formula_against_sb10fd() -> None:
+    """Our central controller (from the X, Y of the feasibility test) has slycot sb10fd's
+    transfer function at the same γ, on coupled (linear) and split plants, at γ_opt and
+    above; with D11 != 0 (an output disturbance) the formula declines and sb10fd is used."""
+    from trms_hil.design import synthesis as S
+
+    w = np.logspace(-2, 4, 40)
+    for structure, ws in CASES:
+        gp = build_generalized_plant(design_model(structure).G, ws)
+        r = hinf_synthesize(gp.P, 4, 2)
+        for g in (r.gamma, 1.3 * r.gamma):
+            for b in S._blocks(gp.P, 4, 2):
+                f, X, Y = S._solve(b.parts, g)
+                assert f is not None and f < 0
+                res = S._central(b.P, b.ny, b.nu, g, b.parts, X, Y)
+                nz, nw = b.P.noutputs - b.ny, b.P.ninputs - b.nu
+                if np.any(b.P.D[:nz, :nw]):
+                    assert res is None
+                    continue
+                assert res is not None
+                ref = freqresp(S._sb10fd(b.P, b.ny, b.nu, g)[0], w)
+                err = np.max(np.abs(freqresp(res[0], w) - ref)) / np.max(np.abs(ref))
+                assert err < 1e-6, (structure, g, err)
+
+
+def test_components_of_a_permuted_block_diagonal_system() -> None:
+    from trms_hil.design.synthesis import components
+
+    rng = np.random.default_rng(5)
+    parts = [StateSpace(rng.standard_normal((n, n)), rng.standard_normal((n, m)),
+                        rng.standard_normal((p, n)), rng.standard_normal((p, m)))
+             for n, m, p in ((3, 2, 1), (2, 1, 2), (4, 1, 1))]  # fmt: skip
+    from trms_hil.design.weights import diag_ss
+
+    D = diag_ss(parts)
+    px, pu, py = rng.permutation(9), rng.permutation(4), rng.permutation(4)
+    sys = StateSpace(D.A[np.ix_(px, px)], D.B[np.ix_(px, pu)], D.C[np.ix_(py, px)],
+                     D.D[np.ix_(py, pu)])  # fmt: skip
+    comps = components(sys)
+    assert len(comps) == 3
+    sizes = sorted((len(x), len(u), len(y)) for x, u, y in comps)
+    assert sizes == [(2, 1, 2), (3, 2, 1), (4, 1, 1)]
+    # every nonzero entry stays inside one component
+    lab_x, lab_u, lab_y = np.empty(9, int), np.empty(4, int), np.empty(4, int)
+    for c, (x, u, y) in enumerate(comps):
+        lab_x[x], lab_u[u], lab_y[y] = c, c, c
+    i, j = np.nonzero(sys.A)
+    assert np.all(lab_x[i] == lab_x[j])
+    i, j = np.nonzero(sys.B)
+    assert np.all(lab_x[i] == lab_u[j])
+    coupled = StateSpace(sys.A + 1e-3, sys.B, sys.C, sys.D)
+    assert len(components(coupled)) == 1
+
+
+def test_reduced_riccati_equals_the_full_one() -> None:
+    """The states dropped from the X (Y) Riccati equation are exact zero rows of the full
+    equation's stabilizing solution, and the kept block equals the reduced solution."""
+    from trms_hil.design import synthesis as S
+
+    gp = build_generalized_plant(design_model("ndi").G, _weights())
+    for b in S._blocks(gp.P, 4, 2):
+        p = b.parts
+        assert p.kx.size < b.P.nstates and p.ky.size < b.P.nstates
+        g = 2.0
+        f, X, Y = S._solve(p, g)
+        # the full Hamiltonians, no reduction
+        P = b.P
+        nw, nz = P.ninputs - b.nu, P.noutputs - b.ny
+        A, B, C, D = P.A, P.B, P.C, P.D
+        n = A.shape[0]
+        B1, C1, D1d, Dd1 = B[:, :nw], C[:nz], D[:nz, :], D[:, :nw]
+        R = D1d.T @ D1d
+        R[:nw, :nw] -= g * g * np.eye(nw)
+        H = np.block([[A, np.zeros((n, n))], [-C1.T @ C1, -A.T]]) - np.vstack(
+            [B, -C1.T @ D1d]) @ np.linalg.solve(R, np.hstack([D1d.T @ C1, B.T]))  # fmt: skip
+        Xf = S._ric(H)
+        Rt = Dd1 @ Dd1.T
+        Rt[:nz, :nz] -= g * g * np.eye(nz)
+        J = np.block([[A.T, np.zeros((n, n))], [-B1 @ B1.T, -A]]) - np.vstack(
+            [C.T, -B1 @ Dd1.T]) @ np.linalg.solve(Rt, np.hstack([Dd1 @ B1.T, C]))  # fmt: skip
+        Yf = S._ric(J)
+        assert Xf is not None and Yf is not None
+        scale = max(1.0, np.max(np.abs(Xf)))
+        assert np.max(np.abs(Xf[np.ix_(p.kx, p.kx)] - X)) <= 1e-9 * scale
+        drop = np.setdiff1d(np.arange(n), p.kx)
+        assert np.all(np.abs(Xf[drop]) <= 1e-12 * scale)
+        scale = max(1.0, np.max(np.abs(Yf)))
+        assert np.max(np.abs(Yf[np.ix_(p.ky, p.ky)] - Y)) <= 1e-9 * scale
+        drop = np.setdiff1d(np.arange(n), p.ky)
+        assert np.all(np.abs(Yf[drop]) <= 1e-12 * scale)
+        rho = np.max(np.abs(np.linalg.eigvals(Xf @ Yf)))
+        assert f == pytest.approx(np.log(rho / g**2), rel=1e-9, abs=1e-12)

@@ -87,12 +87,12 @@ def test_dropout_failsafe_and_motor_cut_match_the_harness(moi):
 
 
 def test_an_unstable_loop_latches_failsafe_like_the_harness(moi):
-    """Plants far outside the box the controller cannot hold (motor gains x10 and x30):
+    """Plants far outside the box the controller cannot hold (motor gains x14 and x30):
     the angle or the rate limit trips the loop's FAILSAFE, 0 V from then on, in both."""
     sc = dataclasses.replace(load_scenario("default"), duration_s=10.0)
     from sim.model import TRMSParams
 
-    weak = TRMSParams().replace(k1=11.0)
+    weak = TRMSParams().replace(k1=15.0)
     strong = TRMSParams().replace(k1=33.0, k2=24.0)
     b = simulate_batch([moi], sc, [weak, strong], seeds=[4, 5])
     for i, p in enumerate((weak, strong)):

@@ -55,10 +55,6 @@ class GeneralizedPlant:
         return self.P.nstates
 
 
-def _blk(rows: list[list[np.ndarray]]) -> np.ndarray:
-    return np.block(rows)
-
-
 def build_generalized_plant(G: StateSpace, weights: WeightSet) -> GeneralizedPlant:
     """Assemble the generalized plant of Eqs. 30-34 for the 2x2 design model ``G``.
 
@@ -79,54 +75,50 @@ def build_generalized_plant(G: StateSpace, weights: WeightSet) -> GeneralizedPla
     W = weights.ss()
     Wp, Wu, Wn, M = W["Wp"], W["Wu"], W["Wn"], W["M"]
     gi, go = weights.gd_matrices()
-    Ag, Bg, Cg, Dg = G.A, G.B, G.C, G.D
+    Cg, Dg = G.C, G.D
     ng, nm, np_, nuw, nn = G.nstates, M.nstates, Wp.nstates, Wu.nstates, Wn.nstates
-    Z = np.zeros
-    I2 = np.eye(2)
     # disturbance entry: y = G(u + gi d) + go d
-    Bd, Dd = Bg @ gi, Dg @ gi + go
+    Bd, Dd = G.B @ gi, Dg @ gi + go
     # y = Cg xg + Dg u + Dd d ; ym = Cm xm + Dm r ; e = y - ym
-    # rows: xg, xm, xp, xu, xn
-    A = _blk(
-        [
-            [Ag, Z((ng, nm)), Z((ng, np_)), Z((ng, nuw)), Z((ng, nn))],
-            [Z((nm, ng)), M.A, Z((nm, np_)), Z((nm, nuw)), Z((nm, nn))],
-            [Wp.B @ Cg, -Wp.B @ M.C, Wp.A, Z((np_, nuw)), Z((np_, nn))],
-            [Z((nuw, ng)), Z((nuw, nm)), Z((nuw, np_)), Wu.A, Z((nuw, nn))],
-            [Z((nn, ng)), Z((nn, nm)), Z((nn, np_)), Z((nn, nuw)), Wn.A],
-        ]
-    )
-    # inputs: r, d, n | u
-    B1 = _blk(
-        [
-            [Z((ng, 2)), Bd, Z((ng, 2))],
-            [M.B, Z((nm, 2)), Z((nm, 2))],
-            [-Wp.B @ M.D, Wp.B @ Dd, Z((np_, 2))],
-            [Z((nuw, 2)), Z((nuw, 2)), Z((nuw, 2))],
-            [Z((nn, 2)), Z((nn, 2)), Wn.B],
-        ]
-    )
-    B2 = _blk([[Bg], [Z((nm, 2))], [Wp.B @ Dg], [Wu.B], [Z((nn, 2))]])
-    C1 = _blk(
-        [
-            [Wp.D @ Cg, -Wp.D @ M.C, Wp.C, Z((2, nuw)), Z((2, nn))],
-            [Z((2, ng)), Z((2, nm)), Z((2, np_)), Wu.C, Z((2, nn))],
-        ]
-    )
-    D11 = _blk([[-Wp.D @ M.D, Wp.D @ Dd, Z((2, 2))], [Z((2, 2)), Z((2, 2)), Z((2, 2))]])
-    D12 = _blk([[Wp.D @ Dg], [Wu.D]])
-    C2 = _blk(
-        [
-            [Z((2, ng)), Z((2, nm)), Z((2, np_)), Z((2, nuw)), Z((2, nn))],
-            [Cg, Z((2, nm)), Z((2, np_)), Z((2, nuw)), Wn.C],
-        ]
-    )
-    D21 = _blk([[I2, Z((2, 2)), Z((2, 2))], [Z((2, 2)), Dd, Wn.D]])
-    D22 = _blk([[Z((2, 2))], [Dg]])
-    P = StateSpace(
-        A,
-        np.hstack([B1, B2]),
-        np.vstack([C1, C2]),
-        np.block([[D11, D12], [D21, D22]]),
-    )
-    return GeneralizedPlant(P=P, nw=6, nu=2, nz=4, ny=4, n_design=ng)
+    # states [xg, xm, xp, xu, xn]; inputs [r, d, n | u]; outputs [z1 = Wp e, z2 = Wu u | r, y + Wn n]
+    g, m, q, u = 0, ng, ng + nm, ng + nm + np_
+    e = u + nuw
+    n = e + nn
+    xg, xm, xp = slice(g, m), slice(m, q), slice(q, u)
+    xu, xn = slice(u, e), slice(e, n)
+    r, d, w_n, uu = slice(0, 2), slice(2, 4), slice(4, 6), slice(6, 8)
+    z1, z2, ym_r, ym_y = slice(0, 2), slice(2, 4), slice(4, 6), slice(6, 8)
+    A = np.zeros((n, n))
+    A[xg, xg] = G.A
+    A[xm, xm] = M.A
+    A[xp, xg] = Wp.B @ Cg
+    A[xp, xm] = -Wp.B @ M.C
+    A[xp, xp] = Wp.A
+    A[xu, xu] = Wu.A
+    A[xn, xn] = Wn.A
+    B = np.zeros((n, 8))
+    B[xg, d] = Bd
+    B[xm, r] = M.B
+    B[xp, r] = -Wp.B @ M.D
+    B[xp, d] = Wp.B @ Dd
+    B[xn, w_n] = Wn.B
+    B[xg, uu] = G.B
+    B[xp, uu] = Wp.B @ Dg
+    B[xu, uu] = Wu.B
+    C = np.zeros((8, n))
+    C[z1, xg] = Wp.D @ Cg
+    C[z1, xm] = -Wp.D @ M.C
+    C[z1, xp] = Wp.C
+    C[z2, xu] = Wu.C
+    C[ym_y, xg] = Cg
+    C[ym_y, xn] = Wn.C
+    D = np.zeros((8, 8))
+    D[z1, r] = -Wp.D @ M.D
+    D[z1, d] = Wp.D @ Dd
+    D[z1, uu] = Wp.D @ Dg
+    D[z2, uu] = Wu.D
+    D[ym_r, r] = np.eye(2)
+    D[ym_y, d] = Dd
+    D[ym_y, w_n] = Wn.D
+    D[ym_y, uu] = Dg
+    return GeneralizedPlant(P=StateSpace(A, B, C, D), nw=6, nu=2, nz=4, ny=4, n_design=ng)

@@ -3,20 +3,31 @@ independent verification.
 
 γ feasibility is decided by the Glover-Doyle (1988) conditions, evaluated here with numpy
 (two Hamiltonian Riccati equations by ordered Schur form and the coupling condition
-ρ(XY) < γ²); the bisection runs on log γ between bounds to a relative tolerance. The
-controller at the final γ comes from slycot's ``sb10fd`` (which itself does not check the
-coupling condition: it returns a destabilizing controller below γ_opt, so it is no
-feasibility test on its own). Every controller is then verified independently: the
-closed-loop poles must be stable and the closed-loop H∞ norm, recomputed by slycot's
-``ab13dd`` (Bruinsma-Steinbuch), must lie between the infeasible and the feasible end of
-the bracket. BLAS is limited to one thread (OpenBLAS threading makes a 14-state synthesis
-~100x slower on small matrices).
+ρ(XY) < γ²). The search runs on a fixed logarithmic grid γ_k = (1 + rtol)^k and returns
+the smallest feasible grid point whose lower neighbour is infeasible: the result depends
+on the plant and the grid only, not on the path of the root-finder (regula falsi on the
+coupling value, a secant while only the feasible side has one, bisection otherwise), so a
+faster search cannot move a shipped controller. A generalized plant that is block
+diagonal up to a permutation of states, inputs and outputs (the NDI design model with
+diagonal weights: one problem per axis) is split into its independent sub-problems: γ is
+feasible iff it is feasible for every one, their Riccati solutions are the diagonal
+blocks of the whole problem's, and the central controller is the block-diagonal
+combination of the sub-problems' central controllers at the common γ. The controller at
+the final γ comes from slycot's ``sb10fd`` (which itself does not check the coupling
+condition: it returns a destabilizing controller below γ_opt, so it is no feasibility test
+on its own). Every controller is then verified independently on the whole closed loop
+Fl(P, K): its poles must be stable and its H∞ norm, recomputed by slycot's ``ab13dd``
+(Bruinsma-Steinbuch; per independent block of the closed loop, the norm being their
+maximum), must lie between the infeasible and the feasible end of the bracket. BLAS is
+limited to one thread (OpenBLAS threading makes a 14-state synthesis ~100x slower on
+small matrices).
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import scipy.linalg as sla
@@ -31,6 +42,7 @@ __all__ = [
     "HinfResult",
     "SynthesisError",
     "Verification",
+    "components",
     "gamma_feasible",
     "hinf_synthesize",
     "verify_controller",
@@ -101,7 +113,9 @@ class HinfResult:
         Fl(P, K) from w to z.
     verification : Verification
     rcond : tuple of float
-        slycot's reciprocal condition estimates at the final γ.
+        Reciprocal condition numbers of the controller formulas at the final γ (the
+        smallest over the blocks): that of I − γ⁻²·Y·X (:func:`_central`), or slycot
+        ``sb10fd``'s four estimates where it computed the controller.
     """
 
     K: StateSpace
@@ -118,16 +132,15 @@ def _ric(H: np.ndarray) -> np.ndarray | None:
 
     None when H has eigenvalues on (or numerically at) the imaginary axis, when the
     stable invariant subspace is not a graph (U11 singular) or the result is not finite.
+    ``H`` is overwritten.
     """
     n = H.shape[0] // 2
+    scale = max(1.0, float(np.abs(H).max()))
     try:
         T, wr, _wi, U, info = _gees(H)
     except (np.linalg.LinAlgError, ValueError):
         return None
-    if info != 0:
-        return None
-    scale = max(1.0, float(np.max(np.abs(H))))
-    if np.min(np.abs(wr)) < 1e-10 * scale:
+    if info != 0 or float(np.abs(wr).min()) < 1e-10 * scale:
         return None
     sel = wr < 0
     if int(np.count_nonzero(sel)) != n:
@@ -135,23 +148,24 @@ def _ric(H: np.ndarray) -> np.ndarray | None:
     T, U, info = _trsen(sel, T, U)
     if info != 0:
         return None
-    U11, U21 = U[:n, :n], U[n:, :n]
-    try:
-        lu = sla.lu_factor(U11, check_finite=False)
-    except (np.linalg.LinAlgError, ValueError):
+    lu, piv, info = lapack.dgetrf(U[:n, :n])
+    if info != 0:
         return None
-    if np.min(np.abs(np.diag(lu[0]))) < 1e-12 * max(1.0, float(np.max(np.abs(lu[0])))):
+    if float(np.abs(lu.diagonal()).min()) < 1e-12 * max(1.0, float(np.abs(lu).max())):
         return None
-    X = sla.lu_solve(lu, U21.T, trans=1, check_finite=False).T  # U21 U11^-1
-    X = 0.5 * (X + X.T)
-    if not np.all(np.isfinite(X)):
+    Xt, info = lapack.dgetrs(lu, piv, U[n:, :n].T, trans=1)  # U11' X' = U21'
+    if info != 0:
+        return None
+    X = Xt.T
+    X = 0.5 * (X + Xt)
+    if not np.isfinite(X).all():
         return None
     return X
 
 
 def _gees(H: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, int]:
-    """Real Schur form T = U' H U with eigenvalues (LAPACK dgees, unsorted)."""
-    res = lapack.dgees(_no_sort, H, compute_v=1, sort_t=0, overwrite_a=0)
+    """Real Schur form T = U' H U with eigenvalues (LAPACK dgees, unsorted; H overwritten)."""
+    res = lapack.dgees(_no_sort, H, compute_v=1, sort_t=0, overwrite_a=1)
     T, _sdim, wr, wi, U = res[0], res[1], res[2], res[3], res[4]
     return T, wr, wi, U, int(res[-1])
 
@@ -162,13 +176,15 @@ def _no_sort(_re: float, _im: float) -> int:  # pragma: no cover - never called 
 
 def _trsen(sel: np.ndarray, T: np.ndarray, U: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
     """Reorder the Schur form so the selected eigenvalues lead (LAPACK dtrsen)."""
-    res = lapack.dtrsen(sel.astype(np.int32), T, U, job="N")
+    res = lapack.dtrsen(sel.astype(np.int32), T, U, job="N", overwrite_t=1, overwrite_q=1)
     return res[0], res[1], int(res[-1])
 
 
 def _psd(X: np.ndarray) -> bool:
-    ev = np.linalg.eigvalsh(X)
-    return bool(ev[0] >= -1e-9 * max(1.0, float(np.max(np.abs(ev)))))
+    ev, _v, info = lapack.dsyevd(X, compute_v=0)
+    if info != 0:
+        return False
+    return bool(ev[0] >= -1e-9 * max(1.0, float(np.abs(ev).max())))
 
 
 @dataclass(frozen=True)
@@ -176,7 +192,9 @@ class _Parts:
     """The γ-independent pieces of the two Hamiltonians (built once per plant).
 
     ``H(γ) = H0 − L·R(γ)⁻¹·Rr`` with ``R(γ) = R0 − γ²·E`` (E selects the w block), and
-    likewise ``J(γ) = J0 − Lt·Rt(γ)⁻¹·Rrt``.
+    likewise ``J(γ) = J0 − Lt·Rt(γ)⁻¹·Rrt``. H is built on the states ``kx`` only and J
+    on ``ky`` (see :func:`_reduce`); ``cx``, ``cy`` are the positions of the states in
+    both within ``kx`` and ``ky``.
     """
 
     H0: np.ndarray
@@ -187,8 +205,12 @@ class _Parts:
     Lt: np.ndarray
     Rrt: np.ndarray
     Rt0: np.ndarray
-    m1: int
-    p1: int
+    Ew: np.ndarray
+    Ez: np.ndarray
+    kx: np.ndarray
+    ky: np.ndarray
+    cx: np.ndarray
+    cy: np.ndarray
     d11_bound: float  # γ must exceed max(σ̄(U12⊥' D11), σ̄(D11 V21⊥))
 
 
@@ -205,29 +227,189 @@ def _d11_bound(D11: np.ndarray, D12: np.ndarray, D21: np.ndarray) -> float:
     return max(a, b)
 
 
+def _reduce(A: np.ndarray, out: np.ndarray) -> np.ndarray:
+    """States the Riccati solution needs (the others are exact zero rows and columns).
+
+    A state j is dropped when it drives no other kept state (column j of A zero off the
+    diagonal), does not reach the outputs of the equation (``out[:, j] = 0``: C1 for X)
+    and is stable on its own (A[j, j] < 0). Then X[j, :] = 0 solves the Riccati equation
+    and keeps its closed loop stable (block triangular, eigenvalue A[j, j]), so it is the
+    stabilizing solution. Repeated until no state drops. For Y pass A' and B1'. In the
+    model-matching plant this drops the Wn states from X and the Wu states from Y.
+    """
+    nz, onz, neg = A != 0, out != 0, np.diagonal(A) < 0
+    key = b"r%d,%d:" % out.shape + b"".join(np.packbits(k).tobytes() for k in (nz, onz, neg))
+    return _pattern_cached(key, lambda: _reduce_pattern(nz, onz, neg))
+
+
+def _reduce_pattern(nz: np.ndarray, onz: np.ndarray, neg: np.ndarray) -> np.ndarray:
+    off = nz.copy()
+    np.fill_diagonal(off, False)
+    candidate = ~np.any(onz, axis=0) & neg
+    keep = np.ones(nz.shape[0], dtype=bool)
+    while True:
+        drop = keep & candidate & ~off[keep].any(axis=0)
+        if not drop.any():
+            return np.flatnonzero(keep)
+        keep &= ~drop
+
+
 def _parts(P: StateSpace, ny: int, nu: int) -> _Parts:
     nw, nz = P.ninputs - nu, P.noutputs - ny
-    A, B, C = P.A, P.B, P.C
-    n = A.shape[0]
+    A, B, C, D = P.A, P.B, P.C, P.D
     B1, C1 = B[:, :nw], C[:nz]
-    D1dot, Ddot1 = P.D[:nz, :], P.D[:, :nw]
-    D11, D12, D21 = P.D[:nz, :nw], P.D[:nz, nw:], P.D[nz:, :nw]
-    Z = np.zeros((n, n))
-    # X: H = [A 0; -C1'C1 -A'] - [B; -C1'D1.] R^-1 [D1.'C1  B']
-    # Y: J = [A' 0; -B1B1' -A] - [C'; -B1D.1'] Rt^-1 [D.1B1'  C]
+    D1dot, Ddot1 = D[:nz, :], D[:, :nw]
+    D11, D12, D21 = D[:nz, :nw], D[:nz, nw:], D[nz:, :nw]
+    kx = _reduce(A, C1)
+    ky = _reduce(A.T, B1.T)
+    # X: H = [A 0; -C1'C1 -A'] - [B; -C1'D1.] R^-1 [D1.'C1  B']   (states kx)
+    Ax, Bx, C1x = A[np.ix_(kx, kx)], B[kx], C1[:, kx]
+    nx = kx.size
+    H0 = np.zeros((2 * nx, 2 * nx))
+    H0[:nx, :nx] = Ax
+    H0[nx:, :nx] = -C1x.T @ C1x
+    H0[nx:, nx:] = -Ax.T
+    # Y: J = [A' 0; -B1B1' -A] - [C'; -B1D.1'] Rt^-1 [D.1B1'  C]   (states ky)
+    Ay, B1y, Cy = A[np.ix_(ky, ky)], B1[ky], C[:, ky]
+    nyy = ky.size
+    J0 = np.zeros((2 * nyy, 2 * nyy))
+    J0[:nyy, :nyy] = Ay.T
+    J0[nyy:, :nyy] = -B1y @ B1y.T
+    J0[nyy:, nyy:] = -Ay
+    Ew = np.zeros((P.ninputs, P.ninputs))
+    Ew[:nw, :nw] = np.eye(nw)
+    Ez = np.zeros((P.noutputs, P.noutputs))
+    Ez[:nz, :nz] = np.eye(nz)
+    both = np.zeros(A.shape[0], dtype=bool)
+    both[kx] = True
+    inx = both.copy()
+    both[:] = False
+    both[ky] = True
+    common = np.flatnonzero(inx & both)
     return _Parts(
-        H0=np.block([[A, Z], [-C1.T @ C1, -A.T]]),
-        L=np.vstack([B, -C1.T @ D1dot]),
-        Rr=np.hstack([D1dot.T @ C1, B.T]),
+        H0=H0,
+        L=np.vstack([Bx, -C1x.T @ D1dot]),
+        Rr=np.hstack([D1dot.T @ C1x, Bx.T]),
         R0=D1dot.T @ D1dot,
-        J0=np.block([[A.T, Z], [-B1 @ B1.T, -A]]),
-        Lt=np.vstack([C.T, -B1 @ Ddot1.T]),
-        Rrt=np.hstack([Ddot1 @ B1.T, C]),
+        J0=J0,
+        Lt=np.vstack([Cy.T, -B1y @ Ddot1.T]),
+        Rrt=np.hstack([Ddot1 @ B1y.T, Cy]),
         Rt0=Ddot1 @ Ddot1.T,
-        m1=nw,
-        p1=nz,
+        Ew=Ew,
+        Ez=Ez,
+        kx=kx,
+        ky=ky,
+        cx=np.searchsorted(kx, common),
+        cy=np.searchsorted(ky, common),
         d11_bound=_d11_bound(D11, D12, D21),
     )
+
+
+_PATTERNS: dict[bytes, Any] = {}  # structural results by sparsity pattern (bounded)
+
+
+def _pattern_cached(key: bytes, compute: Any) -> Any:
+    """``compute()`` once per pattern ``key`` (the result depends on the pattern only)."""
+    hit = _PATTERNS.get(key)
+    if hit is None:
+        if len(_PATTERNS) > 256:
+            _PATTERNS.clear()
+        hit = _PATTERNS[key] = compute()
+    return hit
+
+
+def components(sys: StateSpace) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Independent subsystems of ``sys``: (state, input, output) index arrays of each.
+
+    The connected components of the graph whose nodes are the states, inputs and outputs
+    and whose edges are the nonzero entries of A (state-state), B (state-input), C
+    (output-state) and D (output-input). After permuting states, inputs and outputs by
+    component, every matrix is block diagonal, exactly (zeros are tested as zeros).
+    Components are ordered by their smallest node (states first, then inputs, outputs).
+    """
+    n, m, p = sys.nstates, sys.ninputs, sys.noutputs
+    masks = (sys.A != 0, sys.B != 0, sys.C != 0, sys.D != 0)
+    key = b"c%d,%d,%d:" % (n, m, p) + b"".join(np.packbits(k).tobytes() for k in masks)
+    return _pattern_cached(key, lambda: _components(n, m, p, *masks))
+
+
+def _components(
+    n: int, m: int, p: int, A: np.ndarray, B: np.ndarray, C: np.ndarray, D: np.ndarray
+) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    N = n + m + p
+    M = np.zeros((N, N), dtype=bool)
+    M[:n, :n] = A
+    M[:n, n : n + m] = B
+    M[n + m :, :n] = C
+    M[n + m :, n : n + m] = D
+    M |= M.T
+    M[np.diag_indices(N)] = True
+    seen = np.zeros(N, dtype=bool)
+    out = []
+    for start in range(N):
+        if seen[start]:
+            continue
+        comp = M[start].copy()
+        while True:  # grow the component by its neighbours until it stops growing
+            grown = M[comp].any(axis=0)
+            if np.array_equal(grown, comp):
+                break
+            comp = grown
+        seen |= comp
+        idx = np.flatnonzero(comp)
+        out.append((idx[idx < n], idx[(idx >= n) & (idx < n + m)] - n, idx[idx >= n + m] - (n + m)))
+    return out
+
+
+def _sub(sys: StateSpace, xs: np.ndarray, ins: np.ndarray, outs: np.ndarray) -> StateSpace:
+    """The subsystem on states ``xs``, inputs ``ins``, outputs ``outs``."""
+    return StateSpace(sys.A[xs][:, xs], sys.B[xs][:, ins], sys.C[outs][:, xs], sys.D[outs][:, ins])
+
+
+@dataclass(frozen=True)
+class _Block:
+    """One independent sub-problem of a generalized plant.
+
+    ``x``, ``inp``, ``out``: its states, inputs (w before u, as in the whole plant) and
+    outputs (z before y); ``P`` the sub-plant, ``ny``, ``nu`` its measurements and
+    controls, ``parts`` its Hamiltonian pieces.
+    """
+
+    x: np.ndarray
+    inp: np.ndarray
+    out: np.ndarray
+    P: StateSpace
+    ny: int
+    nu: int
+    parts: _Parts
+
+
+def _blocks(P: StateSpace, ny: int, nu: int) -> list[_Block]:
+    """Split the H∞ problem into independent sub-problems (one block if it does not split).
+
+    A split is used only when every component has states, exogenous inputs, controls,
+    errors and measurements; otherwise the whole plant is one block.
+    """
+    nw, nz = P.ninputs - nu, P.noutputs - ny
+    whole = [(np.arange(P.nstates), np.arange(P.ninputs), np.arange(P.noutputs))]
+    comps = components(P) if P.nstates > 0 else whole
+    if len(comps) > 1:
+        for xs, ins, outs in comps:
+            if not (
+                xs.size
+                and np.any(ins < nw)
+                and np.any(ins >= nw)
+                and np.any(outs < nz)
+                and np.any(outs >= nz)
+            ):
+                comps = whole
+                break
+    blocks = []
+    for xs, ins, outs in comps:
+        sub = P if len(comps) == 1 else _sub(P, xs, ins, outs)
+        bny, bnu = int(np.count_nonzero(outs >= nz)), int(np.count_nonzero(ins >= nw))
+        blocks.append(_Block(xs, ins, outs, sub, bny, bnu, _parts(sub, bny, bnu)))
+    return blocks
 
 
 def gamma_feasible(P: StateSpace, ny: int, nu: int, gamma: float) -> bool:
@@ -236,38 +418,90 @@ def gamma_feasible(P: StateSpace, ny: int, nu: int, gamma: float) -> bool:
     Conditions: γ > max(σ̄(U12⊥'D11), σ̄(D11 V21⊥)); the Hamiltonians H∞ and J∞ (built
     with R = D1•'D1• − diag(γ²I, 0) and R̃ = D•1 D•1' − diag(γ²I, 0), invariant under the
     normalizations of u and y) have stabilizing Riccati solutions X, Y >= 0; and
-    ρ(XY) < γ². D22 does not affect existence.
+    ρ(XY) < γ². D22 does not affect existence. Evaluated on the whole plant (no split).
     """
-    f = _coupling(P, ny, nu, gamma, None)
+    f = _coupling(_parts(P, ny, nu), gamma)
     return f is not None and f < 0.0
 
 
-def _coupling(P: StateSpace, ny: int, nu: int, gamma: float, _p: _Parts | None) -> float | None:
-    """log(ρ(XY)/γ²) if X, Y >= 0 exist at γ, else None (feasible iff the value < 0)."""
-    p = _p if _p is not None else _parts(P, ny, nu)
+def _solve(p: _Parts, gamma: float) -> tuple[float | None, np.ndarray | None, np.ndarray | None]:
+    """(log(ρ(XY)/γ²), X, Y) at γ on the reduced states (``p.kx``, ``p.ky``); the value
+    is None when X or Y >= 0 does not exist (then X, Y may be None too).
+
+    Feasible iff the value is < 0. X and Y are zero outside their states, so the nonzero
+    eigenvalues of XY are those of the product of their blocks on the common states.
+    """
     if gamma <= p.d11_bound:
-        return None
+        return None, None, None
     g2 = gamma * gamma
-    R = p.R0.copy()
-    R[: p.m1, : p.m1] -= g2 * np.eye(p.m1)
-    try:
-        Ri = np.linalg.inv(R)
-    except np.linalg.LinAlgError:
-        return None
-    X = _ric(p.H0 - p.L @ (Ri @ p.Rr))
+    _lu, _piv, RiRr, info = lapack.dgesv(p.R0 - g2 * p.Ew, p.Rr)
+    if info != 0:
+        return None, None, None
+    X = _ric(p.H0 - p.L @ RiRr)
     if X is None or not _psd(X):
-        return None
-    Rt = p.Rt0.copy()
-    Rt[: p.p1, : p.p1] -= g2 * np.eye(p.p1)
-    try:
-        Rti = np.linalg.inv(Rt)
-    except np.linalg.LinAlgError:
-        return None
-    Y = _ric(p.J0 - p.Lt @ (Rti @ p.Rrt))
+        return None, None, None
+    _lu, _piv, RiRr, info = lapack.dgesv(p.Rt0 - g2 * p.Ez, p.Rrt)
+    if info != 0:
+        return None, X, None
+    Y = _ric(p.J0 - p.Lt @ RiRr)
     if Y is None or not _psd(Y):
+        return None, X, None
+    XY = X[p.cx][:, p.cx] @ Y[p.cy][:, p.cy]
+    if XY.size == 0:
+        return math.log(1e-300 / g2), X, Y
+    wr, wi, _vl, _vr, info = lapack.dgeev(XY, compute_vl=0, compute_vr=0)
+    if info != 0:
+        return None, X, Y
+    rho = float(np.sqrt(wr * wr + wi * wi).max())
+    return math.log(max(rho, 1e-300) / g2), X, Y
+
+
+def _coupling(p: _Parts, gamma: float) -> float | None:
+    """log(ρ(XY)/γ²) if X, Y >= 0 exist at γ, else None (feasible iff the value < 0)."""
+    return _solve(p, gamma)[0]
+
+
+def _central(
+    P: StateSpace, ny: int, nu: int, gamma: float, p: _Parts, X: np.ndarray, Y: np.ndarray
+) -> tuple[StateSpace, tuple[float, ...]] | None:
+    """The central controller at γ from the stabilizing X, Y (Glover-Doyle 1988; Zhou,
+    Doyle, Glover 1996, Sec. 17.1, the case D11 = 0, D22 = 0, without the orthogonality
+    assumptions D12'C1 = 0, B1 D21' = 0), or None if D11 or D22 is not zero.
+
+        F = −R1⁻¹ (B2'X + D12'C1),   L = −(Y C2' + B1 D21') R2⁻¹,   R1 = D12'D12, R2 = D21 D21'
+        Z = (I − γ⁻² Y X)⁻¹
+        K = [A + γ⁻² B1 B1' X + B2 F + Z L (C2 + γ⁻² D21 B1' X) | −Z L ; F | 0]
+
+    (positive feedback u = K y). X, Y come from the feasibility test at γ (reduced
+    states, zero elsewhere). The returned condition number is LAPACK's estimate of the
+    reciprocal 1-norm condition number of I − γ⁻² Y X (small near γ_opt).
+    """
+    nw, nz = P.ninputs - nu, P.noutputs - ny
+    D = P.D
+    if np.any(D[:nz, :nw]) or np.any(D[nz:, nw:]):
         return None
-    rho = float(np.max(np.abs(np.linalg.eigvals(X @ Y))))
-    return math.log(max(rho, 1e-300) / g2)
+    n = P.nstates
+    Xf = np.zeros((n, n))
+    Xf[p.kx[:, None], p.kx] = X
+    Yf = np.zeros((n, n))
+    Yf[p.ky[:, None], p.ky] = Y
+    A, B, C = P.A, P.B, P.C
+    B1, B2, C1, C2 = B[:, :nw], B[:, nw:], C[:nz], C[nz:]
+    D12, D21 = D[:nz, nw:], D[nz:, :nw]
+    g2i = 1.0 / (gamma * gamma)
+    M = np.eye(n) - g2i * (Yf @ Xf)
+    _lu, _piv, F, info1 = lapack.dgesv(D12.T @ D12, B2.T @ Xf + D12.T @ C1)
+    _lu, _piv, Lt, info2 = lapack.dgesv(D21 @ D21.T, C2 @ Yf + D21 @ B1.T)
+    lu, _piv, ZL, info3 = lapack.dgesv(M, -Lt.T)
+    if info1 or info2 or info3:
+        return None
+    F = -F
+    B1X = B1.T @ Xf
+    Ak = A + g2i * (B1 @ B1X) + B2 @ F + ZL @ (C2 + g2i * (D21 @ B1X))
+    if not (np.isfinite(Ak).all() and np.isfinite(ZL).all() and np.isfinite(F).all()):
+        return None
+    rc, _info = lapack.dgecon(lu, float(np.abs(M).sum(axis=0).max()), norm="1")
+    return StateSpace(Ak, -ZL, F, np.zeros((nu, ny))), (float(rc),)
 
 
 def _sb10fd(P: StateSpace, ny: int, nu: int, gamma: float):
@@ -285,6 +519,53 @@ def _sb10fd(P: StateSpace, ny: int, nu: int, gamma: float):
     return StateSpace.make(Ak, Bk, Ck, Dk), tuple(float(x) for x in rcond)
 
 
+def _controller(
+    P: StateSpace,
+    blocks: list[_Block],
+    ny: int,
+    nu: int,
+    gamma: float,
+    sols: dict[int, tuple[float, np.ndarray, np.ndarray]],
+) -> tuple[StateSpace, tuple[float, ...]]:
+    """The central controller at γ, per block, combined block-diagonally (states in
+    block order, inputs and outputs back at the whole plant's y and u positions).
+
+    Each block's controller comes from :func:`_central` with the X, Y of its feasibility
+    test at γ (``sols[i] = (γ, X, Y)``, solved again if the block was last tested at
+    another γ); slycot's ``sb10fd`` when D11 or D22 is not zero. The condition numbers
+    are the smallest over the blocks.
+    """
+    nw, nz = P.ninputs - nu, P.noutputs - ny
+    parts = []
+    for i, b in enumerate(blocks):
+        sol = sols.get(i)
+        if sol is None or sol[0] != gamma:
+            f, X, Y = _solve(b.parts, gamma)
+            sol = (gamma, X, Y) if _feasible(f) and X is not None and Y is not None else None
+        res = None if sol is None else _central(b.P, b.ny, b.nu, gamma, b.parts, sol[1], sol[2])
+        if res is None:
+            res = _sb10fd(b.P, b.ny, b.nu, gamma)
+        parts.append((b, *res))
+    if len(parts) == 1:
+        return parts[0][1], parts[0][2]
+    nk = sum(K.nstates for _b, K, _r in parts)
+    Ak, Bk = np.zeros((nk, nk)), np.zeros((nk, ny))
+    Ck, Dk = np.zeros((nu, nk)), np.zeros((nu, ny))
+    off = 0
+    for b, K, _r in parts:
+        yi = b.out[b.out >= nz] - nz
+        ui = b.inp[b.inp >= nw] - nw
+        s = slice(off, off + K.nstates)
+        Ak[s, s] = K.A
+        Bk[s, yi] = K.B
+        Ck[ui, s] = K.C
+        Dk[np.ix_(ui, yi)] = K.D
+        off += K.nstates
+    m = min(len(r) for _b, _K, r in parts)
+    rcond = tuple(float(min(r[i] for _b, _K, r in parts)) for i in range(m))
+    return StateSpace(Ak, Bk, Ck, Dk), rcond
+
+
 def _check_ranks(P: StateSpace, ny: int, nu: int) -> None:
     nw, nz = P.ninputs - nu, P.noutputs - ny
     D12 = P.D[:nz, nw:]
@@ -294,21 +575,19 @@ def _check_ranks(P: StateSpace, ny: int, nu: int) -> None:
     if np.linalg.matrix_rank(D21) < ny:
         raise SynthesisError(f"H-infinity synthesis: {_SB10_INFO[4]}")
     for name, M in (("A", P.A), ("B", P.B), ("C", P.C), ("D", P.D)):
-        if not np.all(np.isfinite(M)):
+        if not np.isfinite(M).all():
             raise SynthesisError(
                 f"H-infinity synthesis: generalized plant matrix {name} is not finite"
             )
 
 
-def _balance(P: StateSpace) -> StateSpace:
-    """Diagonal similarity that balances A (I/O behaviour unchanged)."""
-    if P.nstates == 0:
-        return P
-    _, (scale, _perm) = sla.matrix_balance(P.A, permute=False, separate=True)
-    s = scale.astype(float)
-    return StateSpace(
-        P.A * (1.0 / s)[:, None] * s[None, :], P.B / s[:, None], P.C * s[None, :], P.D
-    )
+def _ab13dd(sys: StateSpace) -> tuple[float, float]:
+    n = sys.nstates
+    norm, fpeak = slycot.ab13dd(
+        "C", "I", "N", "D", n, sys.ninputs, sys.noutputs,
+        sys.A, np.eye(n), sys.B, sys.C, sys.D, tol=1e-6,
+    )  # fmt: skip
+    return float(norm), float(fpeak)
 
 
 def verify_controller(
@@ -322,8 +601,11 @@ def verify_controller(
 ) -> tuple[Verification, StateSpace]:
     """Close the loop and check stability and the H∞ norm against γ.
 
-    The norm is recomputed by slycot ``ab13dd`` (a separate routine from the synthesis);
-    ``trms_hil.design.lti.hinf_norm`` (numpy) is its cross-check in the tests.
+    The closed loop Fl(P, K) is formed from the whole plant and controller; its poles and
+    its norm are computed per independent block of it (:func:`components`: the poles are
+    the union, the norm the maximum), the norm by slycot ``ab13dd`` (a separate routine
+    from the synthesis); ``trms_hil.design.lti.hinf_norm`` (numpy) is its cross-check in
+    the tests.
 
     Returns
     -------
@@ -332,36 +614,180 @@ def verify_controller(
     """
 
     cl = feedback_lft(P, K, ny, nu)
-    poles = np.linalg.eigvals(cl.A)
-    mpr = float(np.max(poles.real))
+    comps = components(cl) if cl.nstates else []
+    mpr = -math.inf
+    subs = []
+    for xs, ins, outs in comps:
+        sub = cl if len(comps) == 1 else _sub(cl, xs, ins, outs)
+        subs.append(sub)
+        if xs.size:
+            mpr = max(mpr, float(np.linalg.eigvals(sub.A).real.max()))
     stable = mpr < 0.0
+    norm, fpeak = 0.0, 0.0
     if stable:
-        try:
-            norm, fpeak = slycot.ab13dd(
-                "C",
-                "I",
-                "N",
-                "D",
-                cl.nstates,
-                cl.ninputs,
-                cl.noutputs,
-                cl.A,
-                np.eye(cl.nstates),
-                cl.B,
-                cl.C,
-                cl.D,
-                tol=1e-6,
-            )
-            norm, fpeak = float(norm), float(fpeak)
-        except Exception:  # pragma: no cover - fall back to the numpy Hamiltonian iteration
-            from trms_hil.design.lti import hinf_norm
+        for sub in subs:
+            if sub.ninputs == 0 or sub.noutputs == 0:
+                continue
+            if sub.nstates == 0:
+                nb, fb = float(np.linalg.norm(sub.D, 2)), math.inf
+            else:
+                try:
+                    nb, fb = _ab13dd(sub)
+                except Exception:  # pragma: no cover - fall back to the numpy iteration
+                    from trms_hil.design.lti import hinf_norm
 
-            h = hinf_norm(cl)
-            norm, fpeak = h.norm, h.peak_w_rad_s
+                    h = hinf_norm(sub)
+                    nb, fb = h.norm, h.peak_w_rad_s
+            if nb > norm:
+                norm, fpeak = nb, fb
     else:
         norm, fpeak = math.inf, 0.0
     ok = stable and norm <= gamma * (1.0 + rtol) and norm >= gamma_lower * (1.0 - rtol)
     return Verification(stable, mpr, norm, fpeak, float(gamma), bool(ok)), cl
+
+
+def _feasible(f: float | None) -> bool:
+    return f is not None and f < 0.0
+
+
+def _gamma_search(
+    blocks: list[_Block], gamma_min: float, gamma_max: float, rtol: float
+) -> tuple[float, float, int, dict[int, tuple[float, np.ndarray, np.ndarray]]] | None:
+    """The smallest feasible γ of the grid (see :func:`hinf_synthesize`), or None if
+    ``gamma_max`` is infeasible.
+
+    Returns (γ, γ_lower, tests, solutions): γ_lower the infeasible grid point below γ (0
+    if none was tested), ``solutions[i] = (γ_i, X, Y)`` of block i at the last γ_i it
+    was found feasible.
+
+    γ is feasible iff it is for every block. The first test is the bracket's midpoint on
+    log γ (when feasible, ``gamma_max`` is too: feasibility is monotone in γ, and it is
+    not tested), every block evaluated. Then one block leads: the search runs on it
+    alone, and the others are checked only at the γ it returns (where their X, Y are
+    needed for the controller anyway). If one of them fails there, that γ is a lower
+    bound for all and the search goes on above it with that block leading. A block found
+    feasible at a γ that is infeasible for another one is feasible at every γ the search
+    can still return and is not tested again.
+    """
+    step = math.log1p(rtol)
+    k_lo = math.floor(math.log(gamma_min) / step)  # at or below gamma_min: not tested
+    k_hi = math.ceil(math.log(gamma_max) / step)  # the point gamma_max itself
+
+    def grid(k: int) -> float:
+        return gamma_max if k >= k_hi else math.exp(k * step)
+
+    sols: dict[int, tuple[float, np.ndarray, np.ndarray]] = {}
+
+    def solve(i: int, k: int) -> float | None:
+        g = grid(k)
+        f, X, Y = _solve(blocks[i].parts, g)
+        if _feasible(f) and X is not None and Y is not None:
+            sols[i] = (g, X, Y)
+        return f
+
+    nb = len(blocks)
+    its = 0
+    lo_k, hi_k, lo_tested = k_lo, k_hi, False
+    lo_vals: dict[int, float | None] = {}
+    hi_vals: dict[int, float | None] = {}
+    k_mid = (k_lo + k_hi) // 2
+    if k_hi - k_lo > 2:
+        its += 1
+        fs = {i: solve(i, k_mid) for i in range(nb)}
+        if all(_feasible(f) for f in fs.values()):
+            hi_k, hi_vals = k_mid, fs
+        else:
+            lo_k, lo_tested, lo_vals = k_mid, True, fs
+    if hi_k == k_hi:
+        its += 1
+        hi_vals = {i: solve(i, k_hi) for i in range(nb)}
+        if not all(_feasible(f) for f in hi_vals.values()):
+            return None
+    k_all = hi_k  # feasible for every block
+    undecided = [i for i in range(nb) if not _feasible(lo_vals.get(i))]
+
+    def badness(i: int) -> float:
+        f = lo_vals[i] if lo_vals else hi_vals[i]
+        return math.inf if f is None else f
+
+    lead = max(undecided, key=badness)
+    while True:
+        lo_k, hi_k, lo_tested, n = _search_block(
+            lambda k, i=lead: solve(i, k), grid, lo_k, hi_k, k_lo, lo_tested,
+            lo_vals.get(lead), hi_vals[lead], gamma_min, step,
+        )  # fmt: skip
+        its += n
+        failing = []
+        for i in undecided:
+            if i != lead and not (i in sols and sols[i][0] == grid(hi_k)):
+                f = solve(i, hi_k)
+                if not _feasible(f):
+                    failing.append((i, f))
+        if not failing:
+            break
+        # hi_k is infeasible for all: go on above it with a failing block leading
+        lo_k, lo_tested = hi_k, True
+        lo_vals = dict(failing)
+        undecided = [i for i, _f in failing]
+        lead = max(undecided, key=badness)
+        hi_k = k_all
+    return grid(hi_k), (grid(lo_k) if lo_tested else 0.0), its, sols
+
+
+def _search_block(
+    solve: Any,
+    grid: Any,
+    lo_k: int,
+    hi_k: int,
+    k_lo: int,
+    lo_tested: bool,
+    f_lo: float | None,
+    f_hi: float | None,
+    gamma_min: float,
+    step: float,
+) -> tuple[int, int, bool, int]:
+    """Shrink (lo_k, hi_k) to neighbours on one block; returns (lo_k, hi_k, lo_tested,
+    tests). ``hi_k`` is feasible (coupling value ``f_hi``), ``lo_k`` infeasible or the
+    untested ``k_lo``; every proposal is a grid index strictly inside.
+
+    The estimate works on h = γ²/ρ(XY) − 1 = exp(−f) − 1, which is nearly linear in γ
+    near γ_opt (ρ has a pole just below it): > 0 feasible, in (−1, 0] at an infeasible γ
+    where X, Y exist. Regula falsi (Illinois) where both ends have a value; a secant
+    through the two latest feasible points while only that side has one (the secant of a
+    convex h stays above γ_opt); bisection on log γ otherwise.
+    """
+    its = 0
+    prev: tuple[float, float] | None = None  # an earlier feasible (γ, f)
+    side = 0
+    while hi_k - lo_k > 1:
+        glo = gamma_min if lo_k == k_lo else grid(lo_k)
+        ghi = grid(hi_k)
+        if f_lo is not None and f_hi is not None:
+            h_lo, h_hi = math.expm1(-f_lo), math.expm1(-f_hi)
+            g = (glo * h_hi - ghi * h_lo) / (h_hi - h_lo)
+        elif prev is not None and f_hi is not None and prev[1] != f_hi:
+            gp, fp = prev
+            h_hi, h_p = math.expm1(-f_hi), math.expm1(-fp)
+            g = ghi - h_hi * (ghi - gp) / (h_hi - h_p)
+            g = max(g, glo + 0.05 * (ghi - glo))  # a poor secant: not to the far end
+        else:
+            g = math.sqrt(glo * ghi)
+        k = min(max(round(math.log(g) / step), lo_k + 1), hi_k - 1)
+        its += 1
+        f = solve(k)
+        if _feasible(f):
+            if f_hi is not None:
+                prev = (ghi, f_hi)
+            hi_k, f_hi = k, f
+            if side == 1 and f_lo is not None:
+                f_lo = -math.log1p(0.5 * math.expm1(-f_lo))  # Illinois: halve h at lo
+            side = 1
+        else:
+            lo_k, lo_tested, f_lo = k, True, f
+            if side == -1 and f_hi is not None:
+                f_hi = -math.log1p(0.5 * math.expm1(-f_hi))
+            side = -1
+    return lo_k, hi_k, lo_tested, its
 
 
 def hinf_synthesize(
@@ -384,9 +810,12 @@ def hinf_synthesize(
         Number of measurements (last outputs) and controls (last inputs).
     gamma_min, gamma_max : float
         Bracket; ``gamma_max`` must be feasible (tested first); if γ_opt < gamma_min
-        the bracket closes onto gamma_min.
+        the search closes onto the lowest grid point above gamma_min.
     rtol : float
-        Relative tolerance of the bisection (``gamma_hi / gamma_lo - 1 <= rtol``).
+        Grid ratio of the search: γ is the smallest feasible point of the grid
+        ``(1 + rtol)^k`` strictly between ``gamma_min`` and ``gamma_max`` (or
+        ``gamma_max`` itself), and the grid point below it is infeasible, so
+        ``gamma / gamma_lower = 1 + rtol``.
     backoff : float
         Compute the controller at ``gamma·(1+backoff)`` (a central controller exactly at
         γ_opt is ill-conditioned, with very fast poles); 0 for none.
@@ -403,77 +832,32 @@ def hinf_synthesize(
         Rank conditions violated, ``gamma_max`` infeasible, slycot failure or failed
         verification; the message names the cause.
     """
-    if not (0 < gamma_min < gamma_max) or not math.isfinite(gamma_max):
+    if not (0 < gamma_min < gamma_max) or not math.isfinite(gamma_max) or not rtol > 0:
         raise SynthesisError(
-            f"H-infinity synthesis: need 0 < gamma_min < gamma_max (got {gamma_min}, {gamma_max})"
+            "H-infinity synthesis: need 0 < gamma_min < gamma_max and rtol > 0 "
+            f"(got {gamma_min}, {gamma_max}, {rtol})"
         )
     with blas_single_thread():
         _check_ranks(P, ny, nu)
-        Pb = P
-        parts = _parts(Pb, ny, nu)
-        its = 0
-
-        def test(g: float) -> float | None:
-            """Coupling value (< 0 feasible) or None when X or Y does not exist."""
-            nonlocal its
-            its += 1
-            return _coupling(Pb, ny, nu, g, parts)
-
-        f_hi = test(gamma_max)
-        if f_hi is None or f_hi >= 0.0:
-            _sb10fd(Pb, ny, nu, gamma_max)  # raises the structural cause, if there is one
+        blocks = _blocks(P, ny, nu)
+        found = _gamma_search(blocks, gamma_min, gamma_max, rtol)
+        if found is None:
+            _sb10fd(P, ny, nu, gamma_max)  # raises the structural cause, if there is one
             raise SynthesisError(
-                f"H-infinity synthesis: no stabilizing controller achieves gamma <= {gamma_max:g} "
-                "(the weights ask for more than the plant can do: lower Wp bandwidth, raise A, "
-                "or lower Wu/Wn)"
+                "H-infinity synthesis: no stabilizing controller achieves gamma <= "
+                f"{gamma_max:g} (the weights ask for more than the plant can do: lower Wp "
+                "bandwidth, raise A, or lower Wu/Wn)"
             )
-        lo, hi = gamma_min, gamma_max
-        lo_tested = 0.0
-        f_lo: float | None = None
-        prev: tuple[float, float] | None = None  # an earlier feasible (log γ, f)
-        # Bisection on log γ between the bounds (gamma_min itself is never tested: if
-        # it is feasible the bracket closes onto it). Where the coupling value is
-        # defined at both ends, an Illinois (regula falsi) step on f = log ρ(XY)/γ²;
-        # while only feasible points have a value, a safeguarded secant extrapolation
-        # through the two latest of them. Same bracket guarantee, fewer tests.
-        side = 0
-        while hi / lo - 1.0 > rtol:
-            llo, lhi = math.log(lo), math.log(hi)
-            width = lhi - llo
-            if f_lo is not None and f_hi is not None:
-                lg = (llo * f_hi - lhi * f_lo) / (f_hi - f_lo)
-                eps = 0.3 * math.log1p(rtol)
-                lg = min(max(lg, llo + eps), lhi - eps)
-            elif prev is not None and f_hi is not None and prev[1] != f_hi:
-                lp, fp = prev
-                lg = lhi - f_hi * (lhi - lp) / (f_hi - fp)
-                lg = min(max(lg, llo + 0.25 * width), lhi - 0.1 * width)
-            else:
-                lg = 0.5 * (llo + lhi)
-            g = math.exp(lg)
-            f = test(g)
-            if f is not None and f < 0.0:
-                if f_hi is not None:
-                    prev = (lhi, f_hi)
-                hi, f_hi = g, f
-                if side == 1 and f_lo is not None:
-                    f_lo *= 0.5
-                side = 1
-            else:
-                lo = lo_tested = g
-                f_lo = f
-                if side == -1 and f_hi is not None:
-                    f_hi *= 0.5
-                side = -1
+        hi, g_lower, its, sols = found
         g_use = hi * (1.0 + backoff)
-        K, rcond = _sb10fd(Pb, ny, nu, g_use)
+        K, rcond = _controller(P, blocks, ny, nu, g_use, sols)
         if verify:
-            v, cl = verify_controller(P, K, ny, nu, g_use, lo_tested, rtol=max(rtol, 1e-6))
+            v, cl = verify_controller(P, K, ny, nu, g_use, g_lower, rtol=max(rtol, 1e-6))
             if not v.ok:
                 raise SynthesisError(
                     "H-infinity synthesis: verification failed "
                     f"(stable={v.stable}, max pole real={v.max_pole_real:.3g}, "
-                    f"closed-loop norm {v.norm:.6g} vs gamma in [{lo_tested:.6g}, {g_use:.6g}])"
+                    f"closed-loop norm {v.norm:.6g} vs gamma in [{g_lower:.6g}, {g_use:.6g}])"
                 )
         else:
             cl = feedback_lft(P, K, ny, nu)
@@ -481,7 +865,7 @@ def hinf_synthesize(
     return HinfResult(
         K=K,
         gamma=g_use,
-        gamma_lower=lo_tested,
+        gamma_lower=g_lower,
         iterations=its,
         closed_loop=cl,
         verification=v,

@@ -73,7 +73,10 @@ class PerformanceWeight:
         ms, a = self.Ms ** (1.0 / k), self.A ** (1.0 / k)
         # one section: (s/ms + wb)/(s + wb a) = 1/ms + (wb - wb a/ms)/(s + wb a)
         p = self.wb_rad_s * a
-        sec = StateSpace.make([[-p]], [[1.0]], [[self.wb_rad_s - p / ms]], [[1.0 / ms]])
+        sec = StateSpace(
+            np.array([[-p]]), np.array([[1.0]]), np.array([[self.wb_rad_s - p / ms]]),
+            np.array([[1.0 / ms]]),
+        )  # fmt: skip
         out = sec
         for _ in range(k - 1):
             out = out.series(sec)
@@ -101,7 +104,10 @@ class _BiproperWeight:
         if self.wc_rad_s == 0.0 or self.lf == self.hf:
             return StateSpace.gain([[self.hf]])
         wc = self.wc_rad_s
-        return StateSpace.make([[-wc]], [[1.0]], [[(self.lf - self.hf) * wc]], [[self.hf]])
+        return StateSpace(
+            np.array([[-wc]]), np.array([[1.0]]), np.array([[(self.lf - self.hf) * wc]]),
+            np.array([[self.hf]]),
+        )  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -127,7 +133,6 @@ class ControlWeight(_BiproperWeight):
     wc_rad_s: float = 0.0
 
 
-
 @dataclass(frozen=True)
 class NoiseWeight(_BiproperWeight):
     """Sensor-noise shaping filter ``Wn(s) = (hf·s + lf·wc) / (s + wc)`` (high-pass).
@@ -148,7 +153,6 @@ class NoiseWeight(_BiproperWeight):
     hf: float = 0.01
     lf: float = 1e-5
     wc_rad_s: float = 10.0
-
 
 
 @dataclass(frozen=True)
@@ -183,13 +187,14 @@ class ReferenceModel:
     def to_ss(self) -> StateSpace:
         if self.order == 1:
             a = 1.0 / self.T_s
-            return StateSpace.make([[-a]], [[a]], [[1.0]], [[0.0]])
+            return StateSpace(np.array([[-a]]), np.array([[a]]), np.array([[1.0]]),
+                              np.array([[0.0]]))  # fmt: skip
         wn = 1.0 / self.T_s
-        return StateSpace.make(
-            [[0.0, 1.0], [-wn * wn, -2.0 * self.zeta * wn]],
-            [[0.0], [wn * wn]],
-            [[1.0, 0.0]],
-            [[0.0]],
+        return StateSpace(
+            np.array([[0.0, 1.0], [-wn * wn, -2.0 * self.zeta * wn]]),
+            np.array([[0.0], [wn * wn]]),
+            np.array([[1.0, 0.0]]),
+            np.array([[0.0]]),
         )
 
 
@@ -232,11 +237,22 @@ class DisturbanceModel:
 
 
 def diag_ss(parts: list[StateSpace]) -> StateSpace:
-    """Block-diagonal combination of SISO (or MIMO) systems."""
-    out = parts[0]
-    for p in parts[1:]:
-        out = out.append(p)
-    return out
+    """Block-diagonal combination of SISO (or MIMO) systems (one allocation per matrix;
+    the same system as chaining :meth:`StateSpace.append`)."""
+    n = sum(p.nstates for p in parts)
+    m = sum(p.ninputs for p in parts)
+    q = sum(p.noutputs for p in parts)
+    A, B = np.zeros((n, n)), np.zeros((n, m))
+    C, D = np.zeros((q, n)), np.zeros((q, m))
+    i = j = k = 0
+    for p in parts:
+        a, b, c = p.nstates, p.ninputs, p.noutputs
+        A[i : i + a, i : i + a] = p.A
+        B[i : i + a, j : j + b] = p.B
+        C[k : k + c, i : i + a] = p.C
+        D[k : k + c, j : j + b] = p.D
+        i, j, k = i + a, j + b, k + c
+    return StateSpace(A, B, C, D, parts[0].dt)
 
 
 @dataclass(frozen=True)

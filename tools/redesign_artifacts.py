@@ -1,0 +1,86 @@
+#!/usr/bin/env python3
+"""Re-design shipped controller artifacts at their recorded optimum.
+
+    python tools/redesign_artifacts.py [NAME ...] [--workers N] [--check]
+
+For each ``trms_hil/controllers/NAME.json`` (default: every shipped H∞ artifact whose
+matrices come from ``hinf_synthesize``: moi, mixsyn): read the spec it carries (the
+TOML beside it plus ``[optimum]``), design again at that optimum
+(``design.candidates.design_from_spec``, what ``trms-hil design --no-search`` does),
+evaluate it over the spec's whole evaluation (the engine, in process or on a
+LocalCluster of ``--workers``), and write the artifact back with its ``achieved`` block
+re-evaluated and the search's evaluation count kept. ``--check`` only reports the
+largest matrix change and the γ change (exit 1 if the matrices moved by more than 1e-9
+relative, the tolerance of ``tests/design/test_moi.py``).
+
+Use it when the synthesis changes its arithmetic (the shipped artifacts must reproduce
+from their spec); a new design point is a new search (``trms-hil design``), not this.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import sys
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+CONTROLLERS = ROOT / "trms_hil" / "controllers"
+DEFAULT = ("moi", "mixsyn")
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("names", nargs="*", default=list(DEFAULT))
+    ap.add_argument("--workers", type=int, default=1)
+    ap.add_argument("--check", action="store_true")
+    args = ap.parse_args()
+    sys.path.insert(0, str(ROOT))
+    from trms_hil.control.artifact import load_artifact, save_artifact
+    from trms_hil.design.candidates import design_from_spec
+    from trms_hil.design.moi import (
+        MOIResult,
+        _annotate,
+        _evaluator,
+        evaluate_points,
+        inequality_results,
+        parse_spec,
+    )
+    from trms_hil.engine.dist import open_executor
+
+    moved = False
+    for name in args.names:
+        path = CONTROLLERS / f"{name}.json"
+        art = load_artifact(path, expected_Ts=0.01)
+        spec = parse_spec(copy.deepcopy(art.spec), path.name)
+        point = dict(art.spec["optimum"])
+        again, gamma = design_from_spec(spec, point)
+        dev = max(
+            float(np.max(np.abs(getattr(art, k) - getattr(again, k))))
+            / max(1.0, float(np.max(np.abs(getattr(art, k)))))
+            if getattr(art, k).shape == getattr(again, k).shape
+            else float("inf")
+            for k in "ABCD"
+        )
+        print(f"{name}: matrices moved {dev:.3g} (relative), gamma {art.gamma} -> {gamma}")
+        moved |= dev > 1e-9
+        if args.check:
+            continue
+        with open_executor(args.workers if args.workers > 1 else None, None) as ex:
+            final = evaluate_points(spec, [point], _evaluator(spec, ex), final=True,
+                                    keep_artifacts=True)[0]  # fmt: skip
+        if final.error or final.artifact is None:
+            print(f"{name}: design failed: {final.error}", file=sys.stderr)
+            return 2
+        evaluations = int(art.achieved.get("evaluations", 1))
+        res = MOIResult(spec, point, final.objective, inequality_results(spec, final.values),
+                        final.values, None, evaluations, 0.0, (), 0, 0)  # fmt: skip
+        save_artifact(_annotate(final.artifact, res), path)
+        print(f"{name}: written, objective {final.objective:.4g}")
+    return 1 if args.check and moved else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

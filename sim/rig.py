@@ -30,7 +30,7 @@ import dataclasses
 import math
 import os
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -56,7 +56,14 @@ from firmware_iface.units import (
     ROTOR_MAX_RAD_S,
 )
 from sim.errors import ConfigError
-from sim.faults import ActuatorModel, WireFaults, WireFaultSpec
+from sim.faults import (
+    RIG_KINDS,
+    SENSORS,
+    ActuatorModel,
+    Fault,
+    WireFaultSpec,
+    wire_filters,
+)
 from sim.model import Plant, TRMSParams
 from sim.scenario import Scenario
 from sim.sensors import SensorModel
@@ -124,7 +131,7 @@ class RigConfig:
                                    doc="lockstep: exit (motors cut) after this much silence")  # fmt: skip
     startup_timeout_s: float = number(30.0, unit="s", lo=0.0, hi=3600.0, lo_open=True,
                                       doc="lockstep: wait this long for the host's first frame")  # fmt: skip
-    resend_s: float = number(0.25, unit="s", lo=0.0, hi=60.0, lo_open=True,
+    resend_s: float = number(0.05, unit="s", lo=0.0, hi=60.0, lo_open=True,
                              doc="lockstep: resend the current sample after this silence")  # fmt: skip
     signing_key_file: str | None = text(None, max_len=4096, optional=True,
                                         doc="MAVLink 2 key file, relative to the config file")  # fmt: skip
@@ -208,6 +215,8 @@ class RigStats:
     range_faults: int = 0
     heartbeat_losses: int = 0
     host_changes: int = 0
+    rotor_failures: int = 0
+    reboots: int = 0
 
 
 def _clamp(v: float, lim: float) -> tuple[float, bool]:
@@ -234,6 +243,8 @@ class RigCore:
         Nominal parameters (perturbed by the scenario's perturbation spec); default nominal.
     lockstep : bool
         Only sets the LOCKSTEP status bit.
+    faults : sequence of sim.faults.Fault
+        Rig faults to inject (``stuck``, ``rotor``, ``reboot``; others are ignored here).
 
     Attributes
     ----------
@@ -252,8 +263,14 @@ class RigCore:
         *,
         params: TRMSParams | None = None,
         lockstep: bool = True,
+        faults: Sequence[Fault] = (),
     ) -> None:
         self.scenario = scenario
+        self.faults = tuple(f for f in faults if f.kind in RIG_KINDS)
+        self._stuck: dict[int, float] = {}
+        self._rotor_failed = False
+        self._rebooted = False
+        self._time_offset_s = 0.0
         self.config = config if config is not None else RigConfig()
         self.period_s = 1.0 / (self.config.rate_hz or scenario.rate_hz)
         self.params = scenario.plant_params(params)
@@ -278,6 +295,10 @@ class RigCore:
         self.heartbeat_lost = False
         self._was_dropout = False
         self.stats = RigStats()
+        #: (rig time, what, rig time of the last applied command): motor cuts and
+        #: disarms, for the kill tests' figures
+        self.events: list[tuple[float, str, float]] = []
+        self.last_echo = -1
         # lockstep harness (see :meth:`first_sample` and :meth:`answer`)
         self.k = 0
         self.current: SensorFrame | None = None
@@ -308,14 +329,58 @@ class RigCore:
 
     @property
     def applied_u_v(self) -> tuple[float, float]:
-        """The command held on the motors now (0 when disarmed, cut or faulted)."""
+        """The command held on the motors now (0 when disarmed, cut or faulted; 0 on a
+        failed rotor)."""
         if not self.armed or self.motor_cut or self.fault:
             return (0.0, 0.0)
+        if self._rotor_failed:
+            main = self._fault("rotor").get("which") == "main"
+            return (0.0, self.u_cmd[1]) if main else (self.u_cmd[0], 0.0)
         return self.u_cmd
+
+    # -- injected rig faults (--fault)
+    def _fault(self, kind: str) -> Fault:
+        return next(f for f in self.faults if f.kind == kind)
+
+    def _inject(self, t_s: float) -> None:
+        """Start the injected faults due at rig time ``t_s`` (before the interval to it)."""
+        for f in self.faults:
+            if f.kind == "rotor" and not self._rotor_failed and t_s >= f.get("at") - 1e-9:
+                self._rotor_failed = True
+                self.stats.rotor_failures += 1
+                if f.get("report"):  # the motor driver reports it: the firmware cuts all
+                    self.fault = True
+                    self.armed = False
+            elif f.kind == "reboot" and not self._rebooted and t_s >= f.get("at") - 1e-9:
+                self._reboot(t_s)
+
+    def _reboot(self, t_s: float) -> None:
+        """The firmware restarts at ``t_s``: numbering and clock from 0, disarmed; the
+        plant goes on (it is physics)."""
+        self._rebooted = True
+        self.stats.reboots += 1
+        self._time_offset_s = t_s
+        self.seq = -1
+        self.armed = False
+        self.u_cmd = (0.0, 0.0)
+        self.motor_cut = self.fault = self.refused = self.heartbeat_lost = False
+        self.last_actuator_seq = -1
+
+    def _stuck_values(self, t_s: float, values: list[float]) -> None:
+        for f in self.faults:
+            if f.kind != "stuck":
+                continue
+            i = SENSORS.index(f.get("sensor"))
+            if f.get("at") - 1e-9 <= t_s < f.get("at") + f.get("for") - 1e-9:
+                values[i] = self._stuck.setdefault(i, values[i])
+            else:
+                self._stuck.pop(i, None)
 
     # -- physics
     def advance_to(self, t_s: float) -> None:
         """Integrate the plant from :attr:`t_plant_s` to ``t_s`` with the held input."""
+        if self.faults:
+            self._inject(t_s)
         dt = t_s - self.t_plant_s
         if dt <= 0.0:
             return
@@ -338,6 +403,11 @@ class RigCore:
         self.fault = True
         self.armed = False
 
+    def watchdog(self, t_s: float) -> None:
+        """Advance to ``t_s`` and apply the command timeout (between samples)."""
+        self.advance_to(t_s)
+        self._check_timeout(t_s)
+
     def _check_timeout(self, t_s: float) -> None:
         if (
             self.armed
@@ -346,6 +416,7 @@ class RigCore:
         ):
             self.motor_cut = True
             self.stats.motor_cuts += 1
+            self.events.append((t_s, "motor_cut", self.last_cmd_t_s))
 
     def sample(self, t_s: float) -> SensorFrame | None:
         """Advance to ``t_s``, apply the command timeout, measure.
@@ -375,10 +446,12 @@ class RigCore:
             bad = bad or out
         if bad:  # beyond what the wire (and the rig's sensors) can report: latched fault
             self._set_fault()
+        if self.faults:
+            self._stuck_values(t_s, values)
         self.seq = (self.seq + 1) & 0xFFFFFFFF
         frame = SensorFrame(
             self.seq,
-            max(0, round(t_s * 1e6)),
+            max(0, round((t_s - self._time_offset_s) * 1e6)),
             values[0],
             values[1],
             values[2],
@@ -470,6 +543,7 @@ class RigCore:
         self.refused = False
         self.u_cmd = (f.u1_v, f.u2_v)
         self.last_cmd_t_s = t_s
+        self.last_echo = f.sensor_seq_echo
         return True
 
     def on_arm(self, cmd: ArmCommand, t_s: float) -> CommandAck:
@@ -491,19 +565,27 @@ class RigCore:
             self.last_cmd_t_s = t_s
             self.u_cmd = (0.0, 0.0)
         else:
+            if self.armed:
+                self.events.append((t_s, "disarm:command", self.last_cmd_t_s))
             self.armed = False
             self.u_cmd = (0.0, 0.0)
         return CommandAck(ARM_DISARM_COMMAND, AckResult.ACCEPTED, target, 0)
 
-    def cut_motors(self, t_s: float) -> None:
+    def cut_motors(self, t_s: float, why: str = "stop") -> None:
         """Disarm and hold u = 0 from ``t_s`` (used before the rig exits)."""
         self.advance_to(t_s)
+        if self.armed:
+            self.events.append((t_s, f"disarm:{why}", self.last_cmd_t_s))
         self.armed = False
         self.u_cmd = (0.0, 0.0)
 
-    def lose_heartbeat(self, t_s: float) -> None:
-        """The host went silent: disarm and set HEARTBEAT_LOST."""
-        self.cut_motors(t_s)
+    def lose_heartbeat(self, t_s: float, since_s: float | None = None) -> None:
+        """The host went silent (since rig time ``since_s``): disarm, HEARTBEAT_LOST."""
+        self.advance_to(t_s)
+        if self.armed:
+            self.events.append((t_s, "disarm:heartbeat_lost", t_s if since_s is None else since_s))
+        self.armed = False
+        self.u_cmd = (0.0, 0.0)
         self.heartbeat_lost = True
         self.stats.heartbeat_losses += 1
 
@@ -511,7 +593,7 @@ class RigCore:
         """Another host took the link over: disarm (it must ARM itself)."""
         if self.armed:
             self.stats.host_changes += 1
-        self.cut_motors(t_s)
+        self.cut_motors(t_s, "host_changed")
 
     def heartbeat(self) -> Heartbeat:
         """The rig's heartbeat frame."""
@@ -549,6 +631,10 @@ class RigSummary:
         Link counters (peer lock, read budget, sequence) and codec counters.
     final_state : list of float
         Plant state at exit.
+    events : list of (float, str, float)
+        Motor cuts and disarms: (rig time, what, rig time of the last applied command).
+    last_echo : int
+        Sensor sequence echoed by the last applied actuator frame.
     """
 
     exit_reason: str
@@ -556,6 +642,8 @@ class RigSummary:
     stats: dict[str, int]
     wire: dict[str, int]
     final_state: list[float]
+    events: list[tuple[float, str, float]] = field(default_factory=list)
+    last_echo: int = -1
 
     def as_dict(self) -> dict[str, Any]:
         """JSON-ready dict."""
@@ -565,6 +653,8 @@ class RigSummary:
             "stats": self.stats,
             "wire": self.wire,
             "final_state": self.final_state,
+            "events": [{"t_s": t, "what": w, "last_command_s": c} for t, w, c in self.events],
+            "last_echo": self.last_echo,
         }
 
 
@@ -616,6 +706,8 @@ class RigRunner:
         self._epoch = link.peer_lock.epoch
         self._relocked = False
         self._host_epoch = link.peer_lock.epoch
+        self._host_resyncs = link.seq_counters.resyncs
+        self._host_dups = link.seq_counters.duplicates
         self._last_host_hb = -math.inf
         self._armed_wall = -math.inf
 
@@ -655,16 +747,17 @@ class RigRunner:
             if self._host_epoch > 0:
                 core.lose_host(t_s)
             self._host_epoch = epoch
-        if (
-            core.armed
-            and not core.heartbeat_lost
-            and wall - max(self._last_host_hb, self._armed_wall) > core.config.heartbeat_timeout_s
-        ):
-            core.lose_heartbeat(t_s)
+        resyncs = self.link.seq_counters.resyncs
+        if resyncs != self._host_resyncs:  # the host's stream restarted: a new process
+            self._host_resyncs = resyncs
+            core.lose_host(t_s)
+        since = max(self._last_host_hb, self._armed_wall)
+        if core.armed and not core.heartbeat_lost and wall - since > core.config.heartbeat_timeout_s:
+            core.lose_heartbeat(t_s, t_s - (wall - since))
 
     def _finish(self, reason: str, t_s: float) -> RigSummary:
         core = self.core
-        core.cut_motors(t_s)
+        core.cut_motors(t_s, reason)
         self.link.send(core.heartbeat())
         return RigSummary(
             reason,
@@ -672,6 +765,8 @@ class RigRunner:
             dict(core.stats.__dict__),
             {**self.link.all_counters(), **self.link.codec_counters()},
             list(core.x),
+            list(core.events),
+            core.last_echo,
         )
 
     def run(self) -> RigSummary:
@@ -695,6 +790,7 @@ class RigRunner:
         last_heard: float | None = None
         started = wall
         last_sent = wall
+        dup_resent = False
         self.link.send(frame)
         while not self._stop:
             wall = self.clock()
@@ -707,8 +803,14 @@ class RigRunner:
                     return self._finish("startup_timeout", core.t_s)
             elif wall - last_heard > cfg.idle_timeout_s:
                 return self._finish("idle", core.t_s)
-            if wall - last_sent > cfg.resend_s or self._relocked:
+            dups = self.link.seq_counters.duplicates
+            dup_now = dups != self._host_dups and not dup_resent
+            if wall - last_sent > cfg.resend_s or self._relocked or dup_now:
+                # resend on our timer, to a new host, or at once (once per sample) when
+                # the host repeated its answer to the previous sample (it never got ours)
                 self._relocked = False
+                dup_resent = dup_resent or dup_now
+                self._host_dups = dups
                 if self.link.peer is None:  # no host yet: announce ourselves with it
                     self.link.send(core.heartbeat())
                 self.link.send(frame)
@@ -734,6 +836,7 @@ class RigRunner:
                     frame = nxt
                     self.link.send(frame)
                     last_sent = wall
+                    dup_resent = False
                 else:
                     self._handle_common(f, core.t_s, wall)
         return self._finish("stopped", core.t_s)
@@ -775,8 +878,16 @@ class RigRunner:
             if reason:
                 return self._finish(reason, wall - t0)
             self._watch_host(wall, max(core.t_plant_s, wall - t0))
-            timeout = max(0.0, next_deadline - self.clock())
+            # wake at the next sample, or when the command timeout runs out between two
+            # samples (the motors are cut on time, not at the next sample)
+            wake = next_deadline
+            if core.armed and not core.motor_cut:
+                wake = min(wake, t0 + core.last_cmd_t_s + cfg.command_timeout_s + 1e-6)
+            timeout = max(0.0, wake - self.clock())
             self._apply(self.link.recv(timeout), t0)
+            now = self.clock() - t0
+            if core.armed and not core.motor_cut and now > core.last_cmd_t_s + cfg.command_timeout_s:
+                core.watchdog(max(core.t_plant_s, now))
         return self._finish("stopped", self.clock() - t0)
 
     def _apply(self, frames: list[Any], t0: float) -> None:
@@ -792,10 +903,11 @@ class RigRunner:
 
 
 # ---------------------------------------------------------------------- assembly
-def open_rig_link(url: str, config: RigConfig, **options: Any) -> Link:
+def open_rig_link(url: str, config: RigConfig, faults: Sequence[Fault] = (), **options: Any) -> Link:
     """Open the rig's side of ``url`` (a MAVLink or CAN link URL) for ``config``: the
     shared :mod:`firmware_iface.link` backends in the ``rig`` role, with the config's ids,
-    host lock, signing key and wire faults.
+    host lock, signing key and wire faults (the config's ``[faults]`` and the wire kinds
+    of ``faults``, seen from the rig: ``tx`` its frames, ``rx`` the host's).
 
     Raises
     ------
@@ -806,8 +918,14 @@ def open_rig_link(url: str, config: RigConfig, **options: Any) -> Link:
     from firmware_iface.transport import parse_link_url
 
     parsed = parse_link_url(url)
-    faults = WireFaults(config.faults) if config.faults.active else None
-    opts: dict[str, Any] = {"tx_filter": faults, "peer_timeout_s": config.host_timeout_s}
+    wire = list(faults)
+    fs = config.faults
+    if fs.drop_probability:
+        wire.append(Fault("loss", (("p", fs.drop_probability), ("dir", "tx"))))
+    if fs.corrupt_probability:
+        wire.append(Fault("corrupt", (("p", fs.corrupt_probability), ("dir", "tx"))))
+    tx, rx = wire_filters(wire, fs.seed)
+    opts: dict[str, Any] = {"tx_filter": tx, "rx_filter": rx, "peer_timeout_s": config.host_timeout_s}
     if parsed.protocol == "can":
         opts.update(node_id=config.system_id, peer_node=config.host_system,
                     component_id=config.component_id)  # fmt: skip

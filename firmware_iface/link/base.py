@@ -341,6 +341,17 @@ class Link(ABC):
         return 0
 
     # ---- helpers for backends
+    def _wait_for_filters(self, timeout_s: float) -> float:
+        """``timeout_s``, shortened to the next item a fault filter holds back (delay)."""
+        now = None
+        for flt in (getattr(self, "_tx_filter", None), getattr(self, "_rx_filter", None)):
+            nxt = getattr(flt, "next_due", None)
+            due = nxt() if nxt is not None else None
+            if due is not None:
+                now = self.clock() if now is None else now
+                timeout_s = min(timeout_s, max(0.0, due - now))
+        return timeout_s
+
     def _take_budget(self, nbytes: int, nframes: int) -> bool:
         """Charge ``nbytes`` and ``nframes`` to this cycle; False once the budget is spent."""
         self._bytes_left -= nbytes

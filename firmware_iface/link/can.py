@@ -132,7 +132,9 @@ class CanLink(Link):
         flt = self._rx_filter
         pending: list[Any] = [] if flt is None else list(flt.due(self.clock()))
         try:
-            msg = self.bus.recv(timeout_s)
+            msg = self.bus.recv(self._wait_for_filters(timeout_s))
+            if flt is not None and msg is None:  # the wait may have been for a delayed item
+                pending.extend(flt.due(self.clock()))
             while msg is not None or pending:
                 if msg is not None:
                     if flt is None:
@@ -160,6 +162,9 @@ class CanLink(Link):
                 if msg is None:
                     break
                 msg = self.bus.recv(0.0)
+            if tfl is not None:  # delayed frames of ours that came due while we waited
+                for m in tfl.due(self.clock()):
+                    self._transmit(m)
         except can.CanError as exc:
             raise OSError(str(exc)) from None
         return out

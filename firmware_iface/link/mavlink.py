@@ -27,6 +27,8 @@ DEFAULT_IDS: dict[Role, tuple[int, int, int | None]] = {
     Role.RIG: (1, 1, None),
 }
 _UNSET: Any = object()
+#: Datagrams from strangers decoded per read once locked (the rest: dropped and counted).
+STRANGERS_PER_READ = 16
 
 
 class FrameSplitter:
@@ -201,7 +203,9 @@ class MavlinkLink(Link):
                 self._transmit(d)
         flt = self._rx_filter
         pending: list[tuple[bytes, Any]] = [] if flt is None else list(flt.due(self.clock()))
-        data, addr = self._rx(timeout_s)
+        data, addr = self._rx(self._wait_for_filters(timeout_s))
+        if flt is not None and not data:  # the wait may have been for a delayed item
+            pending.extend(flt.due(self.clock()))
         while data or pending:
             if data:
                 if flt is not None:
@@ -226,7 +230,27 @@ class MavlinkLink(Link):
             if not data:
                 break
             data, addr = self._rx(0.0)
+        if tfl is not None:  # delayed frames of ours that came due while we waited
+            for d in tfl.due(self.clock()):
+                self._transmit(d)
+        if self._udpin and self.endpoint.locked:
+            self._check_strangers()
         return out
+
+    def _check_strangers(self) -> None:
+        """Decode (a few of) the datagrams others sent to our port while we are locked:
+        they are counted (``not_peer``), and one claiming the peer's ids is a conflict."""
+        datagrams, dropped = self.endpoint.strangers(STRANGERS_PER_READ, self.budget.drain)
+        self.counters.not_peer += dropped
+        src = self._src
+        lock = self.peer_lock
+        for data, addr in datagrams:
+            src.clear()
+            frames = self.codec.decode(data, src)
+            if not frames:
+                self.counters.not_peer += 1
+            for f, ident in zip(frames, src):
+                lock.admit(f, addr, ident)  # never the peer's address: counted, dropped
 
     def _close(self) -> None:
         self.endpoint.close()

@@ -141,21 +141,15 @@ def test_a_1516_state_file_is_refused_by_its_size(tmp_path, capsys):
 
 
 def test_the_configuration_tables_in_docs_are_the_specs():
-    """docs/service.md shows each section's table as the field specs print it."""
-    from sim.validate import field_table
-    from trms_hil.runtime.service import (
-        ActuatorsSection,
-        GcsSection,
-        LinkSection,
-        LoopSection,
-        TelemetrySection,
-    )
-    from trms_hil.runtime.state import SafetyLimits
+    """docs/service.md shows each section's table as the field specs print it
+    (tools/gen_service_doc.py writes them)."""
+    import subprocess
+    import sys
 
-    doc = (Path(__file__).resolve().parents[2] / "docs" / "service.md").read_text()
-    for cls in (LoopSection, SafetyLimits, GcsSection, LinkSection, TelemetrySection,
-                ActuatorsSection):  # fmt: skip
-        assert field_table(cls) in doc, cls.__name__
+    root = Path(__file__).resolve().parents[2]
+    check = subprocess.run([sys.executable, str(root / "tools" / "gen_service_doc.py"), "--check"],
+                           capture_output=True, text=True)  # fmt: skip
+    assert check.returncode == 0, check.stderr
 
 
 def test_a_parameter_file_with_a_huge_number_is_one_line(tmp_path):

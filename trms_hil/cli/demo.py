@@ -21,6 +21,7 @@ import sys
 import threading
 import time
 from pathlib import Path
+from typing import Any
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -41,20 +42,27 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", metavar="DIR", help="run directory, created new (default runs/demo-TIME)")
     parser.add_argument("--force", action="store_true",
                         help="reuse an existing --out directory (its run files are removed first)")
+    parser.add_argument("--fault", action="append", default=[], metavar="SPEC",
+                        help="inject a fault (repeatable): the rig's wire and rig faults of "
+                        "trms-hil sim, or restart:at=S[,down_s=S] (the service restarts "
+                        "while the rig runs); docs/reliability.md")  # fmt: skip
     parser.add_argument("--json", action="store_true", help="print one JSON object")
 
 
 def _rig_cmd(link: str, scenario: str, realtime: bool, rig_config: str | None,
-             signing_key: str = "") -> list[str]:  # fmt: skip
+             signing_key: str = "", faults: list[str] | None = None) -> list[str]:  # fmt: skip
     cmd = [sys.executable, "-m", "trms_hil", "sim", "--link", link, "--scenario", scenario,
            "--realtime" if realtime else "--lockstep", "--exit-with-parent", str(os.getpid()),
            "--json"]  # fmt: skip
     cmd += ["--signing-key", signing_key] if signing_key else []
+    for spec in faults or []:
+        cmd += ["--fault", spec]
     return cmd + (["--config", rig_config] if rig_config else [])
 
 
 def run(args: argparse.Namespace) -> int:
 
+    from sim.faults import WIRE_KINDS, parse_fault
     from sim.scenario import load_scenario
     from trms_hil.core.errors import TrmsError
     from trms_hil.links.base import open_link
@@ -72,6 +80,10 @@ def run(args: argparse.Namespace) -> int:
     from trms_hil.telemetry.rundir import RunDir, RunDirError
 
     wall0 = time.perf_counter()
+    faults = [parse_fault(spec) for spec in args.fault]
+    restart = next((f for f in faults if f.kind == "restart"), None)
+    if args.link == "inproc" and any(f.kind in WIRE_KINDS or f.kind == "restart" for f in faults):
+        raise TrmsError("--link inproc has no wire: wire faults and restart need --link mavlink or can")
     scenario = load_scenario(args.scenario)
     cfg = load_service_config(args.config)
     pacing = "realtime" if args.realtime else "lockstep"
@@ -86,10 +98,11 @@ def run(args: argparse.Namespace) -> int:
     rig_proc: subprocess.Popen[str] | None = None
     rig_thread: threading.Thread | None = None
     rig_runner = None
+    rig_faults = [f for f in faults if f.kind != "restart"]
     if args.link == "inproc":
         if args.realtime:
             raise TrmsError("--link inproc runs in lockstep only")
-        rig_opts = {}
+        rig_opts: dict[str, Any] = {"faults": rig_faults}
         if args.rig_config:
             from sim.rig import load_rig_config
 
@@ -102,9 +115,11 @@ def run(args: argparse.Namespace) -> int:
             opts["signing"] = signing
         link = open_link("mavlink:udpin:127.0.0.1:0", **opts)
         port = link.endpoint.local_address[1]  # type: ignore[attr-defined]
+        reopen_url, reopen_opts = f"mavlink:udpin:127.0.0.1:{port}", opts
         rig_proc = subprocess.Popen(
             _rig_cmd(f"mavlink:udpout:127.0.0.1:{port}", args.scenario, args.realtime,
-                     args.rig_config, cfg.link.signing_key if signing is not None else ""),
+                     args.rig_config, cfg.link.signing_key if signing is not None else "",
+                     [f.spec for f in rig_faults]),
             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
         )  # fmt: skip
     else:
@@ -113,26 +128,34 @@ def run(args: argparse.Namespace) -> int:
         channel = f"trms-demo-{os.getpid()}"
         opts = {"candump": str(run_dir / "traffic.log")} if cfg.link.raw_log else {}
         link = open_link(f"can:virtual:{channel}", **opts)
+        reopen_url, reopen_opts = f"can:virtual:{channel}", {}
         from sim.rig import load_rig_config
 
         base = load_rig_config(args.rig_config) if args.rig_config else RigConfig()
         rcfg = base.replace(pacing=pacing)
-        rig_link = open_rig_link(f"can:virtual:{channel}", rcfg)
-        rig_runner = RigRunner(RigCore(scenario, rcfg, lockstep=not args.realtime), rig_link)
+        rig_link = open_rig_link(f"can:virtual:{channel}", rcfg, rig_faults)
+        rig_runner = RigRunner(RigCore(scenario, rcfg, lockstep=not args.realtime,
+                                       faults=rig_faults), rig_link)  # fmt: skip
         rig_thread = threading.Thread(target=rig_runner.run, name="virtual-rig", daemon=True)
         rig_thread.start()
+    session = {"controller_path": controller, "scenario": scenario, "config": cfg,
+               "viewer": viewer, "gcs_url": args.gcs,
+               "metadata_extra": {"demo_link": args.link, "faults": args.fault}}  # fmt: skip
     try:
-        summary = run_session(
-            link,
-            controller_path=controller,
-            scenario=scenario,
-            config=cfg,
-            run_dir=run_dir,
-            duration_s=scenario.duration_s,
-            viewer=viewer,
-            gcs_url=args.gcs,
-            metadata_extra={"demo_link": args.link},
-        )
+        if restart is not None:
+            # the first service runs until the restart and dies (no safe command, no
+            # disarm); the rig goes on; a new service takes over on the same address
+            first = RunDir.create(run_dir.path / "before-restart")
+            before = run_session(link, run_dir=first, duration_s=restart.get("at"),
+                                 crash=True, **session)  # fmt: skip
+            first.close()
+            link.close()
+            time.sleep(restart.get("down_s"))  # the service is down (the rig runs on)
+            link = open_link(reopen_url, **reopen_opts)
+        summary = run_session(link, run_dir=run_dir, duration_s=scenario.duration_s, **session)
+        if restart is not None:
+            summary.counters["before_restart"] = {"cycles": before.cycles,
+                                                  "final_state": before.final_state}  # fmt: skip
     finally:
         link.close()
         if rig_runner is not None:

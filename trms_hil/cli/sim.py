@@ -64,6 +64,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="exit (motors cut) when PID (default: the parent process) is gone",
     )
     parser.add_argument(
+        "--fault", action="append", default=[], metavar="SPEC",
+        help="inject a fault (repeatable): loss|dup|reorder|delay|corrupt[:p=..,dir=tx|rx|both], "
+        "stuck:sensor=pitch,at=S,for=S, rotor:which=main|tail,at=S, reboot:at=S "
+        "(docs/reliability.md)",
+    )  # fmt: skip
+    parser.add_argument(
         "--json", action="store_true", help="print the run summary as one JSON object"
     )
 
@@ -111,8 +117,14 @@ def run(args: argparse.Namespace) -> int:
 
     from threadpoolctl import threadpool_limits
 
+    from sim.errors import ConfigError
+    from sim.faults import parse_fault
     from sim.rig import RigConfig, RigCore, RigRunner, load_rig_config, open_rig_link
     from sim.scenario import load_scenario
+
+    faults = [parse_fault(spec) for spec in args.fault]
+    if any(f.kind == "restart" for f in faults):
+        raise ConfigError("--fault restart: a service restart is a demo fault (trms-hil demo)")
 
     config = load_rig_config(args.config) if args.config else RigConfig()
     changes: dict[str, object] = {}
@@ -133,8 +145,8 @@ def run(args: argparse.Namespace) -> int:
     if changes:
         config = config.replace(**changes)
     scenario = load_scenario(args.scenario)
-    link = open_rig_link(args.link, config)
-    core = RigCore(scenario, config, lockstep=config.pacing == "lockstep")
+    link = open_rig_link(args.link, config, faults)
+    core = RigCore(scenario, config, lockstep=config.pacing == "lockstep", faults=faults)
     parent_alive = (
         _parent_watch(args.exit_with_parent) if args.exit_with_parent is not None else None
     )

@@ -12,10 +12,12 @@ What it does not model: the wire (quantization to wire units, bad frames, latenc
 from __future__ import annotations
 
 from collections import deque
+from collections.abc import Sequence
 from typing import Any
 
 from firmware_iface.frames import ActuatorFrame, ArmCommand, Frame, Heartbeat, NodeRole
 from firmware_iface.link import Link, Peer, Role
+from sim.faults import Fault
 from sim.model import TRMSParams
 from sim.rig import RigConfig, RigCore
 from sim.scenario import Scenario, load_scenario
@@ -34,6 +36,8 @@ class InprocLink(Link):
     params : TRMSParams, optional
         The rig's base plant parameters (default nominal; the scenario's perturbation
         and plant section apply on top, as in the rig process).
+    faults : sequence of sim.faults.Fault
+        Rig faults (stuck sensor, rotor failure, reboot); there is no wire to fault.
     """
 
     lockstep_capable = True
@@ -43,13 +47,13 @@ class InprocLink(Link):
         scenario: Scenario | str = "default",
         rig_config: RigConfig | None = None,
         params: TRMSParams | None = None,
+        faults: Sequence[Fault] = (),
     ) -> None:
         super().__init__("inproc", Role.HOST)
         self.system_id, self.component_id = 200, 1
         sc = load_scenario(scenario) if isinstance(scenario, str) else scenario
-        self.core = RigCore(
-            sc, rig_config or RigConfig(pacing="lockstep"), params=params, lockstep=True
-        )
+        self.core = RigCore(sc, rig_config or RigConfig(pacing="lockstep"), params=params,
+                            lockstep=True, faults=faults)  # fmt: skip
         # the rig is this object: locked from the start
         self.peer_lock.lock(Peer(None, self.core.config.system_id, self.core.config.component_id))
         self.period_s = self.core.period_s
@@ -88,5 +92,5 @@ class InprocLink(Link):
 def open(url: str, **options: Any) -> InprocLink:
     if url != "inproc":
         raise ConfigError(f"inproc link takes no address, got {url!r}")
-    check_options("inproc", options, {"scenario", "rig_config", "params"})
+    check_options("inproc", options, {"scenario", "rig_config", "params", "faults"})
     return InprocLink(**options)

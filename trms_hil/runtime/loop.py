@@ -160,6 +160,7 @@ class ServiceLoop:
         self._arm_requested = False
         self._arm_stamp: float | None = None
         self._arm_sent_at = -math.inf
+        self._arm_sent = False
         self._disarm_requested = False
         self._overruns: Callable[[], int] = lambda: 0
         self._n_transitions = 0
@@ -177,6 +178,7 @@ class ServiceLoop:
         self._arm_requested = True
         self._arm_stamp = None
         self._arm_sent_at = -math.inf
+        self._arm_sent = False
         self._disarm_requested = False
 
     def propose(self, new: Tunables) -> TunableChange:
@@ -338,7 +340,9 @@ class ServiceLoop:
                 self._arm_result(t_rel, True, "already armed")
         if self._arm_requested and sm.state == State.DISARMED:
             assert self._arm_stamp is not None
-            if meas is not None and status & _ARMED and self._new_or_fresh():
+            # the rig's ARMED counts only after our own ARM: a rig another (crashed)
+            # service left armed is armed again by us, never taken over as it is
+            if meas is not None and status & _ARMED and self._new_or_fresh() and self._arm_sent:
                 self._arm_requested = False
                 sm.armed_by_rig(t_rel)
                 self._arm_result(t_rel, True, "rig armed")
@@ -352,6 +356,7 @@ class ServiceLoop:
             ):
                 self.link.send(ArmCommand(arm=True))
                 self._arm_sent_at = t_rel
+                self._arm_sent = True
 
         # ---- reference and controller
         r = self.reference(t_rel)

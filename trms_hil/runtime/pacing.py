@@ -230,9 +230,12 @@ class LockstepPacer:
         seq = link.seq_counters
         dups = seq.duplicates
         got: list[Any] = []
-        link.begin_cycle()
         idle = self.idle
+        resent_on_dup = False
         while True:
+            # the read budget is per read here: a wait can be long (a rig restarting),
+            # and a budget spent on the rig's repeats must not hide its next sample
+            link.begin_cycle()
             spinning = now < spin_until
             if spinning:
                 wait = 0.0
@@ -252,9 +255,12 @@ class LockstepPacer:
                 os.sched_yield()  # let the rig run if it shares this core
             now = clock()
             if seq.duplicates != dups:
-                # the rig repeated the sample we answered: our answer was lost
+                # the rig repeated the sample we answered: our answer was lost. Once per
+                # cycle: with a slow link both ends would otherwise echo each other
                 dups = seq.duplicates
-                self._resend()
+                if not resent_on_dup:
+                    resent_on_dup = True
+                    self._resend()
             if now >= deadline:
                 if now - start >= (self.silent_s if self._last_s is not None else self.startup_s):
                     return None

@@ -54,7 +54,9 @@ class LoopSection:
     pacing: str = text("realtime", choices=PACINGS,
                        doc="realtime (monotonic deadlines) or lockstep (virtual rig)")  # fmt: skip
     lockstep_timeout_s: float = number(1.0, unit="s", lo=0.001, hi=60.0,
-                                       doc="wall time to wait for the rig's answer before resending")  # fmt: skip
+                                       doc="the rig is gone after twice this without a new sample")  # fmt: skip
+    lockstep_resend_s: float = number(0.01, unit="s", lo=0.001, hi=10.0,
+                                      doc="resend the last actuator frame after this without an answer")  # fmt: skip
     lockstep_spin_s: float = number(0.002, unit="s", lo=0.0, hi=0.1,
                                     doc="poll without blocking this long before sleeping (0: always sleep)")  # fmt: skip
     startup_timeout_s: float = number(30.0, unit="s", lo=0.1, hi=3600.0,
@@ -269,6 +271,7 @@ def run_service(
     stop: threading.Event | None = None,
     install_signals: bool = True,
     alarm: TelemetryAlarm | None = None,
+    crash: bool = False,
 ) -> RunSummary:
     """Run the loop on ``link`` until done; see the module docstring.
 
@@ -278,6 +281,9 @@ def run_service(
         Stop after this much loop time (None: until stopped).
     arm : bool
         Request arming at start (the demo); otherwise wait for a ground-station command.
+    crash : bool
+        End like a process that died: no safe command, no disarm (fault injection: the
+        demo's ``--fault restart``).
     """
     flag = _StopFlag()
     if stop is not None:
@@ -298,7 +304,8 @@ def run_service(
     beats = _HostHeartbeat(link, loop)
     pacer: RealTimePacer | LockstepPacer
     if lockstep:
-        pacer = LockstepPacer(period, loop.resend_last, timeout_s=config.loop.lockstep_timeout_s,
+        pacer = LockstepPacer(period, loop.resend_last, timeout_s=config.loop.lockstep_resend_s,
+                              silent_s=2.0 * config.loop.lockstep_timeout_s,
                               spin_s=config.loop.lockstep_spin_s, idle=beats.poll,
                               startup_s=config.loop.startup_timeout_s)  # fmt: skip
     else:
@@ -358,10 +365,11 @@ def run_service(
         error = exc
         exit_reason = f"link error: {exc}"
     finally:
-        # safe command and disarm, whatever happened
+        # safe command and disarm, whatever happened (unless we play a crash)
         try:
-            link.send(loop.safe_frame())
-            link.send(ArmCommand(arm=False))
+            if not crash:
+                link.send(loop.safe_frame())
+                link.send(ArmCommand(arm=False))
         except Exception:  # the link may be gone; the rig cuts its motors on timeout
             pass
         for sig, h in old_handlers.items():
@@ -414,10 +422,11 @@ def run_service(
 
 
 class _HostHeartbeat:
-    """The service's heartbeat to the rig, 1 Hz of wall time (the rig disarms when it
-    stops; a rig link locks to the host on it)."""
+    """The service's heartbeat to the rig, 4 Hz of wall time (the rig disarms when it
+    stops for 3 s: a dozen heartbeats have to be lost in a row; a rig link locks to the
+    host on it)."""
 
-    PERIOD_S = 1.0
+    PERIOD_S = 0.25
 
     def __init__(self, link: Link, loop: ServiceLoop,
                  clock: Any = time.perf_counter) -> None:  # fmt: skip

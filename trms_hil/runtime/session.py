@@ -79,6 +79,7 @@ def run_session(
     viewer: Any = None,
     gcs_url: str | None = None,
     metadata_extra: dict[str, Any] | None = None,
+    crash: bool = False,
 ) -> RunSummary:
     """Run the service loop on ``link`` with telemetry into ``run_dir`` (a
     :class:`~trms_hil.telemetry.rundir.RunDir`, or a path created new here)."""
@@ -125,7 +126,8 @@ def run_session(
             recorder.close()
             raise
     return run_service(link, loop, config, run_dir=run_dir, recorder=recorder,
-                       duration_s=duration_s, arm=arm, gcs=gcs, alarm=alarm)  # fmt: skip
+                       duration_s=duration_s, arm=arm, gcs=gcs, alarm=alarm,
+                       crash=crash)  # fmt: skip
 
 
 def signing_for(url: str, link: LinkSection, name: str) -> SigningConfig | None:

@@ -27,6 +27,7 @@ import contextlib
 import math
 import select
 import socket
+from collections import deque
 from dataclasses import dataclass
 from typing import Any, Protocol
 
@@ -270,18 +271,28 @@ class UdpInEndpoint(_SocketEndpoint):
 
     Notes
     -----
-    :meth:`lock_peer` also *connects* the socket to the peer: from then on the kernel
-    delivers only that address's datagrams (a flood from any other port never reaches
-    this process). :meth:`unlock_peer` re-binds a fresh socket to the same local address.
+    :meth:`lock_peer` binds a second socket to the same address (``SO_REUSEPORT``) and
+    *connects* it to the peer: from then on the kernel delivers the peer's datagrams to it
+    alone, and everybody else's to the first socket, the *sentinel*, which
+    :meth:`strangers` reads with a small budget (so strangers are counted, and a flood
+    from them costs a bounded time and never crowds out the peer's frames).
+    :meth:`unlock_peer` goes back to the sentinel alone. The port is first bound without
+    ``SO_REUSEPORT``, so a port another process holds is still refused.
     """
 
     def __init__(
         self, host: str, port: int, *, drop_without_peer: bool = False, auto_peer: bool = True
     ) -> None:
         super().__init__()
-        self._sock = self._bind(host, port)
+        probe = self._bind(host, port, reuse=False)  # refused if anyone holds the port
+        bound = probe.getsockname()[:2]
+        probe.close()
+        self._sock = self._bind(host, bound[1])
         self._bound = self._sock.getsockname()[:2]
         self._host = host
+        self._sentinel: socket.socket | None = None
+        self._backlog: deque[tuple[bytes, Any]] = deque()
+        self._stranger_backlog: deque[tuple[bytes, Any]] = deque(maxlen=64)
         self.peer: tuple[Any, ...] | None = None
         self.locked = False
         self.auto_peer = auto_peer
@@ -290,8 +301,10 @@ class UdpInEndpoint(_SocketEndpoint):
         self.send_errors = 0
 
     @staticmethod
-    def _bind(host: str, port: int) -> socket.socket:
+    def _bind(host: str, port: int, reuse: bool = True) -> socket.socket:
         sock = socket.socket(_family(host), socket.SOCK_DGRAM)
+        if reuse and hasattr(socket, "SO_REUSEPORT"):
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
         try:
             sock.bind((host, port))
         except OSError as exc:
@@ -300,26 +313,78 @@ class UdpInEndpoint(_SocketEndpoint):
         return sock
 
     def lock_peer(self, addr: tuple[Any, ...]) -> None:
-        """Answer only ``addr`` and have the kernel drop every other sender's datagrams."""
-        sock = self._s()
+        """Answer only ``addr``; its datagrams alone reach :meth:`recv_from` from now on,
+        everybody else's go to the sentinel (:meth:`strangers`)."""
+        if self.locked:
+            self.unlock_peer()
+        sentinel = self._s()
         try:
-            sock.connect(addr)
-        except OSError as exc:
-            raise TransportError(f"udpin: cannot lock to {addr} ({exc.strerror})") from None
+            main = self._bind(self._host, self._bound[1])
+            try:
+                main.connect(addr)
+            except OSError:
+                main.close()
+                raise
+        except (OSError, TransportError) as exc:
+            why = exc.strerror if isinstance(exc, OSError) else str(exc)
+            raise TransportError(f"udpin: cannot lock to {addr} ({why})") from None
+        # what was already queued: the peer's datagrams are handed out first, the others
+        # go to the strangers' side
+        self._backlog.clear()
+        try:
+            for _ in range(4096):
+                data, src = sentinel.recvfrom(_MAX_DATAGRAM, _DONTWAIT)
+                (self._backlog if src == addr else self._stranger_backlog).append((data, src))
+        except (BlockingIOError, InterruptedError, ConnectionRefusedError):
+            pass
+        self._sentinel = sentinel
+        self._sock = main
         self.peer = addr
         self.locked = True
 
     def unlock_peer(self) -> None:
-        """Forget the peer and listen to everyone again (a fresh socket, same address)."""
+        """Forget the peer and listen to everyone again."""
         if not self.locked:
             self.peer = None
             return
-        old = self._s()
-        old.close()
-        self._sock = None
-        self._sock = self._bind(self._host, self._bound[1])
+        main, self._sock = self._sock, self._sentinel
+        self._sentinel = None
+        self._backlog.clear()
+        self._stranger_backlog.clear()
+        if main is not None:
+            main.close()
         self.peer = None
         self.locked = False
+
+    def strangers(self, limit: int, drain: int) -> tuple[list[tuple[bytes, Any]], int]:
+        """Locked: up to ``limit`` queued datagrams from others than the peer (with their
+        addresses), and how many more were dropped unread (at most ``drain``)."""
+        sock = self._sentinel
+        if sock is None:
+            return [], 0
+        out: list[tuple[bytes, Any]] = []
+        while self._stranger_backlog and len(out) < limit:
+            out.append(self._stranger_backlog.popleft())
+        try:
+            while len(out) < limit:
+                out.append(sock.recvfrom(_MAX_DATAGRAM, _DONTWAIT))
+        except (BlockingIOError, InterruptedError, ConnectionRefusedError):
+            return out, 0
+        n = 0
+        buf = _scratch()
+        try:
+            while n < drain:
+                sock.recv_into(buf, 0, _DONTWAIT)
+                n += 1
+        except (BlockingIOError, InterruptedError, ConnectionRefusedError):
+            pass
+        return out, n
+
+    def close(self) -> None:
+        sentinel, self._sentinel = self._sentinel, None
+        if sentinel is not None:
+            sentinel.close()
+        super().close()
 
     def send(self, data: bytes) -> None:
         """Send one datagram to the peer."""
@@ -344,6 +409,8 @@ class UdpInEndpoint(_SocketEndpoint):
 
     def recv_from(self, timeout_s: float | None) -> tuple[bytes, Any]:
         """Return one datagram and its sender's address, or (b"", None) on timeout."""
+        if self._backlog:
+            return self._backlog.popleft()
         sock = self._s()
         try:
             data, addr = _rx(sock, timeout_s, sock.recvfrom)

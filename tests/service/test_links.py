@@ -187,9 +187,10 @@ class TestLinkContract:
 
 @pytest.mark.parametrize("role", [Role.HOST, Role.RIG])
 def test_a_stranger_claiming_the_peer_s_ids_is_a_conflict_and_never_answered(role):
-    """MAVLink over UDP: once locked, the udpin socket is connected to the peer. A second
-    sender with the peer's ids from another port is counted (while its datagrams were
-    queued) and never delivered; replies keep going to the peer, whatever it sends."""
+    """MAVLink over UDP: a second sender with the peer's ids from another port is counted
+    as a conflict, before the lock and after it (the peer's datagrams then come on a
+    socket connected to it, everybody else's on a sentinel socket read with a budget), and
+    never delivered; replies keep going to the peer, whatever the stranger sends."""
     a = open_link("mavlink:udpin:127.0.0.1:0", role)
     port = a.endpoint.local_address[1]
     b = open_link(f"mavlink:udpout:127.0.0.1:{port}", other(role))
@@ -205,12 +206,14 @@ def test_a_stranger_claiming_the_peer_s_ids_is_a_conflict_and_never_answered(rol
         got = drain(a)
         assert all(getattr(f, "seq", None) not in (7, 8) for f in got)
         assert a.counters.peer_conflicts == 1 and a.counters.not_peer == 1
-        # after the lock the kernel filters: garbage at a high rate changes nothing
-        for _ in range(200):
+        # after the lock: garbage at a high rate and the peer's ids from another port
+        stranger.sendto(codec.encode(stream_frame(b.role, 9)), ("127.0.0.1", port))
+        for _ in range(200):  # beyond 16 a read: dropped unread, counted
             stranger.sendto(b"\x00", ("127.0.0.1", port))
         a.send(a.heartbeat(NodeState.STANDBY, False))
         assert recv_until(b, lambda g: len(g) >= 1)  # the reply went to the peer
-        assert drain(a) == [] and a.bad_frames() == 0
+        assert all(getattr(f, "seq", None) != 9 for f in drain(a))
+        assert a.counters.not_peer >= 201 and a.counters.peer_conflicts == 2
         stranger.close()
     finally:
         a.close()

@@ -18,6 +18,10 @@ engine_vs_harness_max_dev_samples : 20 box plants (the slow and fast corners, 18
 engine_vs_harness_max_traj_dev_rad : the worst difference of the true pitch/yaw
     trajectories, same runs.
 
+load_1m_start / load_1m_end : the 1-minute load average (``os.getloadavg``) when the
+    group starts and ends: the Dask figures need two free cores (4 engineers share this
+    machine), so quote them with the load.
+
 Set ``TRMS_BENCH_CAMPAIGN_QUICK=1`` to skip the Dask figures.
 """
 
@@ -102,7 +106,7 @@ def _backends() -> dict[str, float]:
 
 
 def run() -> dict[str, Any]:
-    out: dict[str, Any] = {}
+    out: dict[str, Any] = {"load_1m_start": round(os.getloadavg()[0], 2)}
     out.update(_backends())
     out.update({k: (round(v, 4) if np.isfinite(v) else v) for k, v in _equality().items()})
     from trms_hil.engine.dist import Executor
@@ -123,4 +127,5 @@ def run() -> dict[str, Any]:
     out["campaign_1000_s"] = round(times[2], 2)
     out["dask_speedup_2_workers"] = round(times[1] / times[2], 2)
     out["cores"] = os.cpu_count()
+    out["load_1m_end"] = round(os.getloadavg()[0], 2)
     return out

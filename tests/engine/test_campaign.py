@@ -52,7 +52,8 @@ def cluster():
 
 
 def test_chunks_are_batches_not_runs():
-    assert [len(r) for r in chunks(1000, 2)] == [250] * 4
+    assert [len(r) for r in chunks(1000, 2)] == [125] * 8
+    assert [len(r) for r in chunks(1000, 2, per_worker=2)] == [250] * 4
     assert [len(r) for r in chunks(30, 4)] == [30]
     assert sum(len(r) for r in chunks(1234, 3)) == 1234
 

@@ -60,8 +60,9 @@ __all__ = ["BatchRun", "Schedule", "schedule", "simulate_batch"]
 
 FloatArray = NDArray[np.float64]
 BACKENDS = ("numba", "numpy")
-#: loops per kernel call (noise and output blocks stay a few tens of MB)
-CHUNK_LOOPS = 128
+#: loops per Engine.run (the kernel runs one loop per call; a chunk's per-cycle records
+#: are ~5 MB, so a worker's fresh buffers cost little first-touch time and stay in cache)
+CHUNK_LOOPS = 16
 
 
 # ------------------------------------------------------------------ the common schedule
@@ -406,17 +407,19 @@ class Engine:
         """Run one chunk of loops; returns (records by name, failsafe reasons)."""
         n = len(plants)
         outs = self._buffers(n)
-        noise = self._noise[:n]
-        for j, sd in enumerate(seeds):  # each loop's SensorModel draws 6 normals a sample
-            np.random.default_rng(sd).standard_normal(out=noise[j])
         fsr = np.zeros(n, dtype=np.int8)
         if self.backend == "numba":
-            self._run_numba(plants, controller_index, noise, outs, fsr)
+            self._run_numba(plants, controller_index, seeds, outs, fsr)
         else:
+            noise = self._noise[:n]
+            for j, sd in enumerate(seeds):  # each loop's SensorModel draws 6 normals a sample
+                np.random.default_rng(sd).standard_normal(out=noise[j])
             self._run_numpy(plants, controller_index, noise, outs, fsr)
         return outs, fsr
 
-    def _run_numba(self, plants, cidx, noise, outs, fsr):  # type: ignore[no-untyped-def]
+    def _run_numba(self, plants, cidx, seeds, outs, fsr):  # type: ignore[no-untyped-def]
+        """One loop at a time (the kernel draws its noise from the loop's generator), each
+        in two kernel calls around the bumpless start when the loop starts running."""
         from trms_hil.engine import kernel
 
         n = len(plants)
@@ -428,22 +431,26 @@ class Engine:
         fault = np.zeros(n, dtype=np.bool_)
         hist = np.zeros((n, self._delay + 1, 6))
         meas = np.zeros((n, 6))
-        common = (sch.cycle, sch.phase, sch.enabled, sch.dt_s, sch.dist_v, sch.dist_torque,
-                  sch.ref, self.variant, sch.substeps, pc, omega, noise, self._nstd,
-                  self._res, self._delay, cidx, self._AW, self._aw_off, self._CD,
-                  self._cd_off, self._nxc, self._is_ndi, self._u0, self._q,
-                  self.scenario.actuators.saturation_v, self._limits, self._wire)  # fmt: skip
-        state = (x, xc, urig, fsr, fault, hist, meas)
-        o = (outs["y"], outs["u"], outs["u_cmd"], outs["v"], outs["y_true"], outs["state"])
+        head = (sch.cycle, sch.phase, sch.enabled, sch.dt_s, sch.dist_v, sch.dist_torque,
+                sch.ref, self.variant, sch.substeps)  # fmt: skip
+        ctl = (self._AW, self._aw_off, self._CD, self._cd_off, self._nxc, self._is_ndi,
+               self._u0, self._q, self.scenario.actuators.saturation_v, self._limits,
+               self._wire)  # fmt: skip
         S = sch.n_samples
-        if sch.k_start < 0:
-            kernel.run_loops(0, S, False, False, *common, *state, *o)
-            return
         ks = sch.k_start
-        kernel.run_loops(0, ks + 1, False, True, *common, *state, *o)
-        _initial_states(self.controllers, cidx, meas, tuple(sch.ref[ks]), xc)
-        kernel.run_loops(ks, S, True, False, *common, *state, *o)
-
+        names = ("y", "u", "u_cmd", "v", "y_true", "state")
+        for i in range(n):
+            s = slice(i, i + 1)
+            rng = np.random.default_rng(seeds[i])
+            args = (*head, pc[s], omega[s], rng, self._nstd, self._res, self._delay,
+                    cidx[s], *ctl, x[s], xc[s], urig[s], fsr[s], fault[s], hist[s], meas[s],
+                    *(outs[k][s] for k in names))  # fmt: skip
+            if ks < 0:
+                kernel.run_loops(0, S, False, False, *args)
+                continue
+            kernel.run_loops(0, ks + 1, False, True, *args)
+            _initial_states(self.controllers, cidx[s], meas[s], tuple(sch.ref[ks]), xc[s])
+            kernel.run_loops(ks, S, True, False, *args)
 
     def _run_numpy(self, plants, cidx, noise, outs, fsr):  # type: ignore[no-untyped-def]
         """The same loop vectorized over loops with numpy (BatchPlant, NDI's batch forms)."""

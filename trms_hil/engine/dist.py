@@ -1,10 +1,12 @@
 """Where batches run: in this process, on a LocalCluster on 127.0.0.1, or on a running
 ``dask.distributed`` scheduler.
 
-A task is a batch of loops (hundreds of plants), never a single run: the work is split into
-:func:`chunks` and each chunk is one call of a module-level function on a worker. Workers
-need ``trms-hil`` installed (the same version); the compiled kernel is loaded from numba's
-on-disk cache where the package directory is shared, else compiled once per worker.
+A task is a batch of loops (a hundred or more plants), never a single run: the work is
+split into :func:`chunks` (about four per worker) and each chunk is one call of a
+module-level function on a worker. Workers need ``trms-hil`` installed (the same
+version); the compiled kernel is loaded from numba's on-disk cache where the package
+directory is shared, else compiled once per worker, and a worker keeps the prepared
+engine of the last few (controllers, scenario) pairs between its tasks.
 
     with open_executor(workers=2) as ex:          # LocalCluster, 2 processes, 127.0.0.1
         results = ex.map(fn, payloads, progress=cb)
@@ -27,12 +29,15 @@ T = TypeVar("T")
 R = TypeVar("R")
 
 
-def chunks(n: int, workers: int, *, min_size: int = 50, max_size: int = 500) -> list[range]:
-    """Split ``range(n)`` into batches for ``workers``: about two per worker, each between
-    ``min_size`` and ``max_size`` loops (fewer when ``n`` is small)."""
+def chunks(
+    n: int, workers: int, *, min_size: int = 50, max_size: int = 500, per_worker: int = 4
+) -> list[range]:
+    """Split ``range(n)`` into batches for ``workers``: about ``per_worker`` per worker
+    (so that a worker slowed by other load does not hold the whole run back), each
+    between ``min_size`` and ``max_size`` loops (fewer when ``n`` is small)."""
     if n <= 0:
         return []
-    size = math.ceil(n / max(1, 2 * workers))
+    size = math.ceil(n / max(1, per_worker * workers))
     size = max(min(size, max_size), min(min_size, n))
     return [range(lo, min(n, lo + size)) for lo in range(0, n, size)]
 

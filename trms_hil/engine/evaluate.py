@@ -32,8 +32,11 @@ names=...)`` with ``fn(trace) -> dict``; every consumer (campaign tables, the MO
 
 from __future__ import annotations
 
+import hashlib
 import itertools
 import math
+import pickle
+import threading
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -168,17 +171,28 @@ def u_noise(
     bounds = [0, *change.tolist(), len(t_s)]
     worst = [0.0, 0.0]
     for a, b in itertools.pairwise(bounds):
-        seg = (t_s[a:b] >= t_s[a] + settle_s) if b > a else np.zeros(0, dtype=bool)
-        if np.count_nonzero(seg) < 10:
+        if b <= a:
             continue
-        for i in (0, 1):
-            worst[i] = max(worst[i], float(np.std(u[a:b, i][seg])))
+        # t_s increases: the samples from settle_s after the change on are a suffix
+        a2 = a + int(np.searchsorted(t_s[a:b], t_s[a] + settle_s, side="left"))
+        if b - a2 < 10:
+            continue
+        sd = np.std(u[a2:b], axis=0)
+        worst[0] = max(worst[0], float(sd[0]))
+        worst[1] = max(worst[1], float(sd[1]))
     return worst[0], worst[1]
 
 
 def _u_noise(tr: LoopTrace) -> dict[str, float]:
     run = tr.state == 2
-    n1, n2 = u_noise(tr.t_s[run], tr.ref[run], tr.u[run]) if run.sum() > 10 else (math.inf,) * 2
+    nrun = int(np.count_nonzero(run))
+    k0 = int(np.argmax(run))
+    if nrun <= 10:
+        n1, n2 = math.inf, math.inf
+    elif nrun == run.size - k0:  # RUNNING from k0 to the end (the usual case): a view
+        n1, n2 = u_noise(tr.t_s[k0:], tr.ref[k0:], tr.u[k0:])
+    else:
+        n1, n2 = u_noise(tr.t_s[run], tr.ref[run], tr.u[run])
     return {"pitch.u_noise_v": n1, "yaw.u_noise_v": n2}
 
 
@@ -196,21 +210,20 @@ def limit_cycle(tr: LoopTrace) -> bool:
         lo = a + int(0.7 * (b - a))
         if not np.all(tr.state[lo:b] == 2):
             continue
+        ys = tr.y[lo:b]
+        if not np.isfinite(ys).all():
+            return True
+        ptps = np.ptp(ys, axis=0)
         for i in (0, 1):
-            y = tr.y[lo:b, i]
-            if not np.all(np.isfinite(y)):
-                return True
-            ptp = float(np.ptp(y))
+            ptp = float(ptps[i])
             if ptp <= thr:
                 continue
-            d = y - float(np.mean(y))
-            side, crossings = 0, 0
-            for v in d:
-                s = 1 if v > 0.25 * ptp else (-1 if v < -0.25 * ptp else 0)
-                if s and s != side:
-                    crossings += side != 0
-                    side = s
-            if crossings >= 4:
+            d = ys[:, i] - float(np.mean(ys[:, i]))
+            # sides with a hysteresis of a quarter of the peak-to-peak; a crossing is a
+            # change of side between consecutive samples that are off the dead band
+            side = np.where(d > 0.25 * ptp, 1, np.where(d < -0.25 * ptp, -1, 0))
+            side = side[side != 0]
+            if int(np.count_nonzero(side[1:] != side[:-1])) >= 4:
                 return True
     return False
 
@@ -241,6 +254,34 @@ def loop_task(payload: tuple[Any, ...]) -> list[tuple[int, dict[str, float]]]:
         recs = evaluate_loops(controllers, scenario, params, controller_index=cidx, seeds=seeds,
                               duration_s=duration)  # fmt: skip
     return [(ids[r.index], r.values) for r in recs]
+
+
+_LOCAL = threading.local()  # per thread: the prepared engines of recent batches
+
+
+def _engine(
+    controllers: Sequence[ControllerArtifact], scenario: Scenario, duration_s: float | None,
+    backend: str,
+) -> Engine:  # fmt: skip
+    """A prepared :class:`Engine`, reused by the next batch of the same controllers,
+    scenario and duration in this thread (a campaign's tasks on one worker): the
+    controllers' runtime form, the schedule and the record buffers are built once.
+
+    The key is the content (pickled) of the arguments, not their identity: every task
+    unpickles its own copies.
+    """
+    key = hashlib.sha1(
+        pickle.dumps((list(controllers), scenario, duration_s, backend), protocol=5)
+    ).digest()
+    cache: dict[bytes, Engine] = getattr(_LOCAL, "engines", None) or {}
+    _LOCAL.engines = cache
+    eng = cache.get(key)
+    if eng is None:
+        eng = Engine(controllers, scenario, duration_s=duration_s, backend=backend)
+        if len(cache) >= 4:
+            cache.pop(next(iter(cache)))
+        cache[key] = eng
+    return eng
 
 
 @dataclass(frozen=True)
@@ -280,7 +321,7 @@ def evaluate_loops(
         raise ConfigError("controller_index: one index into controllers per plant")
     seed_list = [scenario.seed] * n if seeds is None else [int(s) for s in seeds]
     reg = registry or LOOP_METRICS
-    eng = Engine(controllers, scenario, duration_s=duration_s, backend=backend)
+    eng = _engine(controllers, scenario, duration_s, backend)
     sch = eng.schedule
     ref = sch.ref[sch.cycle >= 0]
     out: list[LoopRecord] = []

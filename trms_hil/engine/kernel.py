@@ -7,8 +7,9 @@ same operation order, the single-run harness it replaces:
   (the functions :meth:`sim.model.Plant.step` calls), the rig's sample-and-hold input (:class:`sim.faults.ActuatorModel`: saturation, then the
   disturbance voltage and torque of the interval's start);
 - sensors: :meth:`sim.sensors.SensorModel.measure` (noise from the loop's own seeded
-  generator, drawn by the caller, quantization, delay) and the rig's wire-range clamp with
-  its latched FAULT;
+  ``numpy.random.Generator``, drawn here: numba's Generator gives numpy's stream, six
+  normals per sample; quantization, delay) and the rig's wire-range clamp with its
+  latched FAULT;
 - loop: the safety checks of :class:`trms_hil.runtime.state.SafetyMonitor` and the latched
   FAILSAFE of :class:`trms_hil.runtime.loop.ServiceLoop`;
 - controller: :meth:`trms_hil.control.controller.Controller.step` (state-space core in the
@@ -129,7 +130,7 @@ def run_loops(
     # schedule over rig samples (common to all loops)
     cyc, phase, enabled, dt, dist_v, dist_t, ref,
     # plants
-    variant, substeps, pc, omega, noise, nstd, enc_res, delay,
+    variant, substeps, pc, omega, rng, nstd, enc_res, delay,
     # controllers
     cidx, AW, aw_off, CD, cd_off, nxc, is_ndi, u0, q, sat, limits, wire,
     # per-loop state, updated in place
@@ -141,7 +142,8 @@ def run_loops(
 
     ``resume``: the rig part of sample ``k_from`` was done by the previous call (its frame
     is in ``meas``; the caller has set the controllers' bumpless states). ``stop_at_loop``:
-    stop after the rig part of sample ``k_to - 1`` (its frame left in ``meas``).
+    stop after the rig part of sample ``k_to - 1`` (its frame left in ``meas``). ``rng``
+    is the sensor-noise generator of the loops (the caller passes one loop at a time).
     """
     n = x.shape[0]
     nx = xc.shape[1]
@@ -155,6 +157,14 @@ def run_loops(
         nci = nxc[ci]
         c = pc[i]
         xi = x[i]
+        # this loop's controller matrices and the stacked vector [x; r; y; v_real]
+        zc = z[: nci + 6]
+        ze = zc[: nci + 4]
+        o0 = cd_off[ci]
+        CDi = CD[o0 : o0 + 2 * (nci + 4)].reshape((2, nci + 4))
+        o1 = aw_off[ci]
+        AWi = AW[o1 : o1 + nci * (nci + 6)].reshape((nci, nci + 6))
+        xo = xn[:nci]
         for k in range(k_from, k_to):
             if not (resume and k == k_from):
                 # ---- rig: advance over [t_{k-1}, t_k] with the held input
@@ -200,17 +210,22 @@ def run_loops(
                         fault[i] = True
                         for j in range(variant):
                             xi[j] = 0.0
-                # ---- rig: sensors (every sample, drop-out or not)
-                nz = noise[i, k]
+                # ---- rig: sensors (every sample, drop-out or not): SensorModel.measure
+                nz0 = rng.standard_normal()
+                nz1 = rng.standard_normal()
+                nz2 = rng.standard_normal()
+                nz3 = rng.standard_normal()
+                nz4 = rng.standard_normal()
+                nz5 = rng.standard_normal()
                 slot = k % nh
-                hist[i, slot, 0] = round((xi[0] + nstd[0] * nz[0]) / enc_res) * enc_res \
-                    if enc_res > 0.0 else xi[0] + nstd[0] * nz[0]
-                hist[i, slot, 1] = round((xi[2] + nstd[1] * nz[1]) / enc_res) * enc_res \
-                    if enc_res > 0.0 else xi[2] + nstd[1] * nz[1]
-                hist[i, slot, 2] = xi[1] + nstd[2] * nz[2]
-                hist[i, slot, 3] = xi[3] + nstd[3] * nz[3]
-                hist[i, slot, 4] = xi[4] * omega[i, 0] + nstd[4] * nz[4]
-                hist[i, slot, 5] = xi[5] * omega[i, 1] + nstd[5] * nz[5]
+                hist[i, slot, 0] = round((xi[0] + nstd[0] * nz0) / enc_res) * enc_res \
+                    if enc_res > 0.0 else xi[0] + nstd[0] * nz0
+                hist[i, slot, 1] = round((xi[2] + nstd[1] * nz1) / enc_res) * enc_res \
+                    if enc_res > 0.0 else xi[2] + nstd[1] * nz1
+                hist[i, slot, 2] = xi[1] + nstd[2] * nz2
+                hist[i, slot, 3] = xi[3] + nstd[3] * nz3
+                hist[i, slot, 4] = xi[4] * omega[i, 0] + nstd[4] * nz4
+                hist[i, slot, 5] = xi[5] * omega[i, 1] + nstd[5] * nz5
                 if cyc[k] < 0:
                     continue  # withheld by a drop-out: the rig advances by itself
                 src = (k - delay) % nh if k >= delay else 0
@@ -266,16 +281,13 @@ def run_loops(
                 t2 = w2 * q[19]
                 # DiscreteStateSpace.output / update: one BLAS dgemv each on the very
                 # matrices the runtime uses (the same rounding as the harness)
-                zc = z[: nci + 6]
                 for j in range(nci):
                     zc[j] = xc[i, j]
                 zc[nci] = r1
                 zc[nci + 1] = r2
                 zc[nci + 2] = th
                 zc[nci + 3] = ph
-                o0 = cd_off[ci]
-                CDi = CD[o0 : o0 + 2 * (nci + 4)].reshape((2, nci + 4))
-                np.dot(CDi, zc[: nci + 4], vv)
+                np.dot(CDi, ze, vv)
                 v1 = vv[0]
                 v2 = vv[1]
                 guarded = False
@@ -315,11 +327,9 @@ def run_loops(
                 zc[nci + 4] = vr1
                 zc[nci + 5] = vr2
                 if nci > 0:
-                    o1 = aw_off[ci]
-                    AWi = AW[o1 : o1 + nci * (nci + 6)].reshape((nci, nci + 6))
-                    np.dot(AWi, zc, xn[:nci])
+                    np.dot(AWi, zc, xo)
                     for r in range(nci):
-                        xc[i, r] = xn[r]
+                        xc[i, r] = xo[r]
                 if not (math.isfinite(u1) and math.isfinite(u2)):
                     fsr[i] = R_NON_FINITE
                     st = S_FAILSAFE

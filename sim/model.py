@@ -48,6 +48,7 @@ from sim.validate import FieldSpec
 _NUMBER = FieldSpec("float")
 
 __all__ = [
+    "ActuatorPath",
     "BatchPlant",
     "Linearization",
     "Plant",
@@ -57,6 +58,8 @@ __all__ = [
     "jacobians",
     "linearize",
     "load_params",
+    "lowpass_coefficients",
+    "lowpass_step",
     "save_params",
     "thrust_moment",
     "trim",
@@ -448,6 +451,113 @@ def rk4_step7(
         t2 += h6 * (k1f + 2.0 * (k2f + k3f) + k4f)
         z += h6 * (k1g + 2.0 * (k2g + k3g) + k4g)
     return th, thd, ph, phd, t1, t2, z
+
+
+# ------------------------------------------------------------------ actuator path
+def lowpass_coefficients(cutoff_hz: float, h_s: float) -> tuple[float, float]:
+    """The first-order low-pass ``ω/(s + ω)``, ``ω = 2π·cutoff_hz`` (the first-order
+    Butterworth filter), solved exactly over one integration step ``h_s`` with its input
+    held: ``y(t_j + s) = u + (y_j − u)·exp(−ω s)``.
+
+    Returns ``(a, m)``: ``a = exp(−ω h)`` carries the state over the step and
+    ``m = (1 − a)/(ω h)`` gives the output's mean over it (:func:`lowpass_step`).
+    ``cutoff_hz = 0`` is no filter: ``(0, 0)`` (output = input).
+    """
+    if cutoff_hz <= 0.0:
+        return 0.0, 0.0
+    wh = 2.0 * math.pi * cutoff_hz * h_s
+    a = math.exp(-wh)
+    return a, -math.expm1(-wh) / wh
+
+
+def lowpass_step(y: float, u: float, a: float, m: float) -> tuple[float, float]:
+    """One integration step of the actuator filter (:func:`lowpass_coefficients`):
+    ``(mean output over the step, state at its end)`` for input ``u`` held.
+
+    The plant receives the mean (held over the step), so that its input's integral over
+    every step is the filter's exact one. Plain floats: the engine's kernel compiles this
+    function (the same bits as :class:`sim.rig.RigCore`).
+    """
+    d = y - u
+    return u + d * m, u + d * a
+
+
+class ActuatorPath:
+    """The rig's actuator path after the firmware: a transport delay of the commands and
+    a first-order low-pass filter on the motor voltages (``[actuators]`` of a scenario:
+    ``delay_s``, ``filter_cutoff_hz``; both off by default).
+
+    Order: the firmware's command ``u_cmd`` (what it accepted, when) reaches the motors
+    ``delay_periods`` control periods later; the rig's own gating (disarmed, motors cut,
+    fault) acts at once on what arrives; then the drive saturates; then the filter, solved
+    exactly over every RK4 step of the integration (:func:`lowpass_step`); then the
+    scenario's input-voltage disturbance is added at the motor. The filter's state is the
+    two motors' filtered voltages, from 0.
+
+    Parameters
+    ----------
+    delay_s : float
+        Transport delay, rounded to whole periods (as the sensor delay is).
+    cutoff_hz : float
+        Filter cutoff (0: no filter).
+    period_s : float
+        The rig's sample period.
+    h_s : float
+        The RK4 step of one period (``period_s / substeps``).
+    """
+
+    def __init__(self, delay_s: float, cutoff_hz: float, period_s: float, h_s: float) -> None:
+        self.delay_periods = round(delay_s / period_s) if period_s > 0 else 0
+        self.delay_s = self.delay_periods * period_s
+        self.cutoff_hz = float(cutoff_hz)
+        self.a, self.m = lowpass_coefficients(self.cutoff_hz, h_s)
+        self.h_s = h_s
+        self.y = [0.0, 0.0]
+        self._hist: list[tuple[float, tuple[float, float]]] = []  # (from time, command)
+
+    @property
+    def active(self) -> bool:
+        """Whether it does anything (a delay or a filter)."""
+        return self.delay_periods > 0 or self.cutoff_hz > 0.0
+
+    @property
+    def filtered(self) -> bool:
+        return self.cutoff_hz > 0.0
+
+    def record(self, t_s: float, u_cmd: tuple[float, float]) -> None:
+        """The firmware's command is ``u_cmd`` from ``t_s`` on (call at every interval's
+        start; history older than the delay is dropped)."""
+        if not self._hist or self._hist[-1][1] != u_cmd:
+            self._hist.append((t_s, u_cmd))
+        cut = t_s - self.delay_s
+        while len(self._hist) > 1 and self._hist[1][0] <= cut + 1e-9:
+            self._hist.pop(0)
+
+    def arriving(self, t0_s: float, t1_s: float) -> list[tuple[float, float, tuple[float, float]]]:
+        """``(start, end, command)`` pieces of ``[t0_s, t1_s)`` over which the command at the
+        motors (the firmware's, ``delay_s`` earlier; 0 V before the first) is constant."""
+        d = self.delay_s
+        cmd = (0.0, 0.0)
+        cuts: list[tuple[float, tuple[float, float]]] = []
+        for ts, u in self._hist:
+            ta = ts + d
+            if ta <= t0_s + 1e-9:
+                cmd = u
+            elif ta < t1_s - 1e-9:
+                cuts.append((ta, u))
+        out = []
+        start = t0_s
+        for ta, u in cuts:
+            out.append((start, ta, cmd))
+            start, cmd = ta, u
+        out.append((start, t1_s, cmd))
+        return out
+
+    def filter_step(self, u1: float, u2: float) -> tuple[float, float]:
+        """One RK4 step of the filter: the mean voltages over the step (the state moves)."""
+        o1, self.y[0] = lowpass_step(self.y[0], u1, self.a, self.m)
+        o2, self.y[1] = lowpass_step(self.y[1], u2, self.a, self.m)
+        return o1, o2
 
 
 # ------------------------------------------------------------------ single plant

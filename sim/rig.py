@@ -62,9 +62,10 @@ from sim.faults import (
     ActuatorModel,
     Fault,
     WireFaultSpec,
+    saturate,
     wire_filters,
 )
-from sim.model import Plant, TRMSParams
+from sim.model import ActuatorPath, Plant, TRMSParams, lowpass_coefficients, lowpass_step
 from sim.scenario import Scenario
 from sim.sensors import SensorModel
 from sim.tomlfile import read_toml
@@ -280,6 +281,10 @@ class RigCore:
         )
         self.actuators = ActuatorModel(scenario)
         self._h_max = self.period_s / max(1, scenario.substeps)
+        # [actuators] delay_s / filter_cutoff_hz (off by default; see _advance_path)
+        self.actuator_path = ActuatorPath(scenario.actuators.delay_s,
+                                          scenario.actuators.filter_cutoff_hz,
+                                          self.period_s, self._h_max)  # fmt: skip
         self.x = self.plant.x0()
         self.t_plant_s = 0.0
         self.seq = -1
@@ -331,12 +336,17 @@ class RigCore:
     def applied_u_v(self) -> tuple[float, float]:
         """The command held on the motors now (0 when disarmed, cut or faulted; 0 on a
         failed rotor)."""
+        return self._gate(self.u_cmd)
+
+    def _gate(self, u: tuple[float, float]) -> tuple[float, float]:
+        """What of command ``u`` reaches the motors now (0 when disarmed, cut or faulted;
+        0 on a failed rotor)."""
         if not self.armed or self.motor_cut or self.fault:
             return (0.0, 0.0)
         if self._rotor_failed:
             main = self._fault("rotor").get("which") == "main"
-            return (0.0, self.u_cmd[1]) if main else (self.u_cmd[0], 0.0)
-        return self.u_cmd
+            return (0.0, u[1]) if main else (u[0], 0.0)
+        return u
 
     # -- injected rig faults (--fault)
     def _fault(self, kind: str) -> Fault:
@@ -384,6 +394,9 @@ class RigCore:
         dt = t_s - self.t_plant_s
         if dt <= 0.0:
             return
+        if self.actuator_path.active:
+            self._advance_path(t_s)
+            return
         u = self.applied_u_v
         pin = self.actuators.plant_input(u[0], u[1], self.t_plant_s)
         self.saturated = pin.saturated
@@ -391,6 +404,43 @@ class RigCore:
             self.stats.saturated_samples += 1
         substeps = max(1, math.ceil(dt / self._h_max - 1e-9))
         x = self.plant.step(self.x, pin.u_v, dt, substeps, pin.torque_nm)
+        if not all(math.isfinite(v) for v in x):
+            self._set_fault()
+            x = self.plant.x0()
+        self.x = x
+        self.t_plant_s = t_s
+
+    def _advance_path(self, t_s: float) -> None:
+        """:meth:`advance_to` through the actuator path (:class:`sim.model.ActuatorPath`):
+        the firmware's command ``delay_s`` late, gated now, saturated, then filtered per
+        RK4 step (the plant stepped one RK4 step at a time with the filter's mean voltage
+        plus the disturbance voltage). The batched engine's kernel does the same."""
+        path = self.actuator_path
+        path.record(self.t_plant_s, self.u_cmd)
+        x = self.x
+        clipped = False
+        for ta, tb, cmd in path.arriving(self.t_plant_s, t_s):
+            u = self._gate(cmd)
+            s = saturate(u[0], u[1], self.actuators.limit_v)
+            clipped = clipped or s.clipped
+            d = self.scenario.disturbance_at(ta)
+            dt = tb - ta
+            substeps = max(1, math.ceil(dt / self._h_max - 1e-9))
+            if not path.filtered:
+                x = self.plant.step(x, (s.u1_v + d.voltage_v[0], s.u2_v + d.voltage_v[1]), dt,
+                                    substeps, d.torque_nm)  # fmt: skip
+                continue
+            h = dt / substeps
+            a, m = (path.a, path.m) if abs(h - path.h_s) <= 1e-12 * path.h_s else (
+                lowpass_coefficients(path.cutoff_hz, h))  # fmt: skip
+            for _ in range(substeps):
+                o1, path.y[0] = lowpass_step(path.y[0], s.u1_v, a, m)
+                o2, path.y[1] = lowpass_step(path.y[1], s.u2_v, a, m)
+                x = self.plant.step(x, (o1 + d.voltage_v[0], o2 + d.voltage_v[1]), h, 1,
+                                    d.torque_nm)  # fmt: skip
+        self.saturated = clipped
+        if clipped:
+            self.stats.saturated_samples += 1
         if not all(math.isfinite(v) for v in x):
             self._set_fault()
             x = self.plant.x0()

@@ -24,7 +24,7 @@ from firmware_iface.units import VOLTAGE_MAX_V
 from sim.errors import ConfigError
 from sim.model import VARIANTS, TRMSParams, load_params
 from sim.tomlfile import read_toml
-from sim.validate import MAX_INT, FieldSpec
+from sim.validate import MAX_INT, FieldSpec, check_fields, from_table, number
 
 __all__ = [
     "ActuatorSpec",
@@ -156,9 +156,21 @@ class SensorSpec:
 
 @dataclass(frozen=True)
 class ActuatorSpec:
-    """Actuator model: symmetric voltage saturation."""
+    """Actuator model: symmetric voltage saturation, and the actuator path after the
+    firmware (:class:`sim.model.ActuatorPath`): a transport delay of the commands and a
+    first-order low-pass filter on the motor voltages, both off by default."""
 
-    saturation_v: float = 2.5
+    saturation_v: float = number(2.5, unit="V", lo=0.0, lo_open=True, hi=VOLTAGE_MAX_V,
+                                 doc="symmetric limit of the motor drive")  # fmt: skip
+    delay_s: float = number(0.0, unit="s", lo=0.0, hi=1.0,
+                            doc="transport delay of the commands to the motors, rounded to "
+                                "whole periods (0 = none)")  # fmt: skip
+    filter_cutoff_hz: float = number(0.0, unit="Hz", lo=0.0, hi=10000.0,
+                                     doc="cutoff of the first-order (Butterworth) low-pass "
+                                         "on the motor voltages (0 = no filter)")  # fmt: skip
+
+    def __post_init__(self) -> None:
+        check_fields(self, "actuators")
 
 
 @dataclass(frozen=True)
@@ -404,11 +416,7 @@ def parse_scenario(
     )
     se.done()
 
-    ac = root.table("actuators")
-    actuators = ActuatorSpec(
-        saturation_v=ac.number("saturation_v", 2.5, lo=0.0, lo_open=True, hi=VOLTAGE_MAX_V)
-    )
-    ac.done()
+    actuators = from_table(ActuatorSpec, root._get("actuators", {}), f"{where}.actuators")
 
     disturbances = []
     for t in root.tables("disturbance"):
@@ -515,7 +523,10 @@ def dump_scenario(sc: Scenario, parameters_file: str | None = None) -> str:
         for k in ("encoder_resolution_rad", "noise_std_rad", "rate_noise_std_rad_s",
                   "rotor_speed_noise_std_rad_s", "delay_s")
     ]
-    lines += ["\n[actuators]", f"saturation_v = {_toml_value(sc.actuators.saturation_v)}"]
+    lines += ["\n[actuators]"] + [
+        f"{k} = {_toml_value(getattr(sc.actuators, k))}"
+        for k in ("saturation_v", "delay_s", "filter_cutoff_hz")
+    ]
     for w in sc.disturbances:
         lines += ["\n[[disturbance]]"] + [
             f"{k} = {_toml_value(getattr(w, k))}" for k in ("kind", "start_s", "end_s", "pitch", "yaw")

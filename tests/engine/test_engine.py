@@ -68,6 +68,34 @@ def test_engine_equals_harness_on_20_box_plants(moi, name):
         assert b.failsafe_reason[i] == 0 and h.failsafe_reason == "NONE"
 
 
+def test_actuator_filter_and_both_delays_equal_the_harness(moi):
+    """The experimental-condition physics: the actuator input filter (8 Hz first-order
+    low-pass, solved per RK4 step), a 10 ms transport delay of the commands and a 10 ms
+    sensor delay, on the 7-state plant with quantization and noise; box corners included.
+    Bitwise in trajectories and inputs (hence every Table 5 figure)."""
+    base = dataclasses.replace(load_scenario("perturbed"), duration_s=25.0)
+    sc = dataclasses.replace(
+        base,
+        actuators=dataclasses.replace(base.actuators, delay_s=0.01, filter_cutoff_hz=8.0),
+        sensors=dataclasses.replace(base.sensors, delay_s=0.01),
+    )
+    plants = ParameterBox(relative=0.1).sample(plants=3, corners=2, seed=9, nominal=False)
+    params = [p.params for p in plants]
+    seeds = [40 + i for i in range(len(params))]
+    b = simulate_batch([moi], sc, params, seeds=seeds)
+    plain = simulate_batch([moi], base, params, seeds=seeds)
+    for i, p in enumerate(params):
+        h = run_harness(moi, sc, p, seed=seeds[i])
+        np.testing.assert_array_equal(h.y_true, b.y_true[i])
+        np.testing.assert_array_equal(h.u, b.u[i])
+        np.testing.assert_array_equal(h.state, b.state[i])
+        dev = _max_dev_samples(_metrics(h.t_s, h.ref, h.y, h.u),
+                               _metrics(b.t_s, b.ref, b.y[i], b.u[i]), sc.period_s)  # fmt: skip
+        assert dev == 0.0
+        # and the features act: the loop sees other trajectories than without them
+        assert np.max(np.abs(plain.y_true[i] - b.y_true[i])) > 1e-3
+
+
 def test_dropout_failsafe_and_motor_cut_match_the_harness(moi):
     sc = load_scenario("dropout")  # 0.5 s drop-out at 15 s: sensor-timeout FAILSAFE
     params = [p.params for p in ParameterBox().sample(2, 1, seed=2)]
@@ -146,9 +174,11 @@ def test_several_controllers_in_one_batch(moi, tmp_path):
         assert np.max(np.abs(h.u - b.u[i])) <= 1e-9, i
 
 
-def test_numpy_backend_agrees_with_the_compiled_kernel(moi):
+@pytest.mark.parametrize("path", [{}, {"delay_s": 0.02, "filter_cutoff_hz": 6.0}])
+def test_numpy_backend_agrees_with_the_compiled_kernel(moi, path):
     sc = parse_scenario(__import__("tomllib").loads(QUIET))
-    sc = dataclasses.replace(sc, plant_variant=7)
+    sc = dataclasses.replace(sc, plant_variant=7,
+                             actuators=dataclasses.replace(sc.actuators, **path))  # fmt: skip
     plants = [p.params for p in ParameterBox().sample(3, 1, seed=1)]
     a = simulate_batch([moi], sc, plants, seeds=range(4))
     b = simulate_batch([moi], sc, plants, seeds=range(4), backend="numpy")

@@ -45,7 +45,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from firmware_iface.units import ANGLE_MAX_RAD, RATE_MAX_RAD_S, ROTOR_MAX_RAD_S
-from sim.model import Plant, TRMSParams
+from sim.model import ActuatorPath, Plant, TRMSParams
 from sim.rig import RigConfig
 from sim.scenario import Scenario
 from sim.sensors import Measurement
@@ -382,6 +382,7 @@ class Engine:
         self._u0 = np.array([ec.u0 for ec in ecs], dtype=float)
         self._q = ndi_constants(self.nominal)
         self._nstd, self._res, self._delay = _sensor_arrays(scenario)
+        self._path = actuator_path(scenario)
         self._limits, self._wire = _limits()
         self._noise = np.zeros((0, self.schedule.n_samples, 6))
         self._outs: dict[str, NDArray[np.float64]] = {}
@@ -431,6 +432,9 @@ class Engine:
         fault = np.zeros(n, dtype=np.bool_)
         hist = np.zeros((n, self._delay + 1, 6))
         meas = np.zeros((n, 6))
+        ap = self._path
+        uhist = np.zeros((n, ap.delay_periods + 1, 2))
+        yf = np.zeros((n, 2))
         head = (sch.cycle, sch.phase, sch.enabled, sch.dt_s, sch.dist_v, sch.dist_torque,
                 sch.ref, self.variant, sch.substeps)  # fmt: skip
         ctl = (self._AW, self._aw_off, self._CD, self._cd_off, self._nxc, self._is_ndi,
@@ -443,7 +447,8 @@ class Engine:
             s = slice(i, i + 1)
             rng = np.random.default_rng(seeds[i])
             args = (*head, pc[s], omega[s], rng, self._nstd, self._res, self._delay,
-                    cidx[s], *ctl, x[s], xc[s], urig[s], fsr[s], fault[s], hist[s], meas[s],
+                    ap.delay_periods, ap.filtered, ap.a, ap.m, cidx[s], *ctl, x[s], xc[s],
+                    urig[s], fsr[s], fault[s], hist[s], meas[s], uhist[s], yf[s],
                     *(outs[k][s] for k in names))  # fmt: skip
             if ks < 0:
                 kernel.run_loops(0, S, False, False, *args)
@@ -473,14 +478,32 @@ class Engine:
         groups = [(j, np.flatnonzero(cidx == j)) for j in range(len(self.controllers))]
         groups = [(j, g) for j, g in groups if g.size]
         w = self._q[18:20]
+        ap = self._path
+        nd = ap.delay_periods + 1
+        uhist = np.zeros((nd, n, 2))
+        yf = np.zeros((n, 2))
         for k in range(sch.n_samples):
             if k > 0:
+                cmd = urig
+                if ap.delay_periods:  # the command from delay_periods samples before
+                    uhist[(k - 1) % nd] = urig
+                    j = k - 1 - ap.delay_periods
+                    cmd = uhist[j % nd] if j >= 0 else np.zeros((n, 2))
                 on = sch.enabled[k - 1] & ~fault
-                U = np.where(on[:, None], urig, 0.0)
-                U = np.where(np.isnan(U), 0.0, np.clip(U, -sat, sat)) + sch.dist_v[k - 1]
+                U = np.where(on[:, None], cmd, 0.0)
+                U = np.where(np.isnan(U), 0.0, np.clip(U, -sat, sat))
                 tq = np.tile(sch.dist_torque[k - 1], (n, 1))
                 with np.errstate(all="ignore"):
-                    X = bp.step(X, U, float(sch.dt_s[k]), sch.substeps, tq)
+                    if ap.filtered:  # one RK4 step at a time, the filter's mean over each
+                        hs = float(sch.dt_s[k]) / sch.substeps
+                        for _s in range(sch.substeps):
+                            d = yf - U
+                            Uf = U + d * ap.m
+                            yf = U + d * ap.a
+                            X = bp.step(X, Uf + sch.dist_v[k - 1], hs, 1, tq)
+                    else:
+                        X = bp.step(X, U + sch.dist_v[k - 1], float(sch.dt_s[k]), sch.substeps,
+                                    tq)  # fmt: skip
                 bad = ~np.all(np.isfinite(X), axis=1)
                 fault |= bad
                 X[bad] = 0.0
@@ -618,6 +641,14 @@ def simulate_batch(
     sch = eng.schedule
     return BatchRun(sch.t_s, sch.ref[sch.cycle >= 0], full["y"], full["u"], full["u_cmd"],
                     full["v"], full["y_true"], state, fsr, sch)  # fmt: skip
+
+
+def actuator_path(scenario: Scenario) -> ActuatorPath:
+    """The scenario's actuator path as :class:`sim.rig.RigCore` builds it (delay in
+    periods, the filter solved over the RK4 step ``period / substeps``)."""
+    T = scenario.period_s
+    a = scenario.actuators
+    return ActuatorPath(a.delay_s, a.filter_cutoff_hz, T, T / max(1, scenario.substeps))
 
 
 def _sensor_arrays(scenario: Scenario) -> tuple[FloatArray, float, int]:

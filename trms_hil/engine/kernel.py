@@ -29,7 +29,7 @@ import math
 import numba as nb
 import numpy as np
 
-from sim.model import rk4_step6, rk4_step7
+from sim.model import lowpass_step, rk4_step6, rk4_step7
 
 # phase codes of the schedule
 DISARMED = 0
@@ -53,6 +53,8 @@ _jit = nb.njit(cache=True, nogil=True, error_model="numpy")
 # the plant's own RK4 (sim.model), compiled: the same source, hence the same bits
 _rk6 = _jit(rk4_step6)
 _rk7 = _jit(rk4_step7)
+# the actuator filter's step (sim.model.ActuatorPath), compiled likewise
+_lp = _jit(lowpass_step)
 
 
 # nominal NDI constants (packed by trms_hil.engine.batch.ndi_constants)
@@ -131,10 +133,12 @@ def run_loops(
     cyc, phase, enabled, dt, dist_v, dist_t, ref,
     # plants
     variant, substeps, pc, omega, rng, nstd, enc_res, delay,
+    # actuator path (sim.model.ActuatorPath): command delay [samples], filter coefficients
+    adelay, filt, fa, fm,
     # controllers
     cidx, AW, aw_off, CD, cd_off, nxc, is_ndi, u0, q, sat, limits, wire,
     # per-loop state, updated in place
-    x, xc, urig, fsr, fault, hist, meas,
+    x, xc, urig, fsr, fault, hist, meas, uhist, yf,
     # outputs per cycle
     o_y, o_u, o_ucmd, o_v, o_yt, o_state,
 ):  # type: ignore[no-untyped-def]
@@ -144,6 +148,10 @@ def run_loops(
     is in ``meas``; the caller has set the controllers' bumpless states). ``stop_at_loop``:
     stop after the rig part of sample ``k_to - 1`` (its frame left in ``meas``). ``rng``
     is the sensor-noise generator of the loops (the caller passes one loop at a time).
+    Actuator path: the command over ``[t_{k-1}, t_k)`` is the loop's from sample
+    ``k - 1 - adelay`` (``uhist`` keeps the last ``adelay + 1``; 0 V before any), gated by
+    the rig, saturated, then (``filt``) filtered per RK4 step (``yf`` the filter's state)
+    with the plant stepped one RK4 step at a time.
     """
     n = x.shape[0]
     nx = xc.shape[1]
@@ -169,9 +177,21 @@ def run_loops(
             if not (resume and k == k_from):
                 # ---- rig: advance over [t_{k-1}, t_k] with the held input
                 if k > 0:
+                    ca = urig[i, 0]
+                    cb = urig[i, 1]
+                    if adelay > 0:  # ActuatorPath: the command from adelay samples before
+                        nd = uhist.shape[1]
+                        uhist[i, (k - 1) % nd, 0] = ca
+                        uhist[i, (k - 1) % nd, 1] = cb
+                        if k - 1 - adelay >= 0:
+                            ca = uhist[i, (k - 1 - adelay) % nd, 0]
+                            cb = uhist[i, (k - 1 - adelay) % nd, 1]
+                        else:
+                            ca = 0.0
+                            cb = 0.0
                     if enabled[k - 1] and not fault[i]:
-                        ua = urig[i, 0]
-                        ub = urig[i, 1]
+                        ua = ca
+                        ub = cb
                     else:
                         ua = 0.0
                         ub = 0.0
@@ -188,20 +208,38 @@ def run_loops(
                         ub = sat
                     elif ub < -sat:
                         ub = -sat
-                    ua = ua + dist_v[k - 1, 0]
-                    ub = ub + dist_v[k - 1, 1]
                     dq0 = dist_t[k - 1, 0]
                     dq1 = dist_t[k - 1, 1]
-                    if variant == 6:
-                        r6 = _rk6(c, xi[0], xi[1], xi[2], xi[3], xi[4], xi[5], ua, ub, dt[k],
-                                  substeps, dq0, dq1)  # fmt: skip
-                        for j in range(6):
-                            xi[j] = r6[j]
+                    if filt:  # one RK4 step at a time, the filter's mean voltage over each
+                        hs = dt[k] / substeps
+                        for _s in range(substeps):
+                            fa0, yf[i, 0] = _lp(yf[i, 0], ua, fa, fm)
+                            fb0, yf[i, 1] = _lp(yf[i, 1], ub, fa, fm)
+                            fa0 = fa0 + dist_v[k - 1, 0]
+                            fb0 = fb0 + dist_v[k - 1, 1]
+                            if variant == 6:
+                                r6 = _rk6(c, xi[0], xi[1], xi[2], xi[3], xi[4], xi[5], fa0,
+                                          fb0, hs, 1, dq0, dq1)  # fmt: skip
+                                for j in range(6):
+                                    xi[j] = r6[j]
+                            else:
+                                r7 = _rk7(c, xi[0], xi[1], xi[2], xi[3], xi[4], xi[5], xi[6],
+                                          fa0, fb0, hs, 1, dq0, dq1)  # fmt: skip
+                                for j in range(7):
+                                    xi[j] = r7[j]
                     else:
-                        r7 = _rk7(c, xi[0], xi[1], xi[2], xi[3], xi[4], xi[5], xi[6], ua, ub,
-                                  dt[k], substeps, dq0, dq1)  # fmt: skip
-                        for j in range(7):
-                            xi[j] = r7[j]
+                        ua = ua + dist_v[k - 1, 0]
+                        ub = ub + dist_v[k - 1, 1]
+                        if variant == 6:
+                            r6 = _rk6(c, xi[0], xi[1], xi[2], xi[3], xi[4], xi[5], ua, ub,
+                                      dt[k], substeps, dq0, dq1)  # fmt: skip
+                            for j in range(6):
+                                xi[j] = r6[j]
+                        else:
+                            r7 = _rk7(c, xi[0], xi[1], xi[2], xi[3], xi[4], xi[5], xi[6], ua,
+                                      ub, dt[k], substeps, dq0, dq1)  # fmt: skip
+                            for j in range(7):
+                                xi[j] = r7[j]
                     finite = True
                     for j in range(variant):
                         if not math.isfinite(xi[j]):

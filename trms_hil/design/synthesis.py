@@ -424,6 +424,15 @@ def gamma_feasible(P: StateSpace, ny: int, nu: int, gamma: float) -> bool:
     return f is not None and f < 0.0
 
 
+def _riccati(H0: np.ndarray, L: np.ndarray, R: np.ndarray, Rr: np.ndarray) -> np.ndarray | None:
+    """The stabilizing solution >= 0 of the Hamiltonian ``H0 − L·R⁻¹·Rr``, or None."""
+    _lu, _piv, RiRr, info = lapack.dgesv(R, Rr)
+    if info != 0:
+        return None
+    X = _ric(H0 - L @ RiRr)
+    return X if X is not None and _psd(X) else None
+
+
 def _solve(p: _Parts, gamma: float) -> tuple[float | None, np.ndarray | None, np.ndarray | None]:
     """(log(ρ(XY)/γ²), X, Y) at γ on the reduced states (``p.kx``, ``p.ky``); the value
     is None when X or Y >= 0 does not exist (then X, Y may be None too).
@@ -434,17 +443,11 @@ def _solve(p: _Parts, gamma: float) -> tuple[float | None, np.ndarray | None, np
     if gamma <= p.d11_bound:
         return None, None, None
     g2 = gamma * gamma
-    _lu, _piv, RiRr, info = lapack.dgesv(p.R0 - g2 * p.Ew, p.Rr)
-    if info != 0:
+    X = _riccati(p.H0, p.L, p.R0 - g2 * p.Ew, p.Rr)
+    if X is None:
         return None, None, None
-    X = _ric(p.H0 - p.L @ RiRr)
-    if X is None or not _psd(X):
-        return None, None, None
-    _lu, _piv, RiRr, info = lapack.dgesv(p.Rt0 - g2 * p.Ez, p.Rrt)
-    if info != 0:
-        return None, X, None
-    Y = _ric(p.J0 - p.Lt @ RiRr)
-    if Y is None or not _psd(Y):
+    Y = _riccati(p.J0, p.Lt, p.Rt0 - g2 * p.Ez, p.Rrt)
+    if Y is None:
         return None, X, None
     XY = X[p.cx][:, p.cx] @ Y[p.cy][:, p.cy]
     if XY.size == 0:

@@ -63,6 +63,13 @@ BACKENDS = ("numba", "numpy")
 #: loops per Engine.run (the kernel runs one loop per call; a chunk's per-cycle records
 #: are ~5 MB, so a worker's fresh buffers cost little first-touch time and stay in cache)
 CHUNK_LOOPS = 16
+#: the numpy backend vectorizes over the loops of a chunk: larger chunks
+NUMPY_CHUNK_LOOPS = 256
+
+
+def chunk_loops(backend: str) -> int:
+    """Loops per :meth:`Engine.run` for ``backend``."""
+    return CHUNK_LOOPS if backend == "numba" else NUMPY_CHUNK_LOOPS
 
 
 # ------------------------------------------------------------------ the common schedule
@@ -631,8 +638,9 @@ def simulate_batch(
     full = {k: np.zeros((n, C, 2)) for k in RECORDS if k != "state"}
     state = np.zeros((n, C), dtype=np.int8)
     fsr = np.zeros(n, dtype=np.int8)
-    for lo in range(0, n, CHUNK_LOOPS):
-        sl = slice(lo, min(n, lo + CHUNK_LOOPS))
+    step = chunk_loops(backend)
+    for lo in range(0, n, step):
+        sl = slice(lo, min(n, lo + step))
         outs, f = eng.run(list(plants[sl]), seed_list[sl], cidx[sl])
         for k, arr in full.items():
             arr[sl] = outs[k]

@@ -48,7 +48,7 @@ from sim.model import TRMSParams
 from sim.scenario import Scenario
 from trms_hil.control.artifact import ControllerArtifact
 from trms_hil.core.errors import ConfigError
-from trms_hil.engine.batch import CHUNK_LOOPS, Engine
+from trms_hil.engine.batch import Engine, chunk_loops
 from trms_hil.metrics import compute_metrics
 
 __all__ = [
@@ -325,8 +325,9 @@ def evaluate_loops(
     sch = eng.schedule
     ref = sch.ref[sch.cycle >= 0]
     out: list[LoopRecord] = []
-    for lo in range(0, n, CHUNK_LOOPS):
-        hi = min(n, lo + CHUNK_LOOPS)
+    step = chunk_loops(backend)
+    for lo in range(0, n, step):
+        hi = min(n, lo + step)
         recs, fsr = eng.run(list(plants[lo:hi]), seed_list[lo:hi], cidx[lo:hi])
         for j in range(hi - lo):
             tr = LoopTrace(sch.t_s, ref, recs["y"][j], recs["u"][j], recs["u_cmd"][j],

@@ -15,8 +15,9 @@ limit        minimum-time settling bound under the input limit
 loops        linear figures of the design loop: loop-at-a-time and disk margins, steps
 lqi          a reference LQ servo (tests and benchmarks)
 margins      margins of the loop the runtime closes (NDI, delay), box stability
-synthesis    γ iteration on the Glover-Doyle conditions, slycot sb10fd controller,
-             verification (closed-loop poles + ab13dd norm)
+synthesis    γ on a grid by the Glover-Doyle conditions, per independent block; the
+             central controller (sb10fd where D11/D22 != 0); verification (closed-loop
+             poles + ab13dd norm)
 discretize   Tustin (prewarped) / ZOH, discrete closed-loop check
 plant        the generalized plant of the paper's Eqs. 30-34 from numpy blocks
 weights      Wp, Wu, Wn, reference model M, disturbance model Gd (frozen dataclasses)

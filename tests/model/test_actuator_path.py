@@ -147,3 +147,20 @@ def test_fields_round_trip_through_dump_scenario() -> None:
     sc = _scenario(delay_s=0.01, filter_cutoff_hz=8.0)
     again = parse_scenario(tomllib.loads(dump_scenario(sc)), "again")
     assert again.actuators == sc.actuators
+
+
+def test_delay_line_between_samples() -> None:
+    """A command that arrives between samples (the real-time rig) reaches the motors
+    delay_s later, inside an interval: the interval is split there."""
+    p = ActuatorPath(0.02, 0.0, T, T / 4)
+    p.record(0.0, (1.0, 1.0))
+    assert p.arriving(0.0, 0.01) == [(0.0, 0.01, (0.0, 0.0))]  # nothing arrived yet
+    p.record(0.013, (2.0, -2.0))
+    p.record(0.02, (3.0, 3.0))
+    assert p.arriving(0.02, 0.03) == [(0.02, 0.03, (1.0, 1.0))]
+    pieces = p.arriving(0.03, 0.04)
+    assert [c for _a, _b, c in pieces] == [(1.0, 1.0), (2.0, -2.0)]
+    assert pieces[0][1] == pytest.approx(0.033) and pieces[1][0] == pytest.approx(0.033)
+    assert p.arriving(0.04, 0.05) == [(0.04, 0.05, (3.0, 3.0))]
+    p.record(0.05, (3.0, 3.0))
+    assert len(p._hist) == 1  # older commands are dropped once superseded at the motors

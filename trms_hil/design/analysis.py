@@ -33,7 +33,14 @@ from trms_hil.design.loops import (  # noqa: F401  (re-exported)
 )
 from trms_hil.design.lti import freqresp
 
-__all__ = ["Margins", "analyze_artifact", "loop_margins", "plot_artifact"]
+__all__ = [
+    "Margins",
+    "analyze_artifact",
+    "limit_report",
+    "loop_margins",
+    "plot_artifact",
+    "robustness_report",
+]
 
 
 def analyze_artifact(art: Any) -> dict[str, Any]:
@@ -65,6 +72,96 @@ def analyze_artifact(art: Any) -> dict[str, Any]:
         "linear_step": {
             k.split(".", 1)[1]: (v if math.isfinite(v) else None) for k, v in lin.items()
         },
+    }
+
+
+def robustness_report(
+    art: Any,
+    delay_s: float = 0.0,
+    *,
+    box_corners: int = 1024,
+    box_plants: int = 1000,
+    rel: float = 0.1,
+    seed: int = 0,
+) -> dict[str, Any]:
+    """The robustness figures of the loop the runtime closes (JSON-ready).
+
+    ``robustness``: :func:`trms_hil.design.margins.robustness` at the lockstep loop
+    (no delay) and, if ``delay_s`` > 0, ``robustness_delay`` with that loop delay; ``box``:
+    linear stability over the ±``rel`` box (:func:`margins.box_stability`, ``box_corners``
+    corners of the parameters that change the linearization, or all of them, and
+    ``box_plants`` interior plants) for the 6- and the 7-state plant, and the linear box
+    screen of the step responses (:func:`trms_hil.design.robust.box_steps`: nominal, 256
+    corners and 256 interior plants of the ``ParameterBox``).
+    """
+    from trms_hil.design.margins import box_stability, robustness
+    from trms_hil.design.robust import BoxSet, box_steps
+
+    out: dict[str, Any] = {"robustness": robustness(art).as_dict()}
+    if delay_s > 0:
+        out["robustness_delay"] = robustness(art, delay_s=delay_s).as_dict()
+    box: dict[str, Any] = {}
+    for variant in (6, 7):
+        b = box_stability(art, rel, n_interior=box_plants, max_corners=box_corners, seed=seed,
+                          variant=variant)  # fmt: skip
+        box[f"stability_{variant}"] = b.as_dict()
+    bs = BoxSet.from_box(256, 256, rel=rel, seed=seed, Ts=art.Ts)
+    box["steps"] = box_steps(art, bs).summary()
+    out["box"] = box
+    return out
+
+
+def limit_report(
+    controllers: dict[str, Any], scenario: Any = None, other_band_rad: float = 0.02
+) -> dict[str, Any]:
+    """Each controller's nominal settling as a multiple of the minimum-time bound.
+
+    The bound (:func:`trms_hil.design.limit.minimum_time_settling`) is computed for the
+    scenario's largest pitch and yaw steps under its saturation on the nominal plant of its
+    variant: pitch with yaw free, yaw with pitch held within ``other_band_rad`` (the spec's
+    coupling limit). The controllers run the scenario on the engine (nominal plant, the
+    service's loop); their worst-step settling is divided by the bound.
+    """
+    from sim.scenario import load_scenario
+    from trms_hil.design.limit import minimum_time_settling
+    from trms_hil.engine.evaluate import evaluate_loops
+
+    sc = scenario if scenario is not None else load_scenario("default")
+    steps = {}
+    for i, axis in enumerate(("pitch", "yaw")):
+        a = getattr(sc.reference, axis)
+        diffs = np.abs(np.diff([a.initial_rad, *a.values_rad]))
+        steps[axis] = float(diffs.max()) if diffs.size else (0.2, 0.4)[i]
+    sat = sc.actuators.saturation_v
+    bounds = {
+        "pitch": minimum_time_settling("pitch", steps["pitch"], sat, Ts=1.0 / sc.rate_hz,
+                                       variant=sc.plant_variant, substeps=sc.substeps),
+        "yaw": minimum_time_settling("yaw", steps["yaw"], sat, Ts=1.0 / sc.rate_hz,
+                                     variant=sc.plant_variant, substeps=sc.substeps,
+                                     other_band_rad=other_band_rad),
+    }  # fmt: skip
+    names = list(controllers)
+    arts = [controllers[n] for n in names]
+    recs = evaluate_loops(arts, sc, [sc.plant_params()] * len(arts),
+                          controller_index=list(range(len(arts))))  # fmt: skip
+    rows = []
+    for n, rec in zip(names, recs):
+        row: dict[str, Any] = {"controller": n}
+        for axis in ("pitch", "yaw"):
+            ts = rec.values.get(f"{axis}.settling_time_s", math.inf)
+            unsettled = rec.values.get(f"{axis}.n_unsettled", 0.0) > 0
+            b = bounds[axis].settling_time_s
+            row[f"{axis}.settling_time_s"] = None if unsettled or not math.isfinite(ts) else ts
+            row[f"{axis}.multiple"] = (None if unsettled or not math.isfinite(ts)
+                                       else ts / b)  # fmt: skip
+            row[f"{axis}.overshoot_pct"] = rec.values.get(f"{axis}.overshoot_pct")
+        rows.append(row)
+    return {
+        "scenario": sc.name,
+        "bound": {a: bounds[a].as_dict() for a in bounds},
+        "bound_note": (f"pitch with yaw free; yaw with pitch within {other_band_rad} rad; "
+                       "nominal plant, sampled, |u| <= saturation"),
+        "controllers": rows,
     }
 
 

@@ -10,6 +10,25 @@ Stage 1, linear (cheap, per candidate, providers of :data:`LINEAR_METRICS`)::
                                         step, no saturation (figures as below)
     linear.loop.inv_disk_margin         1/α of the multi-loop input disk margin
     linear.loop.closed_loop_radius      spectral radius of the discrete design loop
+    robust.inv_sim_alpha.<point>        1/α, simultaneous disk margin of the loop the
+                                        runtime closes (NDI linearized + controller +
+                                        plant, trms_hil.design.margins) at ``input``
+                                        (motor voltages), ``sensor`` (angle and rate of an
+                                        axis together) or ``output`` (angles alone)
+    robust.inv_loop_alpha.<point>       1/α of the weakest loop-at-a-time disk margin there
+    robust.inv_delay_margin             1/(delay margin) [1/s], the weaker motor;
+                                        ``inv_common_delay_margin``: both motors at once;
+                                        ``inv_delay_margin_estimate``: ω_c/PM (cheap)
+    robust.ms, robust.mt                peaks of σ̄(S), σ̄(T) (worst of input and output)
+    robust.<axis>.u_noise_v             u1/u2 rms [V] at ``noise_std_rad`` of white sensor
+                                        noise on both angles (discrete Lyapunov)
+    robust.closed_loop_radius           spectral radius of that loop
+    robust.box.<figure>                 the linear box screen (trms_hil.design.robust):
+                                        ``worst_radius``, ``unstable_fraction``,
+                                        ``fail_fraction`` (plants missing settling 2.0/2.5 s
+                                        or overshoot 2 %), ``<axis>.settling_time_s`` ...
+                                        (worst plant); ``robust.nominal.<axis>.u_peak_v``:
+                                        peak applied voltage on the nominal plant
 
 Stage 2, nonlinear (the batched engine, :mod:`trms_hil.engine`; every candidate of a
 generation times every evaluation plant in one batch, on the executor's workers)::
@@ -95,6 +114,17 @@ class EvalSettings:
         Plant variant of the nonlinear stage (None: the scenario's).
     screen : float
         Linear-screening threshold (see the module docstring; inf: no screening).
+    robust_delay_s : float
+        Loop delay of the linear robustness figures (``robust.*``) [s]: 0 is the
+        lockstep simulation, a rig adds its computation and transport time.
+    linear_box_corners, linear_box_plants : int
+        Corners (slow and fast first) and interior plants of the linear box screen
+        (``robust.box.*``), drawn from the same ``ParameterBox`` as the campaign, with
+        ``perturbation`` and ``perturbation_seed``.
+    linear_box_variant : int
+        Plant variant of the linear box screen (6 or 7).
+    noise_std_rad : float
+        Sensor-noise level of ``robust.<axis>.u_noise_v`` [rad] (default the paper's 0.1°).
     """
 
     scenario: str = "default"
@@ -108,8 +138,27 @@ class EvalSettings:
     search_duration_s: float | None = None
     variant: int | None = None
     screen: float = 1.0
+    robust_delay_s: float = 0.0
+    linear_box_corners: int = 64
+    linear_box_plants: int = 64
+    linear_box_variant: int = 6
+    noise_std_rad: float = math.pi / 1800.0
 
     def __post_init__(self) -> None:
+        if not (math.isfinite(self.robust_delay_s) and 0 <= self.robust_delay_s < 1):
+            raise ConfigError(
+                f"evaluation.robust_delay_s: must be in [0, 1) s (got {self.robust_delay_s!r})"
+            )
+        if self.linear_box_corners < 0 or self.linear_box_plants < 0:
+            raise ConfigError("evaluation.linear_box_corners and linear_box_plants: must be >= 0")
+        if self.linear_box_variant not in (6, 7):
+            raise ConfigError(
+                f"evaluation.linear_box_variant: 6 or 7 (got {self.linear_box_variant!r})"
+            )
+        if not (math.isfinite(self.noise_std_rad) and self.noise_std_rad > 0):
+            raise ConfigError(
+                f"evaluation.noise_std_rad: must be a number > 0 (got {self.noise_std_rad!r})"
+            )
         if not (0 <= self.perturbation < 1):
             raise ConfigError(
                 f"evaluation.perturbation: must be in [0, 1) (got {self.perturbation!r})"
@@ -203,11 +252,130 @@ def _radius(art: Any, settings: EvalSettings) -> dict[str, float]:
     return {"linear.loop.closed_loop_radius": float(np.max(np.abs(np.linalg.eigvals(A))))}
 
 
+# robustness of the loop the runtime closes (trms_hil.design.margins): every figure as a
+# "smaller is better" metric, so the spec bounds it with <=
+_ROBUST_MARGINS = (
+    "robust.inv_sim_alpha.input", "robust.inv_sim_alpha.output",
+    "robust.inv_loop_alpha.input", "robust.inv_loop_alpha.output", "robust.ms", "robust.mt",
+    "robust.pitch.u_noise_v", "robust.yaw.u_noise_v", "robust.closed_loop_radius",
+    "robust.inv_delay_margin_estimate",
+)  # fmt: skip
+_ROBUST_SENSOR = ("robust.inv_sim_alpha.sensor", "robust.inv_loop_alpha.sensor")
+_ROBUST_DELAY = ("robust.inv_delay_margin", "robust.inv_common_delay_margin")
+_ROBUST_BOX = (
+    "robust.box.worst_radius", "robust.box.unstable_fraction", "robust.box.fail_fraction",
+    *(f"robust.box.{a}.{m}" for a in AXES
+      for m in ("settling_time_s", "overshoot_pct", "u_peak_v", "coupling_peak_rad")),
+    *(f"robust.nominal.{a}.u_peak_v" for a in AXES),
+)  # fmt: skip
+
+
+def _inv(x: float) -> float:
+    return 1.0 / x if x > 0 and math.isfinite(x) else (0.0 if x == math.inf else math.inf)
+
+
+def _robust_margins(art: Any, settings: EvalSettings) -> dict[str, float]:
+    """``robust.*`` margins: 1/α simultaneous and loop-at-a-time at the input, the sensors
+    and the angle-only output, the peaks of σ̄(S) and σ̄(T) (worst of input and output),
+    u rms at ``noise_std_rad`` of sensor noise (Lyapunov), the closed-loop radius."""
+    from trms_hil.design.margins import robustness
+
+    r = robustness(art, delay_s=settings.robust_delay_s, delay_margins=False,
+                   noise_std_rad=settings.noise_std_rad, sensor=False)  # fmt: skip
+    if not r.stable:
+        out = {k: math.inf for k in _ROBUST_MARGINS}
+        out["robust.closed_loop_radius"] = r.spectral_radius
+        return out
+    out = {"robust.closed_loop_radius": r.spectral_radius,
+           "robust.ms": max(r.ms_input, r.ms_output), "robust.mt": max(r.mt_input, r.mt_output),
+           "robust.pitch.u_noise_v": float(r.noise.u_rms_v[0]) if r.noise else math.inf,
+           "robust.yaw.u_noise_v": float(r.noise.u_rms_v[1]) if r.noise else math.inf}  # fmt: skip
+    # phase margin / crossover of each motor's loop: the delay margin of a loop with one
+    # crossover (a cheap estimate; robust.inv_delay_margin is the exact sampled figure)
+    est = [math.radians(c.phase_margin_deg) / c.crossover_w_rad_s for c in r.channels
+           if c.point == "input" and math.isfinite(c.crossover_w_rad_s)]  # fmt: skip
+    out["robust.inv_delay_margin_estimate"] = _inv(min(est)) if est else 0.0
+    for point in ("input", "output"):
+        out[f"robust.inv_sim_alpha.{point}"] = _inv(r.simultaneous_at(point).alpha)
+        alphas = [c.disk_alpha for c in r.channels if c.point == point]
+        out[f"robust.inv_loop_alpha.{point}"] = _inv(min(alphas))
+    return out
+
+
+def _robust_sensor(art: Any, settings: EvalSettings) -> dict[str, float]:
+    """``robust.inv_*_alpha.sensor``: 1/α at the sensors (angle and rate of an axis
+    scaled together; the D-scaled μ upper bound for the simultaneous one)."""
+    from trms_hil.design.margins import _sensor_channels, frequency_grid, runtime_loop
+
+    loop = runtime_loop(art, None, settings.robust_delay_s)
+    if loop.spectral_radius() >= 1.0:
+        return {k: math.inf for k in _ROBUST_SENSOR}
+    chans, sim = _sensor_channels(loop, frequency_grid(art.Ts))
+    return {"robust.inv_sim_alpha.sensor": _inv(sim.alpha),
+            "robust.inv_loop_alpha.sensor": _inv(min(c.disk_alpha for c in chans))}  # fmt: skip
+
+
+def _robust_delay(art: Any, settings: EvalSettings) -> dict[str, float]:
+    """``robust.inv_delay_margin``: 1/(smallest extra delay on one motor that destabilizes
+    the sampled loop) [1/s]; ``robust.inv_common_delay_margin``: both motors at once."""
+    from trms_hil.design.margins import delay_margin
+
+    d = settings.robust_delay_s
+    per = [delay_margin(art, j, delay_s=d) for j in (0, 1)]
+    return {"robust.inv_delay_margin": _inv(min(per)),
+            "robust.inv_common_delay_margin": _inv(delay_margin(art, None, delay_s=d))}  # fmt: skip
+
+
+_BOXSETS: dict[tuple[Any, ...], Any] = {}
+
+
+def _boxset(settings: EvalSettings, Ts: float) -> Any:
+    from trms_hil.design.robust import BoxSet
+
+    key = (settings.linear_box_corners, settings.linear_box_plants, settings.perturbation,
+           settings.perturbation_seed, settings.linear_box_variant, Ts, settings.robust_delay_s)  # fmt: skip
+    if key not in _BOXSETS:
+        _BOXSETS.clear()
+        _BOXSETS[key] = BoxSet.from_box(
+            settings.linear_box_corners, settings.linear_box_plants, rel=settings.perturbation,
+            seed=settings.perturbation_seed, variant=settings.linear_box_variant, Ts=Ts,
+            delay_s=settings.robust_delay_s,
+        )  # fmt: skip
+    return _BOXSETS[key]
+
+
+def _robust_box(art: Any, settings: EvalSettings) -> dict[str, float]:
+    """``robust.box.*``: the linear box screen (:mod:`trms_hil.design.robust`) over the
+    nominal plant, ``linear_box_corners`` corners and ``linear_box_plants`` interior plants:
+    the worst spectral radius, the unstable fraction, the fraction *failing* the spec
+    (settling <= 2.0/2.5 s, overshoot <= 2 %), the worst figures per axis, and the nominal
+    plant's peak applied voltage (NDI included, no saturation)."""
+    from trms_hil.design.robust import box_steps
+
+    bs = _boxset(settings, art.Ts)
+    st = box_steps(art, bs)
+    ok = st.meets()
+    out = {"robust.box.worst_radius": float(np.max(st.radius)),
+           "robust.box.unstable_fraction": float(np.mean(st.radius >= 1.0)),
+           "robust.box.fail_fraction": float(1.0 - ok.mean())}  # fmt: skip
+    for i, a in enumerate(AXES):
+        out[f"robust.box.{a}.settling_time_s"] = float(np.max(st.settling_s[:, i]))
+        out[f"robust.box.{a}.overshoot_pct"] = float(np.max(st.overshoot_pct[:, i]))
+        out[f"robust.box.{a}.u_peak_v"] = float(np.max(st.u_peak_v[:, i]))
+        out[f"robust.box.{a}.coupling_peak_rad"] = float(np.max(st.coupling_rad[:, i]))
+        out[f"robust.nominal.{a}.u_peak_v"] = float(st.u_peak_v[0, i])
+    return out
+
+
 LINEAR_METRICS.register("gamma", _gamma, ["gamma"])
 LINEAR_METRICS.register("linear_step", _linear_step,
                         [f"linear.{a}.{m}" for a in AXES for m in _FIG])  # fmt: skip
 LINEAR_METRICS.register("margins", _margins, ["linear.loop.inv_disk_margin"])
 LINEAR_METRICS.register("closed_loop", _radius, ["linear.loop.closed_loop_radius"])
+LINEAR_METRICS.register("robust_margins", _robust_margins, _ROBUST_MARGINS)
+LINEAR_METRICS.register("robust_sensor", _robust_sensor, _ROBUST_SENSOR)
+LINEAR_METRICS.register("robust_delay", _robust_delay, _ROBUST_DELAY)
+LINEAR_METRICS.register("robust_box", _robust_box, _ROBUST_BOX)
 
 
 # ------------------------------------------------------------------ stage 2: groups

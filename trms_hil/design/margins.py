@@ -24,8 +24,15 @@ closed-loop poles within 1e-3 for the shipped controller.
 
 Break points. *Input*: the motor voltages ``u`` (a multiplicative perturbation of the
 applied voltage, as an actuator gain or phase error). *Output*: the measured angles
-``y = [θ, φ]`` (they feed the controller and the NDI's gravity compensation); the rate
-and rotor-speed measurements the NDI uses stay inside the loop.
+``y = [θ, φ]`` alone (they feed the controller and the NDI's gravity compensation); the
+rate and rotor-speed measurements the NDI uses stay inside the loop. *Sensor*: the angle
+and the rate of each axis scaled together, ``[θ, θ̇]·(1 + δ1)``, ``[φ, φ̇]·(1 + δ2)``:
+the physical break when the rates are derived from the encoders (an encoder gain or a
+filter acts on both). The angle-only break is the harsher one for an NDI loop: with the
+angle scaled but not the rate, the NDI's rate feedback (the derivative of its gravity
+compensation) is left without its angle term, which alone is unstable, so an NDI design's
+margin there stays low whatever the controller; it is reported beside the sensor one.
+The issue's output musts are taken at the sensors.
 
 Margins (Seiler, Packard & Gahinet, "An introduction to disk margins", IEEE Control
 Systems Magazine 40(5), 2020; skew σ = 0, the balanced disk):
@@ -35,8 +42,11 @@ Systems Magazine 40(5), 2020; skew σ = 0, the balanced disk):
   channel at once, ``α = 1/max_ω μ_Δ(S − I/2)`` with Δ = diag(δ1, δ2). For two 1x1
   complex blocks the D-scaled upper bound ``min_d σ̄(D M D⁻¹)`` equals μ (Doyle 1982:
   exact for 2·(scalar blocks) + (full blocks) ≤ 3), and for a 2x2 matrix its minimum has
-  a closed form (:func:`mu_diag2`). The unstructured bound ``1/||S − I/2||∞`` is
-  reported beside it;
+  a closed form (:func:`mu_diag2`). At the sensors Δ = diag(δ1·I2, δ2·I2) (repeated
+  scalars): the D-scaled upper bound with full 2x2 scalings (:func:`mu_repeated_upper`,
+  the guaranteed margin) and the lower bound ``max_Q ρ(QM)`` (:func:`mu_repeated_lower`,
+  whose maximum is μ) are both computed; ``alpha`` is from the upper bound, ``alpha_max``
+  from the lower one. The unstructured bound ``1/||S − I/2||∞`` is reported beside it;
 - a disk margin α means every simultaneous gain in ``[(1 − α/2)/(1 + α/2), (1 + α/2)/
   (1 − α/2)]`` or phase within ``±2·atan(α/2)`` keeps the loop stable;
 - classical gain and phase margins of ``l_i = 1/S_ii − 1`` (the loop seen by channel i
@@ -80,15 +90,21 @@ __all__ = [
     "RuntimeLoop",
     "SimultaneousMargin",
     "box_stability",
+    "close_batch",
     "delay_margin",
     "disk_gain_phase",
     "expm_batch",
     "frequency_grid",
     "mu_diag2",
+    "mu_repeated_lower",
+    "mu_repeated_scaled",
+    "mu_repeated_upper",
     "ndi_linearization",
     "noise_to_control",
+    "osborne_bound",
     "robustness",
     "runtime_loop",
+    "sample_batch",
     "sample_with_delay",
 ]
 
@@ -138,6 +154,175 @@ def mu_diag2(M: NDArray[np.complex128]) -> NDArray[np.float64]:
     det = np.abs(M[..., 0, 0] * M[..., 1, 1] - M[..., 0, 1] * M[..., 1, 0])
     disc = np.maximum(F * F - 4.0 * det * det, 0.0)
     return np.sqrt(0.5 * (F + np.sqrt(disc)))
+
+
+def mu_repeated_lower(
+    M: NDArray[np.complex128], k: int = 2, n_phase: int = 72, refine: bool = True
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """μ of ``(..., 2k, 2k)`` matrices for Δ = diag(δ1·I_k, δ2·I_k), δi complex, as
+    ``max_Q ρ(Q·M)`` over the unitary elements ``Q = diag(I_k, e^{jθ} I_k)``.
+
+    For complex block structures (repeated scalars included) ``μ(M) = max_Q ρ(QM)``
+    (Packard & Doyle, "The complex structured singular value", Automatica 29(1), 1993,
+    Thm 6.4); a common phase of Q does not change ρ, so the maximum is over one angle θ.
+    It is a lower bound whose maximum is μ itself; found on a grid of ``n_phase`` angles and
+    (``refine``) refined by a bounded Brent step around the best one.
+
+    Returns
+    -------
+    (mu, theta)
+        The bound and the maximizing θ per matrix.
+    """
+    from scipy.optimize import minimize_scalar
+
+    M = np.asarray(M, dtype=complex)
+    shape = M.shape[:-2]
+    Mf = M.reshape(-1, 2 * k, 2 * k)
+    th = np.linspace(0.0, 2 * math.pi, n_phase, endpoint=False)
+    q = np.exp(1j * th)
+    # Q M: the second block row of M scaled by e^{jθ}
+    QM = np.broadcast_to(Mf[:, None], (Mf.shape[0], n_phase, 2 * k, 2 * k)).copy()
+    QM[:, :, k:, :] *= q[None, :, None, None]
+    rho = np.max(np.abs(np.linalg.eigvals(QM)), axis=-1)
+    best = np.argmax(rho, axis=1)
+    out = rho[np.arange(len(Mf)), best]
+    theta = th[best]
+    step = 2 * math.pi / n_phase
+
+    def f(t: float, m: NDArray[np.complex128]) -> float:
+        X = m.copy()
+        X[k:, :] *= np.exp(1j * t)
+        return -float(np.max(np.abs(np.linalg.eigvals(X))))
+
+    for i in range(len(Mf) if refine else 0):
+        r = minimize_scalar(f, bounds=(theta[i] - step, theta[i] + step), args=(Mf[i],),
+                            method="bounded", options={"xatol": 1e-6})  # fmt: skip
+        if -r.fun > out[i]:
+            out[i], theta[i] = -r.fun, r.x
+    return out.reshape(shape), theta.reshape(shape)
+
+
+def osborne_bound(M: NDArray[np.complex128], iterations: int = 30) -> NDArray[np.float64]:
+    """Upper bound of μ for any structure whose blocks are scalars (repeated or not):
+    ``σ̄(D M D⁻¹)`` with the diagonal D of Osborne's balancing (which minimizes the
+    Frobenius norm of ``D M D⁻¹``); diagonal scalings commute with every such Δ.
+    Vectorized over ``(..., n, n)``."""
+    M = np.asarray(M, dtype=complex)
+    A = np.abs(M) ** 2
+    n = M.shape[-1]
+    d = np.ones(M.shape[:-1])
+    off = 1.0 - np.eye(n)
+    for _ in range(iterations):
+        S = A * (d[..., :, None] / d[..., None, :]) ** 2 * off
+        col = np.sum(S, axis=-2)
+        row = np.sum(S, axis=-1)
+        ok = (col > 0) & (row > 0)
+        d = np.where(ok, d * (col / np.where(row > 0, row, 1.0)) ** 0.25, d)
+    Ms = M * d[..., :, None] / d[..., None, :]
+    return np.asarray(np.linalg.svd(Ms, compute_uv=False)[..., 0], dtype=float)
+
+
+def _repeated_scaling(
+    x: NDArray[np.float64], k: int
+) -> tuple[NDArray[np.complex128], NDArray[np.complex128]]:
+    """D = diag(R1, R2) (upper triangular, positive diagonal, last entry 1) and D⁻¹ from
+    the parameters of :func:`mu_repeated_upper`."""
+    n = 2 * k
+    iu = np.triu_indices(k, 1)
+    n_off = len(iu[0])
+    D = np.diag(np.exp(np.append(x[: n - 1], 0.0))).astype(complex)
+    off = x[n - 1 :]
+    for b in range(2):
+        o = off[2 * n_off * b : 2 * n_off * (b + 1)]
+        blk = D[b * k : (b + 1) * k, b * k : (b + 1) * k]
+        blk[iu] = o[:n_off] + 1j * o[n_off:]
+    return D, np.linalg.inv(D)
+
+
+def mu_repeated_scaled(M: NDArray[np.complex128], k: int, x: NDArray[np.float64]) -> float:
+    """``σ̄(D M D⁻¹)`` for the scaling ``x`` of :func:`mu_repeated_upper` (an upper bound
+    of μ for any x)."""
+    D, Di = _repeated_scaling(np.asarray(x, dtype=float), k)
+    return float(np.linalg.norm(D @ np.asarray(M) @ Di, 2))
+
+
+def mu_repeated_upper(
+    M: NDArray[np.complex128],
+    k: int = 2,
+    x0: NDArray[np.float64] | None = None,
+    target: float = 0.0,
+) -> tuple[float, NDArray[np.float64]]:
+    """D-scaled upper bound of μ for one ``(2k, 2k)`` matrix, Δ = diag(δ1·I_k, δ2·I_k).
+
+    The scalings commuting with Δ are ``D = diag(D1, D2)`` with any invertible k×k
+    blocks; ``σ̄(D M D⁻¹)`` does not change under a block-unitary factor on the left or a
+    common scalar, so each ``Di`` is upper triangular with a positive diagonal (QR), and
+    the last diagonal entry is 1. ``min_D σ̄(D M D⁻¹) >= μ(M)`` (Doyle 1982); minimized
+    by BFGS with the analytic gradient of σ̄ (``dσ̄ = Re u* dX v`` for the top singular
+    pair), then Nelder-Mead, from ``x0`` or from Osborne's diagonal scaling; stops as soon
+    as the bound is ``<= target`` (a certificate is all a margin check needs).
+
+    Returns
+    -------
+    (bound, x)
+        The bound and the scaling's parameters (a warm start for a neighbouring matrix).
+    """
+    from scipy.optimize import minimize
+
+    M = np.asarray(M, dtype=complex)
+    n = 2 * k
+    iu = np.triu_indices(k, 1)
+    n_off = len(iu[0])
+    # dD/dx_p as (row, col, kind): log-diagonal entries, then real/imag off-diagonal ones
+    derivs: list[tuple[int, int, complex]] = [(i, i, 0j) for i in range(n - 1)]
+    for b in range(2):
+        for part in (1.0, 1j):
+            for r_, c_ in zip(iu[0], iu[1]):
+                derivs.append((b * k + int(r_), b * k + int(c_), part))
+
+    class _Done(Exception):
+        pass
+
+    state: dict[str, Any] = {"best": math.inf, "x": None}
+
+    def fg(x: NDArray[np.float64]) -> tuple[float, NDArray[np.float64]]:
+        D, Di = _repeated_scaling(x, k)
+        X = D @ M @ Di
+        U, sv, Vh = np.linalg.svd(X)
+        u, v = U[:, 0], Vh[0].conj()
+        val = float(sv[0])
+        if val < state["best"]:
+            state["best"], state["x"] = val, np.array(x)
+        if val <= target:
+            raise _Done
+        # dX = E Di X - X E Di for dD = E (one entry e at (r, c)):
+        # dσ̄ = Re(conj(u_r) e (Di X v)_c - (u* X)_r e (Di v)_c)
+        g = np.empty(len(x))
+        a_ = Di @ (X @ v)
+        b_ = Di @ v
+        uX = u.conj() @ X
+        for p, (r_, c_, part) in enumerate(derivs):
+            e = D[r_, c_] if part == 0j else part
+            g[p] = float(np.real(np.conj(u[r_]) * e * a_[c_] - uX[r_] * e * b_[c_]))
+        return val, g
+
+    if x0 is None:
+        A = np.abs(M) ** 2
+        d = np.ones(n)
+        off_m = 1.0 - np.eye(n)
+        for _ in range(30):
+            S = A * (d[:, None] / d[None, :]) ** 2 * off_m
+            col, row = S.sum(axis=0), S.sum(axis=1)
+            d = np.where((col > 0) & (row > 0), d * (col / np.where(row > 0, row, 1)) ** 0.25, d)
+        x0 = np.concatenate([np.log(d[:-1] / d[-1]), np.zeros(4 * n_off)])
+    x_start = np.asarray(x0, dtype=float)
+    try:
+        minimize(fg, x_start, jac=True, method="BFGS", options={"maxiter": 500, "gtol": 1e-9})
+        minimize(lambda x: fg(x)[0], state["x"], method="Nelder-Mead",
+                 options={"xatol": 1e-9, "fatol": 1e-12, "maxiter": 800})  # fmt: skip
+    except _Done:
+        pass
+    return float(state["best"]), np.asarray(state["x"])
 
 
 def frequency_grid(Ts: float, n: int = 1200, w_min_rad_s: float = 1e-3) -> FloatArray:
@@ -296,9 +481,10 @@ class RuntimeLoop:
     """The linear sampled loop of the runtime (see the module docstring).
 
     The closed loop has state ``[ξ (plant with delay register); xk]``, inputs
-    ``[r (2); d_u (2); d_y (2)]`` (reference, input perturbation ``u_p = u_c + d_u``,
-    output perturbation/noise ``y_m = y + d_y``) and outputs ``[y (2); y_m (2); u_c (2);
-    u_p (2)]``.
+    ``[r (2); d_u (2); d_y (2); d_r (2)]`` (reference, input perturbation ``u_p = u_c +
+    d_u``, output perturbation/noise ``y_m = y + d_y`` on the measured angles, and
+    ``r_m = [θ̇, φ̇] + d_r`` on the measured rates the NDI reads) and outputs ``[y (2);
+    y_m (2); u_c (2); u_p (2); r_m (2)]``.
 
     Attributes
     ----------
@@ -319,22 +505,29 @@ class RuntimeLoop:
     params: Any
 
     def transfer(self, inputs: str, outputs: str) -> StateSpace:
-        """The 2x2 block from input group ``r``/``d_u``/``d_y`` to output group
-        ``y``/``y_m``/``u_c``/``u_p``."""
-        ii = {"r": 0, "d_u": 2, "d_y": 4}[inputs]
-        oo = {"y": 0, "y_m": 2, "u_c": 4, "u_p": 6}[outputs]
+        """The 2x2 block from input group ``r``/``d_u``/``d_y``/``d_r`` to output group
+        ``y``/``y_m``/``u_c``/``u_p``/``r_m``."""
+        ii = {"r": 0, "d_u": 2, "d_y": 4, "d_r": 6}[inputs]
+        oo = {"y": 0, "y_m": 2, "u_c": 4, "u_p": 6, "r_m": 8}[outputs]
         c = self.closed
         return StateSpace(
             c.A, c.B[:, ii : ii + 2], c.C[oo : oo + 2], c.D[oo : oo + 2, ii : ii + 2], c.dt
         )
 
     def sensitivity(self, point: str) -> StateSpace:
-        """S at the input (``d_u -> u_p``) or the output (``d_y -> y_m``)."""
+        """S at the input (``d_u -> u_p``), the output (``d_y -> y_m``, angles only) or the
+        sensors (``[d_y0, d_r0, d_y1, d_r1] -> [y_m0, r_m0, y_m1, r_m1]``: angle and rate
+        of each axis, 4x4)."""
         if point == "input":
             return self.transfer("d_u", "u_p")
         if point == "output":
             return self.transfer("d_y", "y_m")
-        raise ValueError(f"break point must be 'input' or 'output', got {point!r}")
+        if point == "sensor":
+            c = self.closed
+            cols = [4, 6, 5, 7]
+            rows = [2, 8, 3, 9]
+            return StateSpace(c.A, c.B[:, cols], c.C[rows], c.D[np.ix_(rows, cols)], c.dt)
+        raise ValueError(f"break point must be 'input', 'output' or 'sensor', got {point!r}")
 
     def spectral_radius(self) -> float:
         """Largest |eigenvalue| of the closed loop (< 1: stable)."""
@@ -398,15 +591,16 @@ def _close(parts: _Parts, Ad: FloatArray, Bd: FloatArray, n_plant: int) -> State
     Cy, Cz = _selectors(n_plant)
     Cy = np.hstack([Cy, np.zeros((2, N - n_plant))])
     Cz = np.hstack([Cz, np.zeros((4, N - n_plant))])
-    # u_c = Cc xk + Dcr r + Dcy (Cy ξ + d_y) + Dcz Cz ξ ; u_p = u_c + d_u
+    # u_c = Cc xk + Dcr r + Dcy (Cy ξ + d_y) + Dcz (Cz ξ + [d_r; 0]) ; u_p = u_c + d_u
     Ux = parts.Dcy @ Cy + parts.Dcz @ Cz
+    Dcr_ = parts.Dcz[:, :2]  # the NDI's gains on the measured rates
     A = np.block([[Ad + Bd @ Ux, Bd @ parts.Cc], [parts.Bky @ Cy, parts.Ak]])
     Z2 = np.zeros((2, 2))
     I2 = np.eye(2)
     B = np.block(
         [
-            [Bd @ parts.Dcr, Bd, Bd @ parts.Dcy],
-            [parts.Bkr, np.zeros((nk, 2)), parts.Bky],
+            [Bd @ parts.Dcr, Bd, Bd @ parts.Dcy, Bd @ Dcr_],
+            [parts.Bkr, np.zeros((nk, 2)), parts.Bky, np.zeros((nk, 2))],
         ]
     )
     Zk = np.zeros((2, nk))
@@ -416,14 +610,16 @@ def _close(parts: _Parts, Ad: FloatArray, Bd: FloatArray, n_plant: int) -> State
             np.hstack([Cy, Zk]),
             np.hstack([Ux, parts.Cc]),
             np.hstack([Ux, parts.Cc]),
+            np.hstack([Cz[:2], Zk]),
         ]
     )
     D = np.block(
         [
-            [Z2, Z2, Z2],
-            [Z2, Z2, I2],
-            [parts.Dcr, Z2, parts.Dcy],
-            [parts.Dcr, I2, parts.Dcy],
+            [Z2, Z2, Z2, Z2],
+            [Z2, Z2, I2, Z2],
+            [parts.Dcr, Z2, parts.Dcy, Dcr_],
+            [parts.Dcr, I2, parts.Dcy, Dcr_],
+            [Z2, Z2, Z2, I2],
         ]
     )
     return StateSpace(A, B, C, D, parts.Ts)
@@ -543,15 +739,19 @@ class SimultaneousMargin:
     Attributes
     ----------
     point : str
-        ``input`` or ``output``.
+        ``input``, ``output`` or ``sensor``.
     alpha : float
-        ``1/max_ω μ(S − I/2)`` for independent perturbations of both channels.
+        ``1/max_ω μ(S − I/2)`` for independent perturbations of both channels (at
+        ``sensor``: from the D-scaled upper bound of μ, so a guaranteed margin).
     gain_margin_db, phase_margin_deg : float
         What ``alpha`` guarantees.
     peak_w_rad_s : float
         Frequency of the μ peak.
     unstructured_alpha : float
         ``1/||S − I/2||∞`` (one full complex block; ≤ alpha).
+    alpha_max : float
+        ``1/max_ω`` of the lower bound of μ: the margin is at most this (equal to
+        ``alpha`` when the bounds meet; at ``input``/``output`` μ is exact).
     """
 
     point: str
@@ -560,6 +760,7 @@ class SimultaneousMargin:
     phase_margin_deg: float
     peak_w_rad_s: float
     unstructured_alpha: float
+    alpha_max: float = math.nan
 
     def as_dict(self) -> dict[str, Any]:
         return {k: _j(v) for k, v in self.__dict__.items()}
@@ -706,7 +907,7 @@ def _disk_channels(
     un, _ = _peak(sfun, w, _sv_max(Sf - 0.5 * I), wmax)
     a = 1.0 / mu
     g, p = disk_gain_phase(a)
-    sim = SimultaneousMargin(point, a, g, p, wmu, 1.0 / un)
+    sim = SimultaneousMargin(point, a, g, p, wmu, 1.0 / un, a)
 
     def s_sv(ww: FloatArray) -> FloatArray:
         return _sv_max(_freq(Ssys, ww))
@@ -717,6 +918,70 @@ def _disk_channels(
     ms, _ = _peak(s_sv, w, _sv_max(Sf), wmax)
     mt, _ = _peak(t_sv, w, _sv_max(I - Sf), wmax)
     return out, sim, ms, mt
+
+
+def _sensor_channels(
+    loop: RuntimeLoop, w: FloatArray
+) -> tuple[list[ChannelMargins], SimultaneousMargin]:
+    """Disk margins at the sensors: the angle and the rate of an axis scaled together.
+
+    The rig derives the rates from the encoders, so a sensor error (gain or phase, e.g. a
+    mis-scaled encoder or a filter) acts on ``[θ, θ̇]`` (and ``[φ, φ̇]``) at once: Δ =
+    diag(δ1·I2, δ2·I2) on the 4x4 sensor sensitivity (:meth:`RuntimeLoop.sensitivity`).
+    Loop at a time (one axis perturbed): ``μ_{δI}(M) = ρ(M)``, exact. Simultaneous:
+    the D-scaled upper bound (:func:`mu_repeated_upper`, a guarantee) and the lower bound
+    ``max_Q ρ(QM)`` (:func:`mu_repeated_lower`); the upper bound is computed wherever the
+    unstructured bound σ̄(M) could exceed the peak of the lower one, warm-started along
+    the frequency grid. Classical GM/PM are not defined for this two-signal break.
+    """
+    Ssys = loop.sensitivity("sensor")
+    wmax = math.pi / loop.Ts
+    Sf = _freq(Ssys, w)
+    Mf = Sf - 0.5 * np.eye(4)
+    out = []
+    for i, name in enumerate(("pitch", "yaw")):
+        blk = slice(2 * i, 2 * i + 2)
+
+        def rfun(ww: FloatArray, blk: slice = blk) -> FloatArray:
+            m = _freq(Ssys, ww)[:, blk, blk] - 0.5 * np.eye(2)
+            return np.asarray(np.max(np.abs(np.linalg.eigvals(m)), axis=-1), dtype=float)
+
+        vals = np.max(np.abs(np.linalg.eigvals(Mf[:, blk, blk])), axis=-1)
+        peak, wpk = _peak(rfun, w, vals, wmax)
+        alpha = 1.0 / peak
+        dg, dp = disk_gain_phase(alpha)
+        out.append(ChannelMargins("sensor", name, alpha, dg, dp, wpk, math.nan, math.nan,
+                                  math.nan))  # fmt: skip
+    lower, _ = mu_repeated_lower(Mf, refine=False)
+
+    def lfun(ww: FloatArray) -> FloatArray:
+        return mu_repeated_lower(_freq(Ssys, ww) - 0.5 * np.eye(4))[0]
+
+    lo_peak, w_lo = _peak(lfun, w, lower, wmax)
+    sv = _sv_max(Mf)
+    un, _ = _peak(lambda ww: _sv_max(_freq(Ssys, ww) - 0.5 * np.eye(4)), w, sv, wmax)
+    # full D-scales only where the cheap diagonal (Osborne) bound leaves room above the
+    # lower bound's peak (elsewhere that bound already certifies mu < peak)
+    osb = osborne_bound(Mf)
+    need = np.flatnonzero(osb > lo_peak * (1 + 1e-6))
+    # at the peak: the bounds meeting (to 1e-7) ends the minimization
+    b, x = mu_repeated_upper(_freq(Ssys, np.array([w_lo]))[0] - 0.5 * np.eye(4), 2,
+                             target=lo_peak * (1 + 1e-7))  # fmt: skip
+    up_peak, w_up = max(lo_peak, b), w_lo
+    # walk away from the peak in both directions: the previous frequency's scaling
+    # usually certifies the next one without a new minimization
+    kpk = int(np.searchsorted(w, w_lo))
+    for order in (need[need >= kpk], need[need < kpk][::-1]):
+        xk = x
+        for k in order:
+            b = mu_repeated_scaled(Mf[k], 2, xk)
+            if b > up_peak * (1 + 1e-9):
+                b, xk = mu_repeated_upper(Mf[k], 2, xk, target=up_peak)
+            if b > up_peak:
+                up_peak, w_up = b, float(w[k])
+    a = 1.0 / up_peak
+    g, p = disk_gain_phase(a)
+    return out, SimultaneousMargin("sensor", a, g, p, w_up, 1.0 / un, 1.0 / lo_peak)
 
 
 # ------------------------------------------------------------------ delay margin
@@ -866,6 +1131,7 @@ def robustness(
     noise_std_rad: float = PAPER_NOISE_RAD,
     w: FloatArray | None = None,
     delay_margins: bool = True,
+    sensor: bool = True,
 ) -> Robustness:
     """Disk, gain, phase and delay margins, Ms/Mt and noise-to-control of the runtime loop.
 
@@ -884,6 +1150,9 @@ def robustness(
         every peak and crossing is refined off the grid.
     delay_margins : bool
         Compute the delay margins (about 2/3 of the cost).
+    sensor : bool
+        Compute the margins at the sensors (angle and rate of an axis together, see
+        :func:`_sensor_channels`).
 
     Returns
     -------
@@ -898,6 +1167,11 @@ def robustness(
     w = frequency_grid(loop.Ts) if w is None else np.asarray(w, dtype=float)
     chans_in, sim_in, ms_i, mt_i = _disk_channels(loop, "input", w)
     chans_out, sim_out, ms_o, mt_o = _disk_channels(loop, "output", w)
+    chans_sen: list[ChannelMargins] = []
+    sims = [sim_in, sim_out]
+    if sensor:
+        chans_sen, sim_sen = _sensor_channels(loop, w)
+        sims.append(sim_sen)
     common = math.nan
     if delay_margins:
         upd = []
@@ -917,8 +1191,8 @@ def robustness(
         stable=True,
         spectral_radius=rho,
         slowest_pole_s=slow,
-        channels=(*chans_in, *chans_out),
-        simultaneous=(sim_in, sim_out),
+        channels=(*chans_in, *chans_out, *chans_sen),
+        simultaneous=tuple(sims),
         common_delay_margin_s=common,
         ms_input=ms_i,
         mt_input=mt_i,
@@ -1045,54 +1319,93 @@ def expm_batch(M: FloatArray) -> FloatArray:
     return E
 
 
+def sample_batch(
+    plist: Sequence[Any], variant: int, Ts: float, delay_s: float = 0.0
+) -> tuple[FloatArray, FloatArray]:
+    """:func:`sample_with_delay` of many plants at once (one delay common to both motors).
+
+    Parameters
+    ----------
+    plist : sequence of TRMSParams (or any object with their attributes)
+    variant : {6, 7}
+    Ts, delay_s : float
+        Sample period and loop delay [s].
+
+    Returns
+    -------
+    (Ad, Bd)
+        ``(K, N, N)`` and ``(K, N, 2)`` with ``N = variant + 2·nbuf`` (the shift register
+        of the delayed inputs after the plant state, as in :func:`sample_with_delay`).
+    """
+    n = variant
+    m = 2
+    w, f = _delays(delay_s, m, Ts)[0]
+    nbuf = w + (1 if f > 0 else 0)
+    N = n + m * nbuf
+    K = len(plist)
+    AB = np.zeros((K, n + m, n + m))
+    for i, p in enumerate(plist):
+        A, B = _plant_jacobian(p, variant)
+        AB[i, :n, :n] = A
+        AB[i, :n, n:] = B
+    E = expm_batch(AB * Ts)
+    E1 = E if f == 0 else expm_batch(AB * ((1.0 - f) * Ts))
+    Ad = np.zeros((K, N, N))
+    Bd = np.zeros((K, N, m))
+    Ad[:, :n, :n] = E[:, :n, :n]
+    G0 = E1[:, :n, n:]
+    if w == 0:
+        Bd[:, :n, :] += G0
+    else:
+        Ad[:, :n, n + m * (w - 1) : n + m * w] += G0
+    if f > 0:
+        G1 = E1[:, :n, :n] @ expm_batch(AB * (f * Ts))[:, :n, n:]
+        Ad[:, :n, n + m * w : n + m * (w + 1)] += G1
+    if nbuf:
+        Bd[:, n : n + m, :] = np.eye(m)
+        for i in range(1, nbuf):
+            Ad[:, n + m * i : n + m * (i + 1), n + m * (i - 1) : n + m * i] = np.eye(m)
+    return Ad, Bd
+
+
+def close_batch(
+    parts: _Parts, Ad: FloatArray, Bd: FloatArray, variant: int
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
+    """The closed loops of :func:`runtime_loop` for a batch of sampled plants.
+
+    Returns ``(A, Br, Cy, Cu, Dur)``: state matrices ``(K, N + nk, N + nk)``, the reference
+    input ``(K, N + nk, 2)``, the true angles ``y = Cy x`` ``(2, N + nk)`` and the applied
+    voltages ``u = Cu x + Dur r`` (``(K, 2, N + nk)``, ``(2, 2)``).
+    """
+    K, N, _ = Ad.shape
+    nk = parts.Ak.shape[0]
+    Cy, Cz = _selectors(variant)
+    Cy = np.hstack([Cy, np.zeros((2, N - variant))])
+    Cz = np.hstack([Cz, np.zeros((4, N - variant))])
+    Ux = parts.Dcy @ Cy + parts.Dcz @ Cz
+    A = np.zeros((K, N + nk, N + nk))
+    A[:, :N, :N] = Ad + Bd @ Ux
+    A[:, :N, N:] = Bd @ parts.Cc
+    A[:, N:, :N] = parts.Bky @ Cy
+    A[:, N:, N:] = parts.Ak
+    Br = np.concatenate([Bd @ parts.Dcr, np.broadcast_to(parts.Bkr, (K, nk, 2))], axis=1)
+    Cyy = np.hstack([Cy, np.zeros((2, nk))])
+    Cu = np.broadcast_to(np.hstack([Ux, parts.Cc]), (K, 2, N + nk))
+    return A, Br, Cyy, Cu, parts.Dcr
+
+
 def _batch_radius(
     parts: _Parts, plist: Sequence[Any], variant: int, delay_s: float, chunk: int = 2048
 ) -> tuple[FloatArray, list[complex]]:
     """Spectral radius and worst pole (ln z / Ts) of the loop for every plant, batched."""
-    n = variant
-    m = 2
     Ts = parts.Ts
-    dl = _delays(delay_s, m, Ts)
-    w, f = dl[0]
-    nbuf = w + (1 if f > 0 else 0)
-    N = n + m * nbuf
-    nk = parts.Ak.shape[0]
-    Cy, Cz = _selectors(n)
-    Cy = np.hstack([Cy, np.zeros((2, N - n))])
-    Cz = np.hstack([Cz, np.zeros((4, N - n))])
-    Ux = parts.Dcy @ Cy + parts.Dcz @ Cz
     radii = np.empty(len(plist))
     worst: list[complex] = []
     for s in range(0, len(plist), chunk):
         ps = plist[s : s + chunk]
         K = len(ps)
-        AB = np.zeros((K, n + m, n + m))
-        for i, p in enumerate(ps):
-            A, B = _plant_jacobian(p, variant)
-            AB[i, :n, :n] = A
-            AB[i, :n, n:] = B
-        E = expm_batch(AB * Ts)
-        E1 = E if f == 0 else expm_batch(AB * ((1.0 - f) * Ts))
-        Ad = np.zeros((K, N, N))
-        Bd = np.zeros((K, N, m))
-        Ad[:, :n, :n] = E[:, :n, :n]
-        G0 = E1[:, :n, n:]
-        if w == 0:
-            Bd[:, :n, :] += G0
-        else:
-            Ad[:, :n, n + m * (w - 1) : n + m * w] += G0
-        if f > 0:
-            G1 = E1[:, :n, :n] @ expm_batch(AB * (f * Ts))[:, :n, n:]
-            Ad[:, :n, n + m * w : n + m * (w + 1)] += G1
-        if nbuf:
-            Bd[:, n : n + m, :] = np.eye(m)
-            for i in range(1, nbuf):
-                Ad[:, n + m * i : n + m * (i + 1), n + m * (i - 1) : n + m * i] = np.eye(m)
-        Acl = np.zeros((K, N + nk, N + nk))
-        Acl[:, :N, :N] = Ad + Bd @ Ux
-        Acl[:, :N, N:] = Bd @ parts.Cc
-        Acl[:, N:, :N] = parts.Bky @ Cy
-        Acl[:, N:, N:] = parts.Ak
+        Ad, Bd = sample_batch(ps, variant, Ts, delay_s)
+        Acl = close_batch(parts, Ad, Bd, variant)[0]
         ev = np.linalg.eigvals(Acl)
         mag = np.abs(ev)
         idx = np.argmax(mag, axis=1)

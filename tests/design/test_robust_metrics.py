@@ -237,7 +237,7 @@ def test_analyze_json_robustness_and_bad_out(tmp_path: Path, capsys: pytest.Capt
     res = __import__("json").loads(capsys.readouterr().out)
     rob = res["robustness"]
     assert {s["point"] for s in rob["simultaneous"]} == {"input", "output", "sensor"}
-    u2 = [c for c in rob["channels"] if c["point"] == "input" and c["channel"] == "u2"][0]
+    u2 = next(c for c in rob["channels"] if c["point"] == "input" and c["channel"] == "u2")
     assert u2["delay_margin_s"] == pytest.approx(0.0442, abs=5e-4)  # the 44 ms
     assert rob["noise"]["u_rms_v"][0] == pytest.approx(1.04, abs=0.01)
     assert res["robustness_delay"]["delay_s"] == 0.02

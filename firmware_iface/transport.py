@@ -182,6 +182,22 @@ def _scratch() -> bytearray:
     return _SCRATCH[0]
 
 
+def _discard(sock: socket.socket, limit: int) -> tuple[int, int]:
+    """Read and drop up to ``limit`` queued datagrams without waiting: (how many, whether
+    an ICMP port-unreachable ended it (0 or 1))."""
+    n = 0
+    buf = _scratch()
+    try:
+        while n < limit:
+            sock.recv_into(buf, 0, _DONTWAIT)
+            n += 1
+    except (BlockingIOError, InterruptedError):
+        pass
+    except ConnectionRefusedError:
+        return n, 1
+    return n, 0
+
+
 def _wait_readable(sock: socket.socket, timeout_s: float | None) -> bool:
     """Wait until ``sock`` is readable; µs-resolution timeout (select), poll for fd >= 1024."""
     fd = sock.fileno()
@@ -370,15 +386,7 @@ class UdpInEndpoint(_SocketEndpoint):
                 out.append(sock.recvfrom(_MAX_DATAGRAM, _DONTWAIT))
         except (BlockingIOError, InterruptedError, ConnectionRefusedError):
             return out, 0
-        n = 0
-        buf = _scratch()
-        try:
-            while n < drain:
-                sock.recv_into(buf, 0, _DONTWAIT)
-                n += 1
-        except (BlockingIOError, InterruptedError, ConnectionRefusedError):
-            pass
-        return out, n
+        return out, _discard(sock, drain)[0]
 
     def close(self) -> None:
         sentinel, self._sentinel = self._sentinel, None
@@ -422,16 +430,7 @@ class UdpInEndpoint(_SocketEndpoint):
 
     def discard(self, limit: int) -> int:
         """Read and drop up to ``limit`` queued datagrams without waiting; return how many."""
-        sock = self._s()
-        n = 0
-        buf = _scratch()
-        try:
-            while n < limit:
-                sock.recv_into(buf, 0, _DONTWAIT)
-                n += 1
-        except (BlockingIOError, InterruptedError, ConnectionRefusedError):
-            pass
-        return n
+        return _discard(self._s(), limit)[0]
 
 
 class UdpOutEndpoint(_SocketEndpoint):
@@ -475,17 +474,8 @@ class UdpOutEndpoint(_SocketEndpoint):
 
     def discard(self, limit: int) -> int:
         """Read and drop up to ``limit`` queued datagrams without waiting; return how many."""
-        sock = self._s()
-        n = 0
-        buf = _scratch()
-        try:
-            while n < limit:
-                sock.recv_into(buf, 0, _DONTWAIT)
-                n += 1
-        except (BlockingIOError, InterruptedError):
-            pass
-        except ConnectionRefusedError:
-            self.peer_unreachable += 1
+        n, refused = _discard(self._s(), limit)
+        self.peer_unreachable += refused
         return n
 
 

@@ -220,6 +220,16 @@ class RigStats:
     reboots: int = 0
 
 
+_ARMED = int(StatusFlags.ARMED)
+_MOTOR_CUT = int(StatusFlags.MOTOR_CUT_TIMEOUT)
+_FAULT = int(StatusFlags.FAULT)
+_SATURATED = int(StatusFlags.SATURATED)
+_LOCKSTEP = int(StatusFlags.LOCKSTEP)
+_DROPOUT = int(StatusFlags.SENSOR_DROPOUT)
+_HB_LOST = int(StatusFlags.HEARTBEAT_LOST)
+_REFUSED = int(StatusFlags.COMMAND_REFUSED)
+
+
 def _clamp(v: float, lim: float) -> tuple[float, bool]:
     v = float(v)  # plain floats on the wire side (the sensor model may hand numpy scalars)
     if v != v:
@@ -311,26 +321,19 @@ class RigCore:
 
     # -- state
     @property
-    def status(self) -> StatusFlags:
-        """Current status bits."""
-        s = StatusFlags.NONE
-        if self.armed:
-            s |= StatusFlags.ARMED
-        if self.motor_cut:
-            s |= StatusFlags.MOTOR_CUT_TIMEOUT
-        if self.fault:
-            s |= StatusFlags.FAULT
-        if self.saturated:
-            s |= StatusFlags.SATURATED
-        if self.lockstep:
-            s |= StatusFlags.LOCKSTEP
-        if self._was_dropout:
-            s |= StatusFlags.SENSOR_DROPOUT
-        if self.heartbeat_lost:
-            s |= StatusFlags.HEARTBEAT_LOST
-        if self.refused:
-            s |= StatusFlags.COMMAND_REFUSED
-        return s
+    def status(self) -> int:
+        """Current status bits (:class:`StatusFlags` values, as a plain int: frames carry
+        flags as ints, and this runs once per sample)."""
+        return (
+            (_ARMED if self.armed else 0)
+            | (_MOTOR_CUT if self.motor_cut else 0)
+            | (_FAULT if self.fault else 0)
+            | (_SATURATED if self.saturated else 0)
+            | (_LOCKSTEP if self.lockstep else 0)
+            | (_DROPOUT if self._was_dropout else 0)
+            | (_HB_LOST if self.heartbeat_lost else 0)
+            | (_REFUSED if self.refused else 0)
+        )
 
     @property
     def applied_u_v(self) -> tuple[float, float]:

@@ -152,7 +152,14 @@ def _tail(f: Any) -> tuple[Any, ...]:
 
 
 def _rig_steps(n: int = 5_000) -> float:
-    from firmware_iface.frames import ActuatorFrame, ModeFlags, SensorFrame
+    from firmware_iface.frames import (
+        ActuatorFrame,
+        Heartbeat,
+        ModeFlags,
+        NodeRole,
+        NodeState,
+        SensorFrame,
+    )
     from firmware_iface.mavlink.codec import MavlinkCodec
     from firmware_iface.transport import UdpInEndpoint
 
@@ -164,14 +171,19 @@ def _rig_steps(n: int = 5_000) -> float:
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
     codec = MavlinkCodec(255, 190, peer_system=1, target_system=1)
+    hello = codec.encode_heartbeat(Heartbeat(255, 190, NodeRole.HOST, NodeState.ACTIVE, True))
     try:
         steps = 0
         seq = 0
         t0 = 0.0
+        greeted = False
         while steps < n + 200:
             data = ep.recv(10.0)
             if not data:
                 raise RuntimeError("rig went silent")
+            if not greeted:  # the rig takes frames only from a host that announced itself
+                ep.send(hello)
+                greeted = True
             for g in codec.decode(data):
                 if type(g) is SensorFrame:
                     if steps == 200:

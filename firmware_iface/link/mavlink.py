@@ -193,6 +193,9 @@ class MavlinkLink(Link):
     def _recv(self, timeout_s: float) -> list[Any]:
         lock = self.peer_lock
         lock.expire(self.clock())
+        if self._tx_filter is None and self._rx_filter is None and self._tap is None \
+                and not self._stream:  # fmt: skip
+            return self._recv_datagrams(timeout_s)
         out: list[Any] = []
         decode = self.codec.feed if self._stream else self.codec.decode
         src = self._src
@@ -233,6 +236,29 @@ class MavlinkLink(Link):
         if tfl is not None:  # delayed frames of ours that came due while we waited
             for d in tfl.due(self.clock()):
                 self._transmit(d)
+        if self._udpin and self.endpoint.locked:
+            self._check_strangers()
+        return out
+
+    def _recv_datagrams(self, timeout_s: float) -> list[Any]:
+        """:meth:`_recv` for datagrams without fault filters or traffic log (the hot
+        path of every lockstep step): the same admission, budget and drain."""
+        out: list[Any] = []
+        src = self._src
+        admit = self.peer_lock.admit
+        decode = self.codec.decode
+        rx = self._rx
+        data, addr = rx(timeout_s)
+        while data:
+            src.clear()
+            frames = decode(data, src)
+            for f, ident in zip(frames, src):
+                if admit(f, addr, ident):
+                    out.append(f)
+            if not self._take_budget(len(data), len(frames) or 1):
+                self.counters.budget_dropped += self._drain()
+                break
+            data, addr = rx(0.0)
         if self._udpin and self.endpoint.locked:
             self._check_strangers()
         return out

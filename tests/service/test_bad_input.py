@@ -52,6 +52,21 @@ def test_service_config_findings_are_one_line(tmp_path, capsys, servo_artifact, 
     assert one_line(err) and match in err, err
 
 
+def test_the_1_s_sensor_timeout_is_judged_at_the_rate_the_run_uses(tmp_path):
+    """1000 periods is 10 s at the configuration's default 100 Hz (refused), but 1 s at a
+    1 kHz scenario's rate, which is the rate a demo runs at (accepted): the bench's 1 kHz
+    real-time run was refused before."""
+    from trms_hil.runtime.service import ConfigError, load_service_config
+
+    cfg = tmp_path / "service.toml"
+    cfg.write_text("[safety]\nsensor_timeout_periods = 1000\n")
+    with pytest.raises(ConfigError, match="more than 1 s at 100 Hz"):
+        load_service_config(cfg)
+    assert load_service_config(cfg, rate_hz=1000.0).safety.sensor_timeout_periods == 1000
+    with pytest.raises(ConfigError, match="more than 1 s at 500 Hz"):
+        load_service_config(cfg, rate_hz=500.0)
+
+
 @pytest.mark.parametrize(
     ("text", "match"),
     [

@@ -85,7 +85,7 @@ def run(args: argparse.Namespace) -> int:
     if args.link == "inproc" and any(f.kind in WIRE_KINDS or f.kind == "restart" for f in faults):
         raise TrmsError("--link inproc has no wire: wire faults and restart need --link mavlink or can")
     scenario = load_scenario(args.scenario)
-    cfg = load_service_config(args.config)
+    cfg = load_service_config(args.config, rate_hz=scenario.rate_hz)  # runs at the scenario's rate
     pacing = "realtime" if args.realtime else "lockstep"
     # the CAN demo's rig is a thread of this process: no spinning against the GIL
     cfg = config_for_scenario(cfg, scenario, pacing=pacing, rerun=not args.no_rerun,

@@ -85,6 +85,8 @@ MAX_STATES = 64
 _TS_SPEC = FieldSpec("float", "s", 0.0, 1.0, lo_open=True, doc="sampling period")
 _GAMMA_SPEC = FieldSpec("float", "1", 0.0, 1e6, lo_open=True, doc="achieved H-infinity norm")
 _U0_SPEC = FieldSpec("float", "V", -VOLTAGE_MAX_V, VOLTAGE_MAX_V, doc="trim voltage")
+_FINITE = FieldSpec("float")
+_POSITIVE = FieldSpec("float", lo=0.0, lo_open=True)
 PID_MARGIN = 1e-9  # integrators of a PID realization sit at 1 (to rounding)
 
 FloatArray = NDArray[np.float64]
@@ -200,22 +202,13 @@ def _d(v: int | None) -> str:
 
 def _number(value: Any, where: str, name: str, *, positive: bool = False,
             spec: FieldSpec | None = None) -> float:  # fmt: skip
-    if spec is not None:
-        try:
-            return float(spec.check(value, f"{where}: field {name!r}"))
-        except ConfigError as exc:
-            raise ArtifactError(str(exc)) from None
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        raise ArtifactError(f"{where}: field {name!r}: expected a number, got {value!r}")
+    """A finite number checked by the validation layer (``spec``, or > 0 / any)."""
+    if spec is None:
+        spec = _POSITIVE if positive else _FINITE
     try:
-        v = float(value)
-    except OverflowError:
-        raise ArtifactError(f"{where}: field {name!r}: number too large") from None
-    if not math.isfinite(v):
-        raise ArtifactError(f"{where}: field {name!r}: non-finite value {value!r}")
-    if positive and v <= 0:
-        raise ArtifactError(f"{where}: field {name!r}: must be > 0, got {value!r}")
-    return v
+        return float(spec.check(value, f"{where}: field {name!r}"))
+    except ConfigError as exc:
+        raise ArtifactError(str(exc)) from None
 
 
 def _order(value: Any, where: str, name: str) -> None:

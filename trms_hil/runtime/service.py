@@ -155,11 +155,20 @@ class ServiceConfig:
 SECTIONS = ("loop", "safety", "gcs", "link", "telemetry", "actuators")
 
 
-def parse_service_config(data: dict[str, Any], where: str = "config") -> ServiceConfig:
-    """Validate a parsed TOML document into :class:`ServiceConfig` (one line per error)."""
+def parse_service_config(
+    data: dict[str, Any], where: str = "config", *, rate_hz: float | None = None
+) -> ServiceConfig:
+    """Validate a parsed TOML document into :class:`ServiceConfig` (one line per error).
+
+    ``rate_hz``: the rate the configuration will run at when something else sets it (a
+    demo runs at its scenario's rate); the limits that depend on the period (the 1 s
+    sensor timeout) are judged at it.
+    """
     for key in data:
         if key not in SECTIONS:
             raise ConfigError(f"{where}: unknown table [{key}]")
+    if rate_hz is not None and isinstance(data.get("loop", {}), dict):
+        data = {**data, "loop": {**data.get("loop", {}), "rate_hz": rate_hz}}
     try:
         cfg = from_table(ServiceConfig, data, where)
     except _BaseConfigError as exc:  # the layer's own class: the service's is exit code 2 too
@@ -173,11 +182,11 @@ def parse_service_config(data: dict[str, Any], where: str = "config") -> Service
     return cfg
 
 
-def load_service_config(path: str | Path | None) -> ServiceConfig:
-    """Read a service TOML file (None: the defaults)."""
-    if path is None:
-        return ServiceConfig()
-    return parse_service_config(read_toml(path, "config file", ConfigError), str(path))
+def load_service_config(path: str | Path | None, *, rate_hz: float | None = None) -> ServiceConfig:
+    """Read a service TOML file (None: the defaults); ``rate_hz`` as in
+    :func:`parse_service_config`."""
+    data = {} if path is None else read_toml(path, "config file", ConfigError)
+    return parse_service_config(data, "config" if path is None else str(path), rate_hz=rate_hz)
 
 
 # ------------------------------------------------------------------ running

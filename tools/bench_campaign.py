@@ -8,6 +8,10 @@ campaign_1000_s : a 1000-plant campaign (nominal + 2 corners + 997 interior plan
     (workers warmed up first: kernel loaded, imports done).
 campaign_1000_1_worker_s : the same on a LocalCluster of 1 worker, same run.
 dask_speedup_2_workers : their ratio (needs both cores free).
+dask_tasks_2_workers, dask_busy_fraction_2_workers : the 2-worker run's tasks and the
+    fraction of its wall time the two workers spent computing them (Dask's task stream):
+    near 1 means nothing structural (task size, serialization, start-up) limits the
+    speedup, only the CPU the workers get.
 campaign_1000_in_process_s : the same campaign in this process (no Dask), CPU seconds.
 engine_us_per_loop_sample : in-process engine cost per loop and control period (CPU time).
 engine_numpy_vs_numba : the numpy backend's time over the numba kernel's, 128 loops, 20 s,
@@ -39,16 +43,29 @@ ROOT = Path(__file__).resolve().parents[1]
 MOI = ROOT / "trms_hil" / "controllers" / "moi.json"
 
 
-def _campaign(ex: Any, n: int = 1000) -> float:
+def _campaign(ex: Any, n: int = 1000, busy: list[float] | None = None) -> float:
+    """Wall time of an n-plant campaign; ``busy`` gets the compute time of every task
+    (Dask's task stream) when the executor has a client."""
+    from contextlib import nullcontext
+
     from sim.scenario import load_scenario
     from trms_hil.control.artifact import load_artifact
     from trms_hil.engine.campaign import CampaignSpec, run_campaign
 
     sc = dataclasses.replace(load_scenario("default"), plant_variant=7)
     spec = CampaignSpec(sc, plants=n - 3, corners=2, perturbation=0.1, seed=0)
-    t = time.perf_counter()
-    res = run_campaign([load_artifact(MOI)], ["moi"], spec, ex)
-    dt = time.perf_counter() - t
+    stream: Any = nullcontext()
+    if busy is not None and ex.client is not None:
+        from distributed import get_task_stream
+
+        stream = get_task_stream(client=ex.client)
+    with stream as ts:
+        t = time.perf_counter()
+        res = run_campaign([load_artifact(MOI)], ["moi"], spec, ex)
+        dt = time.perf_counter() - t
+    if ts is not None and busy is not None:
+        busy += [s["stop"] - s["start"] for r in ts.data for s in r["startstops"]
+                 if s["action"] == "compute"]  # fmt: skip
     assert len(res.rows) == n
     return dt
 
@@ -119,13 +136,16 @@ def run() -> dict[str, Any]:
     from trms_hil.engine.dist import open_executor
 
     times = {}
+    busy: list[float] = []
     for n in (1, 2):
         with open_executor(workers=n) as ex:
             _campaign(ex, 40)  # warm-up: imports and the kernel in every worker
-            times[n] = _campaign(ex)
+            times[n] = _campaign(ex, busy=busy if n == 2 else None)
     out["campaign_1000_1_worker_s"] = round(times[1], 2)
     out["campaign_1000_s"] = round(times[2], 2)
     out["dask_speedup_2_workers"] = round(times[1] / times[2], 2)
+    out["dask_tasks_2_workers"] = len(busy)
+    out["dask_busy_fraction_2_workers"] = round(sum(busy) / (2 * times[2]), 3)
     out["cores"] = os.cpu_count()
     out["load_1m_end"] = round(os.getloadavg()[0], 2)
     return out

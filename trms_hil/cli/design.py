@@ -27,6 +27,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--no-search", action="store_true", help="design at the spec's optimum/start point"
     )
+    parser.add_argument("--history", metavar="FILE",
+                        help="write every evaluated candidate (point, objective, values) as JSON lines")  # fmt: skip
     parser.add_argument("--json", action="store_true", help="print one JSON summary on stdout")
     parser.add_argument("--quiet", action="store_true", help="no progress display")
 
@@ -42,6 +44,10 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError("--workers must be >= 1")
     if args.max_evaluations is not None and args.max_evaluations < 1:
         raise ConfigError("--max-evaluations must be >= 1")
+    if args.history:
+        from trms_hil.cli.paths import check_output_file
+
+        check_output_file(args.history, "--history")
     spec = load_spec(args.spec)
     if args.no_search:
         spec = replace(spec, search=replace(spec.search, method="none"))
@@ -85,6 +91,17 @@ def run(args: argparse.Namespace) -> int:
         if prog_ctx is not None:
             prog_ctx.stop()
     save_artifact(res.artifact, args.out)
+    if args.history:
+        import math
+
+        def clean(v: object) -> object:
+            return v if not isinstance(v, float) or math.isfinite(v) else None
+
+        with open(args.history, "w", encoding="utf-8") as fh:
+            for rec in res.evaluated:
+                row = {**rec, "objective": clean(float(rec["objective"])),
+                       "values": {k: clean(float(x)) for k, x in rec["values"].items()}}  # fmt: skip
+                fh.write(json.dumps(row, allow_nan=False) + "\n")
     if not args.quiet:
         print_report(res)
     if args.json:

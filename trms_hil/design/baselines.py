@@ -60,6 +60,8 @@ class LoopShapingWeights:
         Output weights.
     alpha : float
         The controller is computed at γ = (1+alpha)·γ_min.
+    lead_ratio, lead_w_rad_s : (float, float)
+        Optional lead in W1 per axis: pole/zero ratio (1: none) and centre frequency.
     """
 
     k: tuple[float, float] = (1.0, 1.0)
@@ -67,12 +69,24 @@ class LoopShapingWeights:
     leak: float = 1e-3
     w2: tuple[float, float] = (1.0, 1.0)
     alpha: float = 0.1
+    lead_ratio: tuple[float, float] = (1.0, 1.0)
+    lead_w_rad_s: tuple[float, float] = (1.0, 1.0)
 
     def W1(self) -> StateSpace:
+        """``k (s + z)/(s + z·leak)`` per axis, times a lead ``(s/zl + 1)/(s/pl + 1)``
+        centred at ``lead_w_rad_s`` with ``pl/zl = lead_ratio`` (1: no lead) to give the
+        shaped loop phase at crossover (the plant's motor lag and double integrator leave
+        it near -250°)."""
         parts = []
-        for k, z in zip(self.k, self.z_rad_s):
+        for i, (k, z) in enumerate(zip(self.k, self.z_rad_s)):
             p = z * self.leak
-            parts.append(StateSpace.make([[-p]], [[1.0]], [[k * (z - p)]], [[k]]))
+            sec = StateSpace.make([[-p]], [[1.0]], [[k * (z - p)]], [[k]])
+            r = self.lead_ratio[i]
+            if r > 1.0:
+                wm = self.lead_w_rad_s[i]
+                pl = wm * math.sqrt(r)  # zero at wm/sqrt(r): (s/zl + 1)/(s/pl + 1)
+                sec = sec.series(StateSpace.make([[-pl]], [[1.0]], [[(1 - r) * pl]], [[r]]))
+            parts.append(sec)
         return diag_ss(parts)
 
     def W2(self) -> StateSpace:
@@ -199,17 +213,28 @@ def mixsyn_design(
     shift: float = 1e-3,
     gamma_max: float = 100.0,
     rtol: float = 1e-3,
+    input_disturbance: tuple[float, float] = (0.0, 0.0),
 ) -> MixsynResult:
     """H∞ S/KS design: minimize ||[W1·S; W2·K·S]||∞ with S = (I + G K)⁻¹.
 
     The plant's imaginary-axis poles (the integrators of the TRMS) violate the standard
     rank condition of the S/KS problem at ω = 0, so the design uses ``A − shift·I``.
+
+    S/KS alone cancels the plant's slow stable poles with controller zeros (here the
+    pitch damping pole at −0.088 1/s): a slow closed-loop mode that the reference
+    does not excite but a perturbed plant or an input disturbance does. With
+    ``input_disturbance`` = (g1, g2) > 0 a disturbance ``d`` enters at the plant input
+    (``y = G(u + g·d)``), adding ``W1·S·G·g`` and ``W2·K·S·G·g`` to the objective, which
+    forbids that cancellation (Skogestad & Postlethwaite, Sec. 9.3: S/KS/SG).
     """
     Ws1 = diag_ss([w.to_ss() for w in W1])
     Ws2 = diag_ss([w.to_ss() for w in W2])
     Ag = G.A - shift * np.eye(G.nstates)
     Bg, Cg = G.B, G.C
     ng, n1, n2 = G.nstates, Ws1.nstates, Ws2.nstates
+    gdist = np.diag([float(x) for x in input_disturbance])
+    use_d = bool(np.any(gdist))
+    nd = 2 if use_d else 0
     Z = np.zeros
     A = np.block(
         [
@@ -218,7 +243,10 @@ def mixsyn_design(
             [Z((n2, ng)), Z((n2, n1)), Ws2.A],
         ]
     )
-    B = np.block([[Z((ng, 2)), Bg], [Ws1.B, Z((n1, 2))], [Z((n2, 2)), Ws2.B]])
+    Bw = np.block([[Z((ng, 2))], [Ws1.B], [Z((n2, 2))]])
+    Bdist = np.block([[Bg @ gdist], [Z((n1, 2))], [Z((n2, 2))]])[:, :nd]
+    Bu = np.block([[Bg], [Z((n1, 2))], [Ws2.B]])
+    B = np.hstack([Bw, Bdist, Bu])
     C = np.block(
         [
             [-Ws1.D @ Cg, Ws1.C, Z((2, n2))],
@@ -226,7 +254,13 @@ def mixsyn_design(
             [-Cg, Z((2, n1)), Z((2, n2))],
         ]
     )
-    D = np.block([[Ws1.D, Z((2, 2))], [Z((2, 2)), Ws2.D], [np.eye(2), Z((2, 2))]])
+    D = np.block(
+        [
+            [Ws1.D, Z((2, nd)), Z((2, 2))],
+            [Z((2, 2)), Z((2, nd)), Ws2.D],
+            [np.eye(2), Z((2, nd)), Z((2, 2))],
+        ]
+    )
     P = StateSpace(A, B, C, D)
     res = hinf_synthesize(P, 2, 2, gamma_min=0.01, gamma_max=gamma_max, rtol=rtol)
     return MixsynResult(K=res.K, gamma=res.verification.norm, gamma_lower=res.gamma_lower)

@@ -35,6 +35,38 @@ from trms_hil.design.weights import WeightSet
 __all__ = ["design_from_spec"]
 
 
+def _reference_path(K: StateSpace, tbl: dict[str, Any], model: Any, opts: DesignOptions,
+                    where: str) -> StateSpace:  # fmt: skip
+    """Discrete ``[r; y] -> u`` of a baseline's feedback ``u = K y`` (positive feedback,
+    continuous) with its reference path: ``reference = "prefilter"`` (default): the 1-DOF
+    loop on ``F r``, ``F = 1/(T s + 1)²`` (``prefilter_T_s``; 0: none); ``"feedforward"``:
+    the reference model ``M`` (a table per axis, as ``weights.M``) and the exact inverse of
+    the design model (the MOI's explicit 2-DOF, :func:`pipeline.two_dof_controller`)."""
+    from trms_hil.design.pipeline import feedforward_generator, two_dof_controller
+    from trms_hil.design.weights import ReferenceModel
+
+    kind = tbl.get("reference", "prefilter")
+    if kind == "prefilter":
+        return c2d(_one_dof(K, float(tbl.get("prefilter_T_s", 0.0))), opts.Ts,
+                   opts.discretization, opts.prewarp_rad_s)  # fmt: skip
+    if kind != "feedforward":
+        raise ConfigError(f"{where}.reference: 'prefilter' or 'feedforward' (got {kind!r})")
+    ms = tbl.get("M")
+    if isinstance(ms, dict):
+        ms = [ms, ms]
+    if not isinstance(ms, list):
+        raise ConfigError(f"{where}.M: reference models (one table per axis) are needed")
+    try:
+        models = tuple(ReferenceModel(**m) for m in ms)
+    except TypeError as exc:
+        raise ConfigError(f"{where}.M: {exc}") from None
+    if len(models) != 2:
+        raise ConfigError(f"{where}.M: one table per axis (pitch, yaw)")
+    gen = feedforward_generator(model.G, models)
+    Kd = c2d(K, opts.Ts, "tustin", opts.prewarp_rad_s)
+    return two_dof_controller(Kd, gen, opts.Ts)
+
+
 def design_from_spec(spec: MOISpec, point: dict[str, float]) -> tuple[Any, float | None]:
     """Design the spec's controller kind at ``point``; returns (artifact, gamma)."""
     opts: DesignOptions = spec.options
@@ -77,16 +109,13 @@ def design_from_spec(spec: MOISpec, point: dict[str, float]) -> tuple[Any, float
                 leak=float(tbl.get("leak", 1e-3)),
                 w2=_pair(tbl.get("w2", 1.0), f"{where}.w2"),
                 alpha=float(tbl.get("alpha", 0.1)),
+                lead_ratio=_pair(tbl.get("lead_ratio", 1.0), f"{where}.lead_ratio"),
+                lead_w_rad_s=_pair(tbl.get("lead_w_rad_s", 1.0), f"{where}.lead_w_rad_s"),
             )
         except (TypeError, ValueError) as exc:
             raise ConfigError(f"{where}: {exc}") from None
         r = lsc_design(model.G, w)
-        Kd = c2d(
-            _one_dof(r.K, float(tbl.get("prefilter_T_s", 0.0))),
-            opts.Ts,
-            opts.discretization,
-            opts.prewarp_rad_s,
-        )
+        Kd = _reference_path(r.K, tbl, model, opts, where)
         chk = check_discrete_loop(Kd, Gd)
         if not chk.stable:
             raise SynthesisError(
@@ -94,7 +123,8 @@ def design_from_spec(spec: MOISpec, point: dict[str, float]) -> tuple[Any, float
             )
         info = ArtifactInfo(
             weights={
-                "W1": {"k": list(w.k), "z_rad_s": list(w.z_rad_s), "leak": w.leak},
+                "W1": {"k": list(w.k), "z_rad_s": list(w.z_rad_s), "leak": w.leak,
+                       "lead_ratio": list(w.lead_ratio), "lead_w_rad_s": list(w.lead_w_rad_s)},
                 "W2": list(w.w2),
                 "alpha": w.alpha,
             },
@@ -114,17 +144,13 @@ def design_from_spec(spec: MOISpec, point: dict[str, float]) -> tuple[Any, float
         return art, r.gamma
     if spec.kind == "hinf_mixsyn":
         ws = WeightSet.from_dict({"Wp": tbl.get("W1"), "Wu": tbl.get("W2")})
-        r2 = mixsyn_design(model.G, ws.Wp, ws.Wu, float(tbl.get("shift", 1e-3)))
-        # u = K e = K (r - y)
+        gdist = _pair(tbl.get("input_disturbance", 0.0), f"{where}.input_disturbance")
+        r2 = mixsyn_design(model.G, ws.Wp, ws.Wu, float(tbl.get("shift", 1e-3)),
+                           input_disturbance=gdist)  # fmt: skip
         # u = K e = K (r - y): the positive-feedback form of -K
         K = r2.K
         Kneg = StateSpace(K.A, K.B, -K.C, -K.D)
-        Kd = c2d(
-            _one_dof(Kneg, float(tbl.get("prefilter_T_s", 0.0))),
-            opts.Ts,
-            opts.discretization,
-            opts.prewarp_rad_s,
-        )
+        Kd = _reference_path(Kneg, tbl, model, opts, where)
         chk = check_discrete_loop(Kd, Gd)
         if not chk.stable:
             raise SynthesisError(

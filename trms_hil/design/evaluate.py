@@ -41,7 +41,11 @@ generation times every evaluation plant in one batch, on the executor's workers)
 where ``<name>`` is any figure of :data:`trms_hil.engine.evaluate.LOOP_METRICS`
 (``pitch.settling_time_s``, ``yaw.overshoot_pct``, ``pitch.u_noise_v``,
 ``yaw.coupling_peak_rad``, ``pitch.u_cmd_peak_v`` ... with the unsettled-step surrogate),
-plus ``unstable_fraction`` (plants that diverged or limit-cycle, a fraction) in each group.
+plus ``unstable_fraction`` (plants that diverged or limit-cycle, a fraction) and
+``fail_fraction`` (plants not meeting the campaign's spec: stable, settling <= 2.0/2.5 s,
+overshoot <= 2 %, every step settled) in each group, and the median and 90th percentile
+over the group's plants of each plant's normalized spec violation ``violation_median``,
+``violation_p90`` (graded: a search sees progress before any plant meets the spec).
 The runs are the service's own closed loop (start-up, quantization, noise, saturation,
 failsafes): the engine equals the single-run harness.
 
@@ -78,6 +82,8 @@ __all__ = [
     "Evaluator",
     "known_metrics",
     "linear_metrics",
+    "meets_spec",
+    "spec_violation",
 ]
 
 STEP_RAD = (0.2, 0.4)
@@ -264,6 +270,7 @@ _ROBUST_SENSOR = ("robust.inv_sim_alpha.sensor", "robust.inv_loop_alpha.sensor")
 _ROBUST_DELAY = ("robust.inv_delay_margin", "robust.inv_common_delay_margin")
 _ROBUST_BOX = (
     "robust.box.worst_radius", "robust.box.unstable_fraction", "robust.box.fail_fraction",
+    "robust.box.violation_median", "robust.box.violation_p90",
     *(f"robust.box.{a}.{m}" for a in AXES
       for m in ("settling_time_s", "overshoot_pct", "u_peak_v", "coupling_peak_rad")),
     *(f"robust.nominal.{a}.u_peak_v" for a in AXES),
@@ -358,6 +365,9 @@ def _robust_box(art: Any, settings: EvalSettings) -> dict[str, float]:
     out = {"robust.box.worst_radius": float(np.max(st.radius)),
            "robust.box.unstable_fraction": float(np.mean(st.radius >= 1.0)),
            "robust.box.fail_fraction": float(1.0 - ok.mean())}  # fmt: skip
+    viol = np.minimum(st.violation(), 100.0)
+    out["robust.box.violation_median"] = float(np.median(viol))
+    out["robust.box.violation_p90"] = float(np.quantile(viol, 0.9))
     for i, a in enumerate(AXES):
         out[f"robust.box.{a}.settling_time_s"] = float(np.max(st.settling_s[:, i]))
         out[f"robust.box.{a}.overshoot_pct"] = float(np.max(st.overshoot_pct[:, i]))
@@ -379,6 +389,38 @@ LINEAR_METRICS.register("robust_box", _robust_box, _ROBUST_BOX)
 
 
 # ------------------------------------------------------------------ stage 2: groups
+#: the campaign's spec of one plant (settling pitch/yaw [s], overshoot [%])
+SPEC_SETTLING_S = (2.0, 2.5)
+SPEC_OVERSHOOT_PCT = (2.0, 2.0)
+
+
+def meets_spec(v: dict[str, float]) -> bool:
+    """One loop meets the spec: stable, every step settled within 2.0/2.5 s (worst step,
+    the unsettled surrogate counting as not settled) and overshoot <= 2 %."""
+    if v.get("stable", 0.0) < 1.0:
+        return False
+    for i, a in enumerate(AXES):
+        if not (v.get(f"{a}.settling_time_s", math.inf) <= SPEC_SETTLING_S[i]
+                and v.get(f"{a}.overshoot_pct", math.inf) <= SPEC_OVERSHOOT_PCT[i]
+                and v.get(f"{a}.n_unsettled", 0.0) == 0):  # fmt: skip
+            return False
+    return True
+
+
+def spec_violation(v: dict[str, float]) -> float:
+    """One loop's largest normalized spec violation ``max(settling/bound, overshoot/bound)``
+    over both axes (the campaign's score; 100 if not stable or unmeasurable): <= 1 meets."""
+    if v.get("stable", 0.0) < 1.0:
+        return 100.0
+    r = 0.0
+    for i, a in enumerate(AXES):
+        for name, b in (("settling_time_s", SPEC_SETTLING_S[i]),
+                        ("overshoot_pct", SPEC_OVERSHOOT_PCT[i])):  # fmt: skip
+            x = v.get(f"{a}.{name}", math.inf)
+            r = max(r, x / b if math.isfinite(x) else 100.0)
+    return min(r, 100.0)
+
+
 def _worst(values: list[dict[str, float]]) -> dict[str, float]:
     out: dict[str, float] = {}
     if not values:
@@ -387,6 +429,10 @@ def _worst(values: list[dict[str, float]]) -> dict[str, float]:
         out[k] = max(v.get(k, math.inf) for v in values)
     out["stable"] = min(v.get("stable", 0.0) for v in values)
     out["unstable_fraction"] = float(np.mean([1.0 - v.get("stable", 0.0) for v in values]))
+    out["fail_fraction"] = float(np.mean([not meets_spec(v) for v in values]))
+    viol = np.array([spec_violation(v) for v in values])
+    out["violation_median"] = float(np.median(viol))
+    out["violation_p90"] = float(np.quantile(viol, 0.9))
     return out
 
 
@@ -409,7 +455,8 @@ GROUPS: dict[str, Group] = {
 
 def known_metrics() -> set[str]:
     """Every metric name a spec may bound."""
-    loop = set(LOOP_METRICS.names()) | {"unstable_fraction"}
+    loop = set(LOOP_METRICS.names()) | {"unstable_fraction", "fail_fraction",
+                                        "violation_median", "violation_p90"}  # fmt: skip
     return set(LINEAR_METRICS.names()) | {f"{g}.{n}" for g in GROUPS for n in loop}
 
 
@@ -493,9 +540,15 @@ class Evaluator:
                 r = max(r, v / b if math.isfinite(v) else math.inf)
         return r
 
-    def evaluate(self, artifacts: Sequence[Any], final: bool = False) -> list[Evaluation]:
-        """Both stages for a batch of artifacts (one nonlinear batch for all survivors)."""
-        lin = [self.linear(a) for a in artifacts]
+    def evaluate(
+        self,
+        artifacts: Sequence[Any],
+        final: bool = False,
+        linear: Sequence[dict[str, float]] | None = None,
+    ) -> list[Evaluation]:
+        """Both stages for a batch of artifacts (one nonlinear batch for all survivors);
+        ``linear``: their stage-1 values if already computed (e.g. on the workers)."""
+        lin = [self.linear(a) for a in artifacts] if linear is None else list(linear)
         ratios = [self._ratio(v) for v in lin]
         if not self.groups or not self._use:
             return [Evaluation(v, "linear", r) for v, r in zip(lin, ratios)]

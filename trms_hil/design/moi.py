@@ -51,6 +51,7 @@ __all__ = [
 ]
 
 PENALTY = 1e3  # objective of a candidate whose synthesis or simulation failed
+AIM_OFFSET = 100.0  # objective offset of a candidate that misses a must while aims exist
 
 
 @dataclass(frozen=True)
@@ -67,15 +68,29 @@ class PointResult:
 
 def objective_of(spec: MOISpec, values: dict[str, float]) -> float:
     """Worst normalized violation ``max value/bound`` over the inequalities whose metric
-    has a value (inf/NaN count as a large penalty)."""
-    worst = 0.0
+    has a value (inf/NaN count as a large penalty).
+
+    With ``aim`` inequalities the objective is lexicographic: while a must is violated it
+    is ``AIM_OFFSET + (worst must ratio)``, once every must holds the worst aim ratio. So
+    any design meeting the musts beats every design that does not, and among those the
+    aims decide (a spec satisfied in full still has objective <= 1).
+    """
+    musts = 0.0
+    aims = 0.0
+    has_aims = False
     for q in spec.inequalities:
         if q.metric not in values:
             continue
         v = values[q.metric]
         r = v / q.bound if math.isfinite(v) else PENALTY / 10
-        worst = max(worst, r)
-    return worst
+        if q.priority == "aim":
+            has_aims = True
+            aims = max(aims, r)
+        else:
+            musts = max(musts, r)
+    if not has_aims:
+        return musts
+    return aims if musts <= 1.0 else AIM_OFFSET + musts
 
 
 def _design(spec: MOISpec, point: dict[str, float]) -> tuple[Any, float | None, str]:
@@ -92,8 +107,23 @@ def _design(spec: MOISpec, point: dict[str, float]) -> tuple[Any, float | None, 
 
 
 def _evaluator(spec: MOISpec, executor: Any = None) -> Evaluator:
+    # screening on the musts only: an aim never keeps a candidate from stage 2
     return Evaluator(spec.evaluation, {q.metric for q in spec.inequalities},
-                     {q.metric: q.bound for q in spec.inequalities}, executor)  # fmt: skip
+                     {q.metric: q.bound for q in spec.inequalities if q.priority == "must"},
+                     executor)  # fmt: skip
+
+
+def _design_task(payload: tuple[Any, ...]) -> tuple[Any, float | None, str, dict[str, float]]:
+    """Design one point and compute its stage-1 values (on a worker)."""
+    spec, point, evaluator = payload
+    art, gamma, err = _design(spec, point)
+    if art is None:
+        return None, None, err, {}
+    from trms_hil.linsys import blas_single_thread
+
+    with blas_single_thread():
+        lin = evaluator.linear(art)
+    return art, gamma, "", lin
 
 
 def evaluate_points(
@@ -105,13 +135,26 @@ def evaluate_points(
     keep_artifacts: bool = False,
 ) -> list[PointResult]:
     """Design every point, then evaluate the designs as one batch (see the module
-    docstring); a point whose design fails gets the penalty objective."""
-    designs = [_design(spec, p) for p in points]
+    docstring); a point whose design fails gets the penalty objective. With a cluster
+    executor the designs and their linear stage run on its workers, one task per point."""
+    ex = evaluator.executor
+    if ex is not None and getattr(ex, "client", None) is not None and len(points) > 1:
+        import copy
+
+        light = copy.copy(evaluator)
+        light.executor = None  # workers compute stage 1 only
+        full = ex.map(_design_task, [(spec, p, light) for p in points])
+        designs = [(a, g, e) for a, g, e, _ in full]
+        lins: list[dict[str, float]] | None = [v for *_, v in full]
+    else:
+        designs = [_design(spec, p) for p in points]
+        lins = None
     ok = [i for i, d in enumerate(designs) if d[0] is not None]
     from trms_hil.core.errors import TrmsError
 
     try:
-        evs = evaluator.evaluate([designs[i][0] for i in ok], final=final)
+        evs = evaluator.evaluate([designs[i][0] for i in ok], final=final,
+                                 linear=None if lins is None else [lins[i] for i in ok])  # fmt: skip
     except (TrmsError, np.linalg.LinAlgError, ValueError, FloatingPointError) as exc:
         msg = " ".join(str(exc).split())
         return [PointResult(p, {}, PENALTY, msg) for p in points]
@@ -153,6 +196,7 @@ class InequalityResult:
     ratio: float
     satisfied: bool
     binding: bool
+    priority: str = "must"
 
     def as_dict(self) -> dict[str, Any]:
         return {
@@ -163,6 +207,7 @@ class InequalityResult:
             "ratio": _jnum(self.ratio),
             "satisfied": self.satisfied,
             "binding": self.binding,
+            "priority": self.priority,
         }
 
 
@@ -186,9 +231,16 @@ class MOIResult:
     loops_run: int = 0
     plants: int = 0
 
+    evaluated: tuple[dict[str, Any], ...] = ()
+
     @property
     def satisfied(self) -> bool:
         return all(q.satisfied for q in self.inequalities)
+
+    @property
+    def musts_satisfied(self) -> bool:
+        """Every ``must`` inequality holds (the aims may not)."""
+        return all(q.satisfied for q in self.inequalities if q.priority == "must")
 
     def binding(self) -> list[str]:
         return [q.label for q in self.inequalities if q.binding]
@@ -196,6 +248,7 @@ class MOIResult:
     def summary(self) -> dict[str, Any]:
         return {
             "satisfied": self.satisfied,
+            "musts_satisfied": self.musts_satisfied,
             "objective": _jnum(self.objective),
             "point": self.point,
             "binding": self.binding(),
@@ -221,9 +274,10 @@ def inequality_results(
         v = values.get(q.metric, math.inf)
         out.append(
             InequalityResult(
-                q.label, q.metric, q.bound, v, r, r <= 1.0, r >= bind_ratio or r == worst
+                q.label, q.metric, q.bound, v, r, r <= 1.0, r >= bind_ratio or r == worst,
+                q.priority,
             )
-        )
+        )  # fmt: skip
     return tuple(out)
 
 
@@ -279,6 +333,7 @@ def _run(spec: MOISpec, ex: Any, progress: Any, max_evaluations: int | None) -> 
     start = spec.start_point()
     u0 = np.array([v.to_unit(start[v.name]) for v in vs])
     history: list[float] = []
+    evaluated: list[dict[str, Any]] = []
     state: dict[str, Any] = {"n": 0, "best_f": math.inf, "best_u": u0}
 
     def point(u: np.ndarray) -> dict[str, float]:
@@ -294,6 +349,9 @@ def _run(spec: MOISpec, ex: Any, progress: Any, max_evaluations: int | None) -> 
             raise _Budget
         rows = us[:left]
         res = evaluate_points(spec, [point(u) for u in rows], ev)
+        for r in res:
+            evaluated.append({"point": r.point, "objective": r.objective, "stage": r.stage,
+                              "error": r.error, "values": r.values})  # fmt: skip
         fs = np.array([r.objective for r in res], dtype=float)
         for u, f in zip(rows, fs):
             if f < state["best_f"]:
@@ -344,7 +402,7 @@ def _run(spec: MOISpec, ex: Any, progress: Any, max_evaluations: int | None) -> 
     ineq = inequality_results(spec, final.values)
     res = MOIResult(spec, best, final.objective, ineq, final.values, None, state["n"],
                     time.perf_counter() - t0, tuple(history), ev.loops_run,
-                    ev.settings.n_plants)  # fmt: skip
+                    ev.settings.n_plants, tuple(evaluated))  # fmt: skip
     return replace(res, artifact=_annotate(final.artifact, res))
 
 
@@ -356,6 +414,7 @@ def _annotate(art: Any, res: MOIResult) -> Any:
     achieved = {
         "objective": _jnum(res.objective),
         "satisfied": res.satisfied,
+        "musts_satisfied": res.musts_satisfied,
         "binding": res.binding(),
         "inequalities": [q.as_dict() for q in res.inequalities],
         "values": {k: _jnum(v) for k, v in sorted(res.values.items())},
@@ -373,11 +432,12 @@ def print_report(res: MOIResult, file: Any = None) -> None:
     table = Table(
         title=f"MOI: {res.spec.source}  worst ratio {res.objective:.3f}  ({'satisfied' if res.satisfied else 'NOT satisfied'})"
     )
-    for col in ("inequality", "bound", "achieved", "ratio", "ok", "binds"):
+    for col in ("inequality", "priority", "bound", "achieved", "ratio", "ok", "binds"):
         table.add_column(col)
     for q in res.inequalities:
         table.add_row(
             q.label,
+            q.priority,
             f"{q.bound:g}",
             f"{q.value:.4g}",
             f"{q.ratio:.3f}",

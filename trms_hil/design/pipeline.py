@@ -28,8 +28,12 @@ __all__ = [
     "HinfDesign",
     "design_hinf",
     "design_model",
+    "feedforward_generator",
     "library_versions",
     "make_artifact",
+    "sampled_design_model",
+    "to_wplane",
+    "two_dof_controller",
 ]
 
 LOOP_PERIOD_S = 0.01
@@ -47,9 +51,27 @@ class DesignOptions:
     Ts : float
         Loop period (s).
     discretization : str
-        ``"tustin"`` or ``"zoh"`` for the controller.
+        ``"tustin"`` or ``"zoh"``: the controller is designed in continuous time on the
+        continuous design model and discretized. ``"wplane"``: exact discrete design: the
+        ZOH-sampled design model (with ``design_delay_s``) is mapped to the w-plane
+        ``w = (2/Ts)(z − 1)/(z + 1)``, the weights are read as w-plane transfer functions,
+        and the controller is mapped back by the inverse (Tustin) map, so the discrete
+        closed loop has exactly the designed γ (the bilinear map preserves the H∞ norm) and
+        no controller pole lands near z = −1 from a fast continuous pole.
     prewarp_rad_s : float
-        Tustin prewarping frequency; 0 for none.
+        Tustin prewarping frequency; 0 for none (not with ``wplane``).
+    design_delay_s : float
+        Loop delay in the design model [s] (``wplane`` only): the plant sampled with the
+        command reaching the motors this late (computation and transport), so the
+        design's margins include it.
+    two_dof : str
+        ``"model_matching"``: the paper's 2-DOF problem (Eqs. 29-34; feedback and reference
+        path from one synthesis). ``"feedforward"``: an explicit 2-DOF controller: the
+        feedback from the regulation problem (the same generalized plant without its
+        reference channel: ``w = [d; n]``, ``z = [Wp y; Wu u]``), the reference path the
+        reference model M and the exact inverse of the design model on M's trajectory
+        (``u = u_ff + K (y − M r)``); γ is the feedback's. M's order must be at least each
+        output's relative degree (3: a Bessel M of order 4-6).
     gamma_min, gamma_max, gamma_rtol : float
         γ bisection bounds and relative tolerance.
     backoff : float
@@ -62,6 +84,8 @@ class DesignOptions:
     Ts: float = LOOP_PERIOD_S
     discretization: str = "tustin"
     prewarp_rad_s: float = 0.0
+    design_delay_s: float = 0.0
+    two_dof: str = "model_matching"
     gamma_min: float = 0.1
     gamma_max: float = 10.0
     gamma_rtol: float = 1e-3
@@ -73,10 +97,22 @@ class DesignOptions:
             raise ConfigError(
                 f"design.structure: must be 'ndi' or 'linear' (got {self.structure!r})"
             )
-        if self.discretization not in ("tustin", "zoh"):
+        if self.discretization not in ("tustin", "zoh", "wplane"):
             raise ConfigError(
-                f"design.discretization: must be 'tustin' or 'zoh' (got {self.discretization!r})"
+                "design.discretization: must be 'tustin', 'zoh' or 'wplane' "
+                f"(got {self.discretization!r})"
             )
+        if self.two_dof not in ("model_matching", "feedforward"):
+            raise ConfigError(
+                f"design.two_dof: must be 'model_matching' or 'feedforward' (got {self.two_dof!r})"
+            )
+        d = self.design_delay_s
+        if not (isinstance(d, (int, float)) and math.isfinite(d) and 0 <= d < 1):
+            raise ConfigError(f"design.design_delay_s: must be in [0, 1) s (got {d!r})")
+        if d > 0 and self.discretization != "wplane":
+            raise ConfigError("design.design_delay_s: needs discretization = 'wplane'")
+        if self.prewarp_rad_s > 0 and self.discretization == "wplane":
+            raise ConfigError("design.prewarp_rad_s: not with discretization = 'wplane'")
         for name in ("Ts", "gamma_min", "gamma_max", "gamma_rtol"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
@@ -127,21 +163,165 @@ class HinfDesign:
         return self.synthesis.gamma
 
 
+def to_wplane(sys: StateSpace) -> StateSpace:
+    """The w-plane image of a discrete system, ``w = (2/Ts)(z − 1)/(z + 1)``: the inverse
+    of the Tustin map, so ``c2d(to_wplane(G), Ts, "tustin") == G`` and the frequency
+    response at ``w = j(2/Ts)·tan(ωTs/2)`` is the discrete one at ω (H∞ norm preserved).
+    Needs no eigenvalue of A at z = −1."""
+    Ts = sys.dt
+    if not Ts > 0:
+        raise ValueError("to_wplane: needs a discrete system")
+    c = 2.0 / Ts
+    n = sys.nstates
+    eye = np.eye(n)
+    Ii = np.linalg.inv(eye + sys.A)
+    return StateSpace(
+        c * (sys.A - eye) @ Ii,
+        math.sqrt(2 * c) * Ii @ sys.B,
+        math.sqrt(2 * c) * sys.C @ Ii,
+        sys.D - sys.C @ Ii @ sys.B,
+    )
+
+
+def sampled_design_model(G: StateSpace, Ts: float, delay_s: float = 0.0) -> StateSpace:
+    """ZOH sampling of ``G`` (no feedthrough) with its input reaching the plant
+    ``delay_s`` after the sample (whole periods and a fraction, exactly)."""
+    from trms_hil.design.margins import sample_with_delay
+
+    Ad, Bd, _ = sample_with_delay(G.A, G.B, Ts, delay_s)
+    N = Ad.shape[0]
+    C = np.hstack([G.C, np.zeros((G.noutputs, N - G.nstates))])
+    return StateSpace(Ad, Bd, C, np.zeros((G.noutputs, G.ninputs)), Ts)
+
+
+def feedforward_generator(G: StateSpace, models: Any) -> StateSpace:
+    """Continuous ``r -> [y_ref; u_ff]`` for the exact model inverse on M's trajectory.
+
+    ``G`` (2x2, no feedthrough) must have output relative degrees ``ρ1 + ρ2 = n``
+    (the NDI and linear design models: 3 + 3 = 6, no zero dynamics). Then the state that
+    produces ``y = y_ref`` is ``x = O⁻¹ [y_ref, ..., y_ref^(ρ-1)]`` (O stacks ``C_i A^k``)
+    and ``u_ff = Ψ⁻¹ (y_ref^(ρ) − [C_i A^ρi] x)`` with ``Ψ = [C_i A^(ρi−1) B]``. The
+    derivatives come from each reference model's chain states (``ReferenceModel`` of
+    shape ``bessel``, order >= ρi; at order = ρi the highest one has a feedthrough of r).
+    """
+    A, B, C = G.A, G.B, G.C
+    n = G.nstates
+    rho = []
+    for i in range(2):
+        for k in range(1, n + 1):
+            if np.max(np.abs(C[i] @ np.linalg.matrix_power(A, k - 1) @ B)) > 1e-12:
+                rho.append(k)
+                break
+        else:
+            raise ConfigError("feedforward: an output does not depend on the inputs")
+    if sum(rho) != n:
+        raise ConfigError(
+            f"feedforward: relative degrees {rho} do not add up to the {n} states "
+            "(zero dynamics: no exact model inverse)"
+        )
+    O = np.vstack([C[i] @ np.linalg.matrix_power(A, k) for i in range(2) for k in range(rho[i])])
+    Psi = np.vstack([C[i] @ np.linalg.matrix_power(A, rho[i] - 1) @ B for i in range(2)])
+    Crho = np.vstack([C[i] @ np.linalg.matrix_power(A, rho[i]) for i in range(2)])
+    Oi = np.linalg.inv(O)
+    Psii = np.linalg.inv(Psi)
+    mats = []
+    for i, m in enumerate(models):
+        if getattr(m, "shape", "standard") != "bessel" or m.order < rho[i]:
+            raise ConfigError(
+                f"feedforward: weights.M[{i}] needs shape = 'bessel' and order >= {rho[i]} "
+                f"(the relative degree; got {getattr(m, 'shape', '?')!r}, order {m.order})"
+            )
+        mats.append(m.to_ss())
+    nm = [M.nstates for M in mats]
+    NF = sum(nm)
+    AF = np.zeros((NF, NF))
+    BF = np.zeros((NF, 2))
+    # derivative rows: deriv[i][k] = (row over chain states, coefficient of r_i)
+    Dx = np.zeros((n, NF))  # [y_i^(k)] k < rho_i, stacked like O
+    Dr = np.zeros((2, NF))  # y_i^(rho_i) from the states
+    Drr = np.zeros((2, 2))  # ... and from r
+    Cy = np.zeros((2, NF))
+    off = 0
+    row = 0
+    for i, M in enumerate(mats):
+        k_i = nm[i]
+        sl = slice(off, off + k_i)
+        AF[sl, sl] = M.A
+        BF[sl, i] = M.B[:, 0]
+        Cy[i, off] = 1.0
+        for k in range(rho[i]):
+            Dx[row + k, off + k] = 1.0
+        if rho[i] < k_i:
+            Dr[i, off + rho[i]] = 1.0
+        else:  # y^(n) = last row of the chain
+            Dr[i, sl] = M.A[-1]
+            Drr[i, i] = M.B[-1, 0]
+        row += rho[i]
+        off += k_i
+    Xff = Oi @ Dx  # x_ff = Xff z
+    Cu = Psii @ (Dr - Crho @ Xff)
+    Du = Psii @ Drr
+    return StateSpace(AF, BF, np.vstack([Cy, Cu]), np.vstack([np.zeros((2, 2)), Du]))
+
+
+def two_dof_controller(Kfb: StateSpace, generator: StateSpace, Ts: float) -> StateSpace:
+    """Discrete ``[r; y] -> u`` of ``u = u_ff + Kfb (y − y_ref)``.
+
+    The generator (:func:`feedforward_generator`) is sampled exactly for a reference held
+    between samples (ZOH); its ``u_ff`` is read half a period ahead, the mean of the
+    continuous feedforward over the period the voltage is held. ``Kfb`` (discrete, from
+    the regulation problem) maps the measurement to u with its sign included.
+    """
+    import scipy.linalg as sla
+
+    F = c2d(generator, Ts, "zoh")
+    n = generator.nstates
+    E = np.zeros((n + 2, n + 2))
+    E[:n, :n] = generator.A * (Ts / 2)
+    E[:n, n:] = generator.B * (Ts / 2)
+    X = sla.expm(E)
+    Cy, Dy = F.C[:2], F.D[:2]
+    Cu = generator.C[2:] @ X[:n, :n]
+    Du = generator.C[2:] @ X[:n, n:] + generator.D[2:]
+    nK = Kfb.nstates
+    Ac = np.block([[F.A, np.zeros((n, nK))], [-Kfb.B @ Cy, Kfb.A]])
+    Bc = np.block([[F.B, np.zeros((n, 2))], [-Kfb.B @ Dy, Kfb.B]])
+    Cc = np.hstack([Cu - Kfb.D @ Cy, Kfb.C])
+    Dc = np.hstack([Du - Kfb.D @ Dy, Kfb.D])
+    return StateSpace(Ac, Bc, Cc, Dc, Ts)
+
+
 def design_hinf(weights: WeightSet, options: DesignOptions | None = None) -> HinfDesign:
-    """Synthesize, verify and discretize the 2-DOF H∞ model-matching controller.
+    """Synthesize, verify and discretize the 2-DOF H∞ controller (see :class:`DesignOptions`
+    for ``discretization`` and ``two_dof``).
 
     Raises
     ------
     SynthesisError
         Synthesis or verification failed, or the discrete loop is unstable.
     """
+    from trms_hil.design.plant import build_feedback_plant
+
     opts = options or DesignOptions()
     model = design_model(opts.structure, opts.nominal_params())
-    gp = build_generalized_plant(model.G, weights)
+    if opts.discretization == "wplane":
+        Gsyn = to_wplane(sampled_design_model(model.G, opts.Ts, opts.design_delay_s))
+    else:
+        Gsyn = model.G
+    if opts.two_dof == "feedforward":
+        gen = feedforward_generator(model.G, weights.M)
+        gp = build_feedback_plant(Gsyn, weights)
+    else:
+        gp = build_generalized_plant(Gsyn, weights)
     res = hinf_synthesize(
         gp.P, gp.ny, gp.nu, opts.gamma_min, opts.gamma_max, opts.gamma_rtol, opts.backoff
     )
-    Kd = c2d(res.K, opts.Ts, opts.discretization, opts.prewarp_rad_s)
+    if opts.discretization == "wplane":
+        Kd = c2d(res.K, opts.Ts, "tustin")
+    else:
+        Kd = c2d(res.K, opts.Ts, opts.discretization, opts.prewarp_rad_s)
+    if opts.two_dof == "feedforward":
+        Kd = two_dof_controller(Kd, gen, opts.Ts)
     Gd = c2d(model.G, opts.Ts, "zoh")
     chk = check_discrete_loop(Kd, Gd)
     if not chk.stable:

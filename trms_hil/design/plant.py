@@ -25,6 +25,7 @@ from trms_hil.design.weights import WeightSet
 
 __all__ = [
     "GeneralizedPlant",
+    "build_feedback_plant",
     "build_generalized_plant",
 ]
 
@@ -122,3 +123,27 @@ def build_generalized_plant(G: StateSpace, weights: WeightSet) -> GeneralizedPla
     D[ym_y, w_n] = Wn.D
     D[ym_y, uu] = Dg
     return GeneralizedPlant(P=StateSpace(A, B, C, D), nw=6, nu=2, nz=4, ny=4, n_design=ng)
+
+
+def build_feedback_plant(G: StateSpace, weights: WeightSet) -> GeneralizedPlant:
+    """The regulation (feedback) problem of the explicit 2-DOF design: the generalized plant
+    of :func:`build_generalized_plant` without its reference channel and reference model.
+
+    ``w = [d; n]``, ``z = [Wp y; Wu u]``, ``y_m = y + Wn n``, ``u = K y_m``: four blocks
+    ``Wp S G gd``, ``Wp T Wn`` (noise), ``Wu K S G gd``, ``Wu K S Wn`` (input disturbance
+    and noise), the tracking left to the feedforward. nw = 4, nu = 2, nz = 4, ny = 2.
+    """
+    gp = build_generalized_plant(G, weights)
+    P = gp.P
+    ng = G.nstates
+    nm = weights.ss()["M"].nstates
+    keep_x = [i for i in range(P.nstates) if not (ng <= i < ng + nm)]
+    keep_in = [2, 3, 4, 5, 6, 7]  # d, n | u
+    keep_out = [0, 1, 2, 3, 6, 7]  # z_p, z_u | y + Wn n
+    sub = StateSpace(
+        P.A[np.ix_(keep_x, keep_x)],
+        P.B[np.ix_(keep_x, keep_in)],
+        P.C[np.ix_(keep_out, keep_x)],
+        P.D[np.ix_(keep_out, keep_in)],
+    )
+    return GeneralizedPlant(P=sub, nw=4, nu=2, nz=4, ny=2, n_design=ng)

@@ -72,11 +72,15 @@ class Variable:
 
 @dataclass(frozen=True)
 class Inequality:
-    """``metric <= bound``."""
+    """``metric <= bound``; ``priority`` ``"must"`` (default) or ``"aim"``: aims count only
+    once every must holds (the MOI's objective is lexicographic, see
+    :func:`trms_hil.design.moi.objective_of`), so a must (a margin) wins any conflict with
+    an aim (speed)."""
 
     metric: str
     bound: float
     name: str = ""
+    priority: str = "must"
 
     @property
     def label(self) -> str:
@@ -253,11 +257,15 @@ def parse_spec(data: dict[str, Any], source: str = "spec") -> MOISpec:
             raise ConfigError(
                 f"{where}: unknown metric {metric!r} (e.g. gamma, nonlinear.pitch.settling_time_s)"
             )
+        priority = q.get("priority", "must")
+        if priority not in ("must", "aim"):
+            raise ConfigError(f"{where}.priority: must be 'must' or 'aim' (got {priority!r})")
         ineqs.append(
             Inequality(
-                metric, _num(f"{where}.bound", q.get("bound"), positive=True), q.get("name", "")
+                metric, _num(f"{where}.bound", q.get("bound"), positive=True), q.get("name", ""),
+                priority,
             )
-        )
+        )  # fmt: skip
     ev = dict(data.get("evaluation", {}))
     try:
         evaluation = EvalSettings.from_table(ev)

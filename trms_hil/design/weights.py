@@ -88,26 +88,36 @@ class PerformanceWeight:
 
 @dataclass(frozen=True)
 class _BiproperWeight:
-    """``W(s) = (hf·s + lf·wc) / (s + wc)``: ``lf`` at DC, ``hf`` above ``wc``; the
-    constant ``hf`` when ``wc_rad_s = 0`` or ``lf == hf``. Shared by Wu and Wn."""
+    """``W(s) = ((hf^(1/k)·s + lf^(1/k)·wc) / (s + wc))^k``: ``lf`` at DC, ``hf`` above
+    ``wc`` (k = ``order`` sections at the same corner: a steeper transition, e.g. a control
+    weight rising with slope +2 above crossover); the constant ``hf`` when ``wc_rad_s = 0``
+    or ``lf == hf``. Shared by Wu and Wn."""
 
     hf: float
     lf: float
     wc_rad_s: float
+    order: int = 1
 
     def __post_init__(self) -> None:
         _pos("hf", self.hf)
         _pos("lf", self.lf, allow_zero=True)
         _pos("wc_rad_s", self.wc_rad_s, allow_zero=True)
+        if not isinstance(self.order, int) or not 1 <= self.order <= 3:
+            raise ConfigError(f"weight field 'order': must be an integer 1..3 (got {self.order!r})")
 
     def to_ss(self) -> StateSpace:
         if self.wc_rad_s == 0.0 or self.lf == self.hf:
             return StateSpace.gain([[self.hf]])
         wc = self.wc_rad_s
-        return StateSpace(
-            np.array([[-wc]]), np.array([[1.0]]), np.array([[(self.lf - self.hf) * wc]]),
-            np.array([[self.hf]]),
+        k = self.order
+        h, lo = self.hf ** (1.0 / k), self.lf ** (1.0 / k)
+        sec = StateSpace(
+            np.array([[-wc]]), np.array([[1.0]]), np.array([[(lo - h) * wc]]), np.array([[h]]),
         )  # fmt: skip
+        out = sec
+        for _ in range(k - 1):
+            out = out.series(sec)
+        return out
 
 
 @dataclass(frozen=True)
@@ -126,11 +136,15 @@ class ControlWeight(_BiproperWeight):
         Low-frequency gain (>= 0).
     wc_rad_s : float
         Corner frequency (rad/s); 0 for a constant weight.
+    order : int
+        Sections at the corner (1..3): ``Wu = lf·((s/w1 + 1)/(s/wc + 1))^k`` with
+        ``w1 = wc·(lf/hf)^(1/k)``.
     """
 
     hf: float = 0.1
     lf: float = 0.1
     wc_rad_s: float = 0.0
+    order: int = 1
 
 
 @dataclass(frozen=True)
@@ -148,43 +162,86 @@ class NoiseWeight(_BiproperWeight):
         DC noise level (rad).
     wc_rad_s : float
         Corner frequency (rad/s).
+    order : int
+        Sections at the corner (1..3).
     """
 
     hf: float = 0.01
     lf: float = 1e-5
     wc_rad_s: float = 10.0
+    order: int = 1
 
 
 @dataclass(frozen=True)
 class ReferenceModel:
     """Desired closed-loop response M of one axis, unit DC gain.
 
-    ``order = 1``: ``1/(T s + 1)``; ``order = 2``: ``wn²/(s² + 2ζ wn s + wn²)`` with
-    ``wn = 1/T``. A critically damped second order (ζ = 1) settles (2 %) in about 5.8 T.
+    ``shape = "standard"``: ``order = 1``: ``1/(T s + 1)``; ``order = 2``:
+    ``wn²/(s² + 2ζ wn s + wn²)`` with ``wn = 1/T``. A critically damped second order
+    (ζ = 1) settles (2 %) in about 5.8 T.
+
+    ``shape = "bessel"``: the Bessel (maximally flat group delay) low-pass of ``order``
+    1..6 with group delay ``T_s`` at DC, ``M(s) = θ_n(0)/θ_n(T s)`` (reverse Bessel
+    polynomial θ_n), realized as a chain whose states are y, y', …, y^(n-1): the smoothest
+    fast step (overshoot below 1 %, no ringing), and with n above the plant's relative
+    degree (3) its derivatives feed an exact model-inverse feedforward (``two_dof =
+    "feedforward"``). Order 5, T = 0.78 s settles (2 %) in 1.33 s with a 2.5 V peak on the
+    nominal pitch (0.2 rad step), T = 0.88 s in 1.51 s on yaw (0.4 rad).
 
     Parameters
     ----------
     T_s : float
-        Time constant (s).
+        Time constant / group delay (s).
     order : int
-        1 or 2.
+        1 or 2 (standard), 1..6 (bessel).
     zeta : float
-        Damping ratio of the second-order model.
+        Damping ratio of the standard second-order model.
+    shape : str
+        ``"standard"`` or ``"bessel"``.
     """
 
     T_s: float = 0.4
     order: int = 2
     zeta: float = 1.0
+    shape: str = "standard"
 
     def __post_init__(self) -> None:
         _pos("T_s", self.T_s)
         _pos("zeta", self.zeta)
-        if self.order not in (1, 2):
+        if self.shape not in ("standard", "bessel"):
+            raise ConfigError(f"weight field 'shape': 'standard' or 'bessel' (got {self.shape!r})")
+        top = 2 if self.shape == "standard" else 6
+        if not isinstance(self.order, int) or not 1 <= self.order <= top:
             raise ConfigError(
-                f"weight field 'order': reference model order must be 1 or 2 (got {self.order!r})"
+                f"weight field 'order': reference model order must be 1..{top} for shape "
+                f"{self.shape!r} (got {self.order!r})"
             )
 
+    def denominator(self) -> np.ndarray:
+        """Monic denominator (highest power first); the numerator is its last coefficient."""
+        if self.shape == "bessel":
+            from scipy.signal import bessel
+
+            b = np.asarray(bessel(self.order, 1.0, analog=True, norm="delay")[1], dtype=float)
+            d = b * self.T_s ** np.arange(self.order, -1, -1)
+            return np.asarray(d / d[0])
+        if self.order == 1:
+            return np.array([1.0, 1.0 / self.T_s])
+        wn = 1.0 / self.T_s
+        return np.array([1.0, 2.0 * self.zeta * wn, wn * wn])
+
     def to_ss(self) -> StateSpace:
+        if self.shape == "bessel":
+            d = self.denominator()
+            n = self.order
+            A = np.zeros((n, n))
+            A[:-1, 1:] = np.eye(n - 1)
+            A[-1] = -d[::-1][:-1]
+            B = np.zeros((n, 1))
+            B[-1, 0] = d[-1]
+            C = np.zeros((1, n))
+            C[0, 0] = 1.0
+            return StateSpace(A, B, C, np.zeros((1, 1)))
         if self.order == 1:
             a = 1.0 / self.T_s
             return StateSpace(np.array([[-a]]), np.array([[a]]), np.array([[1.0]]),

@@ -1,10 +1,20 @@
-"""``trms-hil compare``: every shipped controller on one scenario, through the service.
+"""``trms-hil compare``: every shipped controller side by side, through the service.
 
 Runs PID, H∞ loop shaping, H∞ mixed sensitivity and H∞ MOI (``trms_hil/controllers/``)
 on the same scenario through the HIL service loop and the virtual rig (in-process
 lockstep by default, ``--link mavlink`` for the rig process over UDP), one run directory
 each, then writes the paper's Tables 4 and 5 beside ours (report.md, report.json) and
-the figures like the paper's Figs 16, 17, 19, 20 and 21.
+the figures like the paper's Figs 16, 17, 19, 20 and 21. Then, for the same four:
+
+- the ``experimental`` scenario (``--experimental``; the rig-like conditions: 7-state
+  perturbed plant, 0.1° noise, disturbances, 10 ms delay each way, actuator filter),
+  through the service as well (``experimental/NAME``, its Table 5 and figures);
+- margins and noise-to-u of the loop the runtime closes (``trms_hil.design.margins``, no
+  delay and a 20 ms loop delay) and linear stability over the ±10 % box;
+- the box campaign on the engine (``--box-plants`` interior plants and ``--box-corners``
+  corners, the 7- and 6-state plants, ``box-7state/``, ``box-6state/``);
+
+as tables in report.md/report.json and the figures fig_margins.png, fig_box_*.png.
 """
 
 from __future__ import annotations
@@ -13,6 +23,7 @@ import argparse
 import json
 import time
 from pathlib import Path
+from typing import Any
 
 #: (report name, artifact file) in column order; the names match the paper's columns
 CONTROLLERS = (
@@ -28,30 +39,28 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--link", choices=("inproc", "mavlink"), default="inproc")
     parser.add_argument("--out", metavar="DIR", help="output directory (default runs/compare-TIME)")
     parser.add_argument("--no-plots", action="store_true", help="tables only")
+    parser.add_argument("--experimental", default="experimental", metavar="NAME|FILE",
+                        help="the experimental-condition scenario ('' to skip)")  # fmt: skip
+    parser.add_argument("--box-plants", type=int, default=1000,
+                        help="interior plants of the box campaign (0: no campaign)")  # fmt: skip
+    parser.add_argument("--box-corners", type=int, default=256, help="corners of the box campaign")
+    parser.add_argument("--workers", type=int, default=None,
+                        help="LocalCluster workers for the box campaign (default in process)")  # fmt: skip
+    parser.add_argument("--no-margins", action="store_true", help="skip the linear margins")
+    parser.add_argument("--limit", action="store_true",
+                        help="also settling as a multiple of the minimum-time bound (about 1 min)")  # fmt: skip
     parser.add_argument("--json", action="store_true", help="print one JSON object")
 
 
-def run(args: argparse.Namespace) -> int:
+def _run_all(args: argparse.Namespace, available: list[tuple[str, Path]], scenario: Any,
+             scenario_arg: str, out: Path) -> tuple[dict[str, Any], dict[str, str]]:  # fmt: skip
     import subprocess
     import sys
 
-    from sim.scenario import load_scenario
-    from trms_hil.cli.paths import check_output_dir
     from trms_hil.core.errors import LinkError, TrmsError
     from trms_hil.runtime.service import ServiceConfig
-    from trms_hil.runtime.session import DEFAULT_CONTROLLER
     from trms_hil.telemetry.archive import read_run
-    from trms_hil.telemetry.report import write_report
 
-    t0 = time.perf_counter()
-    out = Path(args.out) if args.out else Path("runs") / time.strftime("compare-%Y%m%d-%H%M%S")
-    check_output_dir(out, "--out")
-    scenario = load_scenario(args.scenario)
-    folder = DEFAULT_CONTROLLER.parent
-    available = [(name, folder / f) for name, f in CONTROLLERS if (folder / f).exists()]
-    missing = [f for _, f in CONTROLLERS if not (folder / f).exists()]
-    if not available:
-        raise TrmsError(f"no controller artifacts in {folder}")
     runs = {}
     failsafes = {}
     for name, path in available:
@@ -69,7 +78,7 @@ def run(args: argparse.Namespace) -> int:
         else:
             proc = subprocess.run(
                 [sys.executable, "-m", "trms_hil", "demo", "--controller", str(path),
-                 "--scenario", args.scenario, "--no-rerun", "--out", str(run_dir), "--json"],
+                 "--scenario", scenario_arg, "--no-rerun", "--out", str(run_dir), "--json"],
                 capture_output=True, text=True,
             )  # fmt: skip
             if proc.returncode in (2, 3):  # bad input / rig unreachable: the demo said why
@@ -78,22 +87,162 @@ def run(args: argparse.Namespace) -> int:
                 raise exc(f"{name}: {err[-1] if err else f'demo exit {proc.returncode}'}")
             failsafes[name] = "NONE" if proc.returncode == 0 else f"exit {proc.returncode}"
         runs[name] = read_run(run_dir)
+    return runs, failsafes
+
+
+def margins_of(art: Any) -> dict[str, Any]:
+    """The margin figures of one artifact for the report (see
+    :func:`trms_hil.telemetry.report.robustness_markdown`)."""
+    from trms_hil.design.margins import box_stability, robustness
+
+    def summ(r: Any) -> dict[str, Any]:
+        if not r.stable:
+            return {"stable": False}
+        loop = {}
+        for pt in ("input", "sensor", "output"):
+            a = [c.disk_alpha for c in r.channels if c.point == pt]
+            loop[pt] = min(a) if a else None
+        ins = [r.channel("input", "u1"), r.channel("input", "u2")]
+        return {
+            "stable": True,
+            "sim_alpha": {s.point: s.alpha for s in r.simultaneous},
+            "loop_alpha": loop,
+            "gm_db": [c.gain_margin_db for c in ins],
+            "pm_deg": [c.phase_margin_deg for c in ins],
+            "delay_margin_ms": [c.delay_margin_s * 1e3 for c in ins] + [r.common_delay_margin_s * 1e3],
+            "ms": max(r.ms_input, r.ms_output),
+            "mt": max(r.mt_input, r.mt_output),
+            "noise_u_rms_v": [float(x) for x in r.noise.u_rms_v] if r.noise else [None, None],
+        }  # fmt: skip
+
+    out = summ(robustness(art))
+    out["gamma"] = art.gamma
+    out["delay20"] = summ(robustness(art, delay_s=0.02))
+    out["box_linear"] = {str(v): box_stability(art, n_interior=1000, max_corners=1024, variant=v)
+                         .as_dict() for v in (6, 7)}  # fmt: skip
+    if not out["stable"]:
+        out.update({"sim_alpha": {}, "loop_alpha": {}, "gm_db": [None] * 2, "pm_deg": [None] * 2,
+                    "delay_margin_ms": [None] * 3, "ms": None, "mt": None,
+                    "noise_u_rms_v": [None] * 2})  # fmt: skip
+    return out
+
+
+def run(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    from sim.scenario import load_scenario
+    from trms_hil.cli.paths import check_output_dir
+    from trms_hil.core.errors import ConfigError, TrmsError
+    from trms_hil.runtime.session import DEFAULT_CONTROLLER
+    from trms_hil.telemetry.report import (
+        ControllerResult,
+        build_figures,
+        robustness_figures,
+        robustness_markdown,
+        write_report,
+    )
+
+    t0 = time.perf_counter()
+    out = Path(args.out) if args.out else Path("runs") / time.strftime("compare-%Y%m%d-%H%M%S")
+    check_output_dir(out, "--out")
+    if args.box_plants < 0 or args.box_corners < 0:
+        raise ConfigError("--box-plants and --box-corners: must be >= 0")
+    scenario = load_scenario(args.scenario)
+    exp_sc = load_scenario(args.experimental) if args.experimental else None
+    folder = DEFAULT_CONTROLLER.parent
+    available = [(name, folder / f) for name, f in CONTROLLERS if (folder / f).exists()]
+    missing = [f for _, f in CONTROLLERS if not (folder / f).exists()]
+    if not available:
+        raise TrmsError(f"no controller artifacts in {folder}")
+    names = [n for n, _ in available]
+    runs, failsafes = _run_all(args, available, scenario, args.scenario, out)
     files = write_report(runs, out, scenario=scenario.name, plots=not args.no_plots,
                          saturation_v=scenario.actuators.saturation_v)  # fmt: skip
     report = json.loads(files.json.read_text())
+    extra_figs: list[Path] = []
+    experimental = None
+    exp_failsafes: dict[str, str] = {}
+    if exp_sc is not None:
+        exp_runs, exp_failsafes = _run_all(args, available, exp_sc, args.experimental,
+                                           out / "experimental")  # fmt: skip
+        experimental = {n: ControllerResult.from_run(n, r) for n, r in exp_runs.items()}
+        if not args.no_plots:
+            figs = build_figures(list(experimental.values()), exp_sc.actuators.saturation_v)
+            for fname, fig in figs.items():
+                p = out / f"experimental_{fname}"
+                fig.savefig(p, dpi=90)
+                extra_figs.append(p)
+    from trms_hil.control.artifact import load_artifact
+
+    arts = {n: load_artifact(p) for n, p in available}
+    margins = None if args.no_margins else {n: margins_of(a) for n, a in arts.items()}
+    box: dict[str, Any] = {}
+    box_rows: dict[str, Any] = {}
+    if args.box_plants or args.box_corners:
+        from trms_hil.engine.campaign import CampaignSpec, run_campaign, summary_json, write_outputs
+        from trms_hil.engine.dist import open_executor
+
+        with open_executor(args.workers if args.workers and args.workers > 1 else None) as ex:
+            for variant in (7, 6):
+                sc = dataclasses.replace(scenario, plant_variant=variant)
+                spec = CampaignSpec(sc, plants=args.box_plants, corners=args.box_corners)
+                res = run_campaign([arts[n] for n in names], names, spec, executor=ex)
+                label = f"{variant}-state"
+                write_outputs(res, out / f"box-{variant}state")
+                box[label] = summary_json(res)
+                box_rows[label] = res.rows
+    limit = None
+    if args.limit:
+        from trms_hil.design.analysis import limit_report
+
+        limit = limit_report(arts, scenario)
+    md = robustness_markdown(names, margins=margins, box=box or None, experimental=experimental,
+                             experimental_name=exp_sc.name if exp_sc else "", limit=limit)  # fmt: skip
+    if md.strip():
+        with open(files.markdown, "a", encoding="utf-8") as fh:
+            fh.write("\n" + md)
+    if not args.no_plots:
+        extra_figs += robustness_figures(names, out, margins=margins, box_rows=box_rows)
+    report["robustness"] = {
+        "margins": margins,
+        "box": box,
+        "experimental": {n: r.metrics.to_json() for n, r in (experimental or {}).items()},
+        "experimental_failsafes": exp_failsafes,
+        "limit": limit,
+    }
+    report = _clean(report)
+    files.json.write_text(json.dumps(report, indent=2, allow_nan=False) + "\n")
     result = {
         "out_dir": str(out),
-        "controllers": [n for n, _ in available],
+        "controllers": names,
         "missing_artifacts": missing,
         "failsafes": failsafes,
         "report": report,
+        "figures": [str(p) for p in [*files.plots, *extra_figs]],
         "wall_s": round(time.perf_counter() - t0, 3),
     }
     if args.json:
-        print(json.dumps(result))
+        print(json.dumps(_clean(result), allow_nan=False))
     else:
         print(files.markdown.read_text())
         if missing:
             print(f"(not run: {', '.join(missing)} not found in {folder})")
-        print(f"written: {files.markdown}, {files.json}, {len(files.plots)} figures")
+        print(f"written: {files.markdown}, {files.json}, {len(result['figures'])} figures")
     return 0
+
+
+def _clean(v: Any) -> Any:
+    """JSON-ready copy: numpy scalars as Python numbers, non-finite floats as None."""
+    import math
+
+    import numpy as np
+
+    if isinstance(v, dict):
+        return {str(k): _clean(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_clean(x) for x in v]
+    if isinstance(v, np.generic):
+        v = v.item()
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    return v

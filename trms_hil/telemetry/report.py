@@ -554,3 +554,202 @@ def write_report(
     )
     written = _plots(res, out, saturation_v) if plots else []
     return ReportFiles(md, js, tuple(written))
+
+
+# ------------------------------------------------------------------ robustness part
+def _f(x: Any, fmt: str = "") -> str:
+    if x is None or (isinstance(x, float) and not math.isfinite(x)):
+        return "—"
+    return format(x, fmt) if fmt else fmt_sig(float(x))
+
+
+def robustness_markdown(
+    names: Sequence[str],
+    *,
+    margins: Mapping[str, dict[str, Any]] | None = None,
+    box: Mapping[str, dict[str, Any]] | None = None,
+    experimental: Mapping[str, ControllerResult] | None = None,
+    experimental_name: str = "experimental",
+    limit: dict[str, Any] | None = None,
+) -> str:
+    """The four-way robustness tables (Markdown): margins and noise-to-u of the loop the
+    runtime closes, the box campaign(s) on the engine, the experimental scenario, and
+    (optionally) settling as a multiple of the minimum-time bound.
+
+    ``margins[name]``: ``sim_alpha``/``loop_alpha`` {input, sensor, output}, ``gm_db``,
+    ``pm_deg``, ``delay_margin_ms`` [u1, u2, both], ``ms``, ``mt``, ``noise_u_rms_v``,
+    ``gamma``, ``box_linear`` {variant: {n_corners, n_corners_unstable, n_interior,
+    n_interior_unstable}}, ``delay20`` (the same at a 20 ms loop delay). ``box[label]``:
+    a campaign summary (``trms_hil.engine.campaign.summary_json``).
+    """
+    parts: list[str] = []
+    if margins:
+        parts += ["## Margins and noise-to-u (linear, the loop the runtime closes)", "",
+                  "NDI linearized + controller + plant sampled at 100 Hz (no loop delay unless "
+                  "stated). α: balanced disk margin (±gain, ±phase it guarantees); "
+                  "simultaneous = both channels at once (μ with D-scales); *sensor* = the angle "
+                  "and the rate of an axis scaled together; *angle-only output* = the angles "
+                  "alone (harsh for an NDI loop, see `trms_hil.design.margins`). Noise: u rms "
+                  "at 0.1° white noise on both angles.", ""]  # fmt: skip
+        rows = []
+
+        def row(label: str, fn: Any) -> None:
+            rows.append([label] + [fn(margins[n]) if n in margins else "—" for n in names])
+
+        row("γ", lambda m: _f(m.get("gamma")))
+        for pt, lab in (("input", "input"), ("sensor", "sensors"), ("output", "angle-only output")):
+            row(f"simultaneous α, {lab}", lambda m, pt=pt: _f(m["sim_alpha"].get(pt), ".3f"))
+        for pt, lab in (("input", "input"), ("sensor", "sensors")):
+            row(f"weakest loop α, {lab}", lambda m, pt=pt: _f(m["loop_alpha"].get(pt), ".3f"))
+        row("GM u1 / u2 [dB]", lambda m: f"{_f(m['gm_db'][0], '.1f')} / {_f(m['gm_db'][1], '.1f')}")
+        row("PM u1 / u2 [°]", lambda m: f"{_f(m['pm_deg'][0], '.1f')} / {_f(m['pm_deg'][1], '.1f')}")
+        row("delay margin u1 / u2 / both [ms]",
+            lambda m: " / ".join(_f(x, ".0f") for x in m["delay_margin_ms"]))  # fmt: skip
+        row("Ms / Mt", lambda m: f"{_f(m['ms'], '.2f')} / {_f(m['mt'], '.2f')}")
+        row("u1 / u2 rms at 0.1° noise [V]",
+            lambda m: f"{_f(m['noise_u_rms_v'][0], '.3f')} / {_f(m['noise_u_rms_v'][1], '.3f')}")  # fmt: skip
+        row("with 20 ms loop delay: simultaneous α input",
+            lambda m: _f(m.get("delay20", {}).get("sim_alpha", {}).get("input"), ".3f"))  # fmt: skip
+        for v in (6, 7):
+            row(f"linear box ({v}-state): unstable corners / interior",
+                lambda m, v=v: "—" if str(v) not in m.get("box_linear", {}) else
+                (f"{m['box_linear'][str(v)]['n_corners_unstable']}/{m['box_linear'][str(v)]['n_corners']}"
+                 f" / {m['box_linear'][str(v)]['n_interior_unstable']}/{m['box_linear'][str(v)]['n_interior']}"))  # fmt: skip
+        parts += [_md_table(["", *names], rows), ""]
+    if box:
+        for label, summ in box.items():
+            ctl = summ["controllers"]
+            parts += [f"## Box campaign: {label}", "",
+                      f"{summ['plants']} plants ({summ['corners']} corners, {summ['random']} "
+                      f"interior, the nominal) of the ±{summ['perturbation']:.0%} box, "
+                      f"{summ['variant']}-state plant, scenario {summ['scenario']}, the service's "
+                      "loop on the engine; spec: settling <= "
+                      f"{summ['spec']['settling_s'][0]:g}/{summ['spec']['settling_s'][1]:g} s, "
+                      f"overshoot <= {summ['spec']['overshoot_pct']:g} % (worst step).", ""]  # fmt: skip
+            rows = []
+
+            def brow(label: str, fn: Any, rows: list[list[str]] = rows,
+                     ctl: dict[str, Any] = ctl) -> None:  # fmt: skip
+                rows.append([label] + [fn(ctl[n]) if n in ctl else "—" for n in names])
+
+            brow("stable (no divergence, no limit cycle)", lambda c: f"{c['fraction_stable']:.1%}")
+            brow("unstable plants (diverged / limit cycle)",
+                 lambda c: f"{c['diverged']} / {c['limit_cycles']}")  # fmt: skip
+            brow("meeting the spec", lambda c: f"{c['fraction_meeting_spec']:.1%}")
+            for key, lab in (("pitch.settling_time_s", "settling θ [s]"),
+                             ("yaw.settling_time_s", "settling φ [s]"),
+                             ("pitch.overshoot_pct", "overshoot θ [%]"),
+                             ("yaw.overshoot_pct", "overshoot φ [%]")):  # fmt: skip
+                brow(f"{lab} median / p95 / max",
+                     lambda c, key=key: " / ".join(_f(c["figures"][key][s]) for s in ("median", "p95", "max")))  # fmt: skip
+            brow("peak commanded |u| [V]", lambda c: _f(c.get("peak_u_cmd_v")))
+            brow("worst plant", lambda c: c["worst_plant"]["label"])
+            parts += [_md_table(["", *names], rows), ""]
+    if experimental:
+        data = {n: _ours(r) for n, r in experimental.items()}
+        parts += [f"## The {experimental_name} scenario (Table 5 figures, simulated)", "",
+                  "7-state plant with a seeded ±10 % perturbation, 0.1° noise, the paper's "
+                  "0.2/0.1 V input disturbance, 10 ms transport delay each way and the "
+                  "actuator filter (`sim/scenarios/experimental.toml`); the paper's rig: "
+                  "13.16/12.43 s settling, 2.10/2.59 % overshoot (MOI).", ""]  # fmt: skip
+        rows = []
+        for lab, key, un in (("settling θ [s]", "settling_pitch_s", "n_unsettled_pitch"),
+                             ("settling φ [s]", "settling_yaw_s", "n_unsettled_yaw"),
+                             ("rise θ [s]", "rise_pitch_s", None),
+                             ("rise φ [s]", "rise_yaw_s", None),
+                             ("overshoot θ [%]", "overshoot_pitch_pct", None),
+                             ("overshoot φ [%]", "overshoot_yaw_pct", None)):  # fmt: skip
+            rows.append([lab] + [_with_flags(data[n][key], int(data[n][un] or 0) if un else 0)
+                                 if n in data else "—" for n in names])  # fmt: skip
+        parts += [_md_table(["", *names], rows), ""]
+    if limit:
+        b = limit["bound"]
+        parts += ["## Settling as a multiple of the minimum-time bound", "",
+                  f"Bound ({limit['bound_note']}): pitch {b['pitch']['step_rad']:g} rad "
+                  f"{_f(b['pitch']['settling_time_s'])} s, yaw {b['yaw']['step_rad']:g} rad "
+                  f"{_f(b['yaw']['settling_time_s'])} s (`trms_hil.design.limit`).", ""]  # fmt: skip
+        by = {r["controller"]: r for r in limit["controllers"]}
+        rows = [[lab] + [_f(by[n].get(key)) if n in by else "—" for n in names]
+                for lab, key in (("settling θ [s]", "pitch.settling_time_s"),
+                                 ("× bound θ", "pitch.multiple"),
+                                 ("settling φ [s]", "yaw.settling_time_s"),
+                                 ("× bound φ", "yaw.multiple"))]  # fmt: skip
+        parts += [_md_table(["", *names], rows), ""]
+    return "\n".join(parts) + ("\n" if parts else "")
+
+
+def robustness_figures(
+    names: Sequence[str],
+    out_dir: str | os.PathLike[str],
+    *,
+    margins: Mapping[str, dict[str, Any]] | None = None,
+    box_rows: Mapping[str, Sequence[dict[str, Any]]] | None = None,
+    spec: tuple[float, float, float] = (2.0, 2.5, 2.0),
+) -> list[Path]:
+    """``fig_margins.png`` (disk margins, delay margins, noise-to-u side by side) and
+    ``fig_box_<label>.png`` (per controller the distribution of the worst-step settling
+    and overshoot over the box plants as empirical CDFs, spec bounds marked)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out = Path(out_dir)
+    files: list[Path] = []
+    if margins:
+        fig, axs = plt.subplots(1, 3, figsize=(14, 4.2))
+        x = np.arange(len(names))
+        width = 0.25
+        for k, (pt, lab) in enumerate((("input", "input"), ("sensor", "sensors"),
+                                       ("output", "angle-only out"))):  # fmt: skip
+            vals = [margins[n]["sim_alpha"].get(pt) or 0.0 for n in names]
+            axs[0].bar(x + (k - 1) * width, vals, width, label=lab, color=_COLORS[k])
+        axs[0].axhline(0.5, color="k", ls="--", lw=1, label="MOI must 0.5")
+        axs[0].axhline(0.4, color="grey", ls=":", lw=1, label="baselines 0.4")
+        axs[0].set(title="simultaneous disk margin α", ylabel="α", xticks=x, xticklabels=names)
+        for k, lab in enumerate(("u1", "u2", "both")):
+            vals = [(margins[n]["delay_margin_ms"][k] or 0.0) for n in names]
+            axs[1].bar(x + (k - 1) * width, vals, width, label=lab, color=_COLORS[k])
+        axs[1].axhline(60, color="k", ls="--", lw=1, label="must 60 ms")
+        axs[1].set(title="delay margin", ylabel="ms", xticks=x, xticklabels=names)
+        for k, lab in enumerate(("u1", "u2")):
+            vals = [margins[n]["noise_u_rms_v"][k] or 0.0 for n in names]
+            axs[2].bar(x + (k - 0.5) * width, vals, width, label=lab, color=_COLORS[k])
+        axs[2].axhline(0.25, color=_COLORS[0], ls="--", lw=1, label="u1 must 0.25 V")
+        axs[2].axhline(0.15, color=_COLORS[1], ls="--", lw=1, label="u2 must 0.15 V")
+        axs[2].set(title="u rms at 0.1° sensor noise", ylabel="V", xticks=x, xticklabels=names)
+        for a in axs:
+            a.legend(fontsize=7)
+            a.grid(axis="y", alpha=0.3)
+        fig.tight_layout()
+        p = out / "fig_margins.png"
+        fig.savefig(p, dpi=90)
+        plt.close(fig)
+        files.append(p)
+    for label, rows in (box_rows or {}).items():
+        fig, axs = plt.subplots(1, 4, figsize=(16, 4))
+        panels = (("pitch.settling_time_s", spec[0], "worst θ settling [s]", 10.0),
+                  ("yaw.settling_time_s", spec[1], "worst φ settling [s]", 10.0),
+                  ("pitch.overshoot_pct", spec[2], "worst θ overshoot [%]", 20.0),
+                  ("yaw.overshoot_pct", spec[2], "worst φ overshoot [%]", 20.0))  # fmt: skip
+        for a, (key, bound, lab, cap) in zip(axs, panels):
+            for k, n in enumerate(names):
+                v = np.array([float(r.get(key, math.inf)) for r in rows if r["controller"] == n])
+                if v.size == 0:
+                    continue
+                v = np.sort(np.where(np.isfinite(v), np.minimum(v, cap), cap))
+                frac = np.mean(v <= bound)
+                a.step(v, np.arange(1, v.size + 1) / v.size, where="post", color=_COLORS[k],
+                       label=f"{n} ({frac:.0%} <= {bound:g})")  # fmt: skip
+            a.axvline(bound, color="k", ls="--", lw=1)
+            a.set(xlabel=f"{lab} (capped at {cap:g})", ylabel="fraction of box plants",
+                  xlim=(0, cap), ylim=(0, 1.02))  # fmt: skip
+            a.grid(alpha=0.3)
+            a.legend(fontsize=7, loc="lower right")
+        fig.suptitle(f"box campaign {label}: empirical CDF over the plants")
+        fig.tight_layout()
+        p = out / f"fig_box_{''.join(ch if ch.isalnum() else '_' for ch in label)}.png"
+        fig.savefig(p, dpi=90)
+        plt.close(fig)
+        files.append(p)
+    return files

@@ -532,6 +532,7 @@ def _is_short_read(exc: BaseException) -> bool:
         or ("end of stream" in text)
         or "tried reading" in text
         or "not enough" in text
+        or "bytes available" in text  # cut inside a message's 8-byte length prefix
     )
 
 

@@ -11,8 +11,11 @@ Two layers:
   :mod:`firmware_iface.link` MAVLink and CAN backends in the ``rig`` role, which lock to
   one host, bound the input per cycle and keep the host's stream in order) and a pacing:
 
-  * ``realtime``: its own monotonic clock with absolute deadlines ``t0 + k·T`` (a late
-    sample is counted as an overrun and missed deadlines are skipped, never bunched);
+  * ``realtime``: its own monotonic clock with absolute deadlines ``t0 + k·T``; the rig
+    keeps rig time: after a stall of this process (a loaded host) the plant is integrated
+    through it with the held command and the samples owed go out at once, each stamped
+    with its own rig time, as a real rig's transmit queue would hold them (at most
+    ``backlog_samples``; older ones are counted and not sent);
   * ``lockstep``: exactly one control period per actuator frame answering the current
     sensor frame, as PX4 lockstep does, so a run is deterministic for a seed whatever
     the machine's speed. The rig time is the clock: during a drop-out the rig advances by
@@ -103,6 +106,12 @@ class RigConfig:
         Lockstep: how long to wait for the host's first frame, default 30 s.
     resend_s : float
         Lockstep: resend the current sensor frame after this wall-clock silence.
+    backlog_samples : int
+        Real time: after a stall of this process, the samples owed are sent at once, each
+        stamped with its own rig time, at most this many (the newest; a real rig's
+        transmit queue). The older ones beyond are integrated and measured but not sent
+        (``backlog_dropped``): the host sees the jump of the rig clock. Default 32, which a
+        service cycle's read budget (64 frames) takes in one read.
     signing_key_file : str or None
         MAVLink 2 signing key (32 bytes); relative paths are relative to the config file.
     signing : str
@@ -134,6 +143,8 @@ class RigConfig:
                                       doc="lockstep: wait this long for the host's first frame")  # fmt: skip
     resend_s: float = number(0.05, unit="s", lo=0.0, hi=60.0, lo_open=True,
                              doc="lockstep: resend the current sample after this silence")  # fmt: skip
+    backlog_samples: int = integer(32, lo=1, hi=1024,
+                                   doc="real time: samples owed after a stall sent at most")  # fmt: skip
     signing_key_file: str | None = text(None, max_len=4096, optional=True,
                                         doc="MAVLink 2 key file, relative to the config file")  # fmt: skip
     signing: str = text("auto", choices=("auto", "on", "off"),
@@ -218,6 +229,9 @@ class RigStats:
     host_changes: int = 0
     rotor_failures: int = 0
     reboots: int = 0
+    stalls: int = 0
+    late_samples: int = 0
+    backlog_dropped: int = 0
 
 
 _ARMED = int(StatusFlags.ARMED)
@@ -471,14 +485,17 @@ class RigCore:
             self.stats.motor_cuts += 1
             self.events.append((t_s, "motor_cut", self.last_cmd_t_s))
 
-    def sample(self, t_s: float) -> SensorFrame | None:
+    def sample(self, t_s: float, *, judge_timeout: bool = True) -> SensorFrame | None:
         """Advance to ``t_s``, apply the command timeout, measure.
 
         Returns the sensor frame, or None when the scenario's drop-out withholds it (the
         sensor still samples, so the noise sequence does not depend on drop-outs).
+        ``judge_timeout=False``: the command timeout is not judged at this sample (a
+        real-time rig catching up after its own stall, with the host's frames queued).
         """
         self.advance_to(t_s)
-        self._check_timeout(t_s)
+        if judge_timeout:
+            self._check_timeout(t_s)
         m = self.sensors.measure(self.x)
         if self.scenario.in_dropout(t_s):
             self._was_dropout = True
@@ -572,7 +589,7 @@ class RigCore:
         return self._deliver_from(self.k + 1)
 
     # -- commands
-    def on_actuator(self, f: ActuatorFrame, t_s: float) -> bool:
+    def on_actuator(self, f: ActuatorFrame, t_s: float, *, judge_timeout: bool = True) -> bool:
         """Apply an actuator frame arriving at ``t_s``; return whether it was applied.
 
         The plant is first advanced to ``t_s`` with the old command, and the command
@@ -580,10 +597,12 @@ class RigCore:
         faulted or cut, a non-zero command is refused: u stays 0 and COMMAND_REFUSED is
         set; after a motor cut only a fresh ARM (:meth:`on_arm`) lets commands through
         again. The order of the frames is the link's job (it delivers the host's stream
-        in sequence, see ``firmware_iface.link``).
+        in sequence, see ``firmware_iface.link``). ``judge_timeout=False``: the frame
+        waited in the queue while this process stalled (it is not late).
         """
         self.advance_to(t_s)
-        self._check_timeout(t_s)
+        if judge_timeout:
+            self._check_timeout(t_s)
         self.last_actuator_seq = f.seq
         self.stats.actuator_frames += 1
         if not self.armed or self.fault or self.motor_cut:
@@ -763,6 +782,9 @@ class RigRunner:
         self._host_dups = link.seq_counters.duplicates
         self._last_host_hb = -math.inf
         self._armed_wall = -math.inf
+        self._t0 = 0.0
+        self._k = 0
+        self._t_exit = 0.0
 
     def stop(self) -> None:
         """Ask :meth:`run` to return (safe from a signal handler)."""
@@ -895,64 +917,109 @@ class RigRunner:
         return self._finish("stopped", core.t_s)
 
     def _run_realtime(self) -> RigSummary:
+        self.start_realtime(self.clock())
+        t0 = self._t0
+        while not self._stop:
+            wall = self.clock()
+            reason, wake = self.realtime_step(wall)
+            if reason:
+                return self._finish(reason, self._t_exit)
+            # wait for the next sample, or for the moment the command timeout runs out
+            # between two samples (the motors are cut on time, not at the next sample)
+            self._apply(self.link.recv(max(0.0, wake - self.clock())), t0)
+            self.realtime_watchdog(self.clock())
+        return self._finish("stopped", self.clock() - t0)
+
+    # The real-time rig as steps with the wall time passed in (``_run_realtime`` is the
+    # loop around them; tests drive them with their own clock).
+    def start_realtime(self, wall: float) -> None:
+        """Real time: the rig clock's origin is ``wall``; the first heartbeat goes out."""
+        core = self.core
+        self._t0 = wall
+        self._k = 0
+        self._next_hb = wall
+        if core.armed:
+            self._armed_wall = wall
+        self._housekeeping(wall)  # the heartbeat before the first sample
+
+    def realtime_step(self, wall: float) -> tuple[str | None, float]:
+        """Real time, at wall time ``wall``, without blocking: send every sample due.
+
+        The rig keeps rig time: samples are due at ``t0 + k·T``. When this process was
+        stalled past several deadlines, the plant is integrated through the stall with
+        the command it held and every sample owed is sent at once, each stamped with its
+        own rig time, as a real rig's transmit queue holds them (at most
+        ``backlog_samples``, the newest; the older ones are counted in
+        ``backlog_dropped``). What the host sent meanwhile is read first: if its actuator
+        frames are queued, the host was not silent (this process was) and the command
+        timeout is not judged across the stall; they are applied at its end.
+
+        Returns (exit reason or None, the wall time to wake at).
+        """
         core = self.core
         cfg = core.config
         period = core.period_s
-        t0 = self.clock()
-        self._next_hb = t0
-        if core.armed:
-            self._armed_wall = t0
-        k = 0
-        next_deadline = t0
-        self._housekeeping(t0)  # the heartbeat before the first sample
-        while not self._stop:
-            wall = self.clock()
-            if wall >= next_deadline:
+        t0 = self._t0
+        if wall >= t0 + self._k * period:
+            due = max(self._k + 1, int((wall - t0) / period + 1e-9) + 1)
+            pending: list[Any] = []
+            for _ in range(1000):  # bounded: at most this many queued reads
+                got = self.link.recv(0.0)
+                if not got:
+                    break
+                pending.extend(got)
+            stalled = due - self._k > 1
+            heard = stalled and any(type(f) is ActuatorFrame for f in pending)
+            if stalled:
+                core.stats.stalls += 1
+                core.stats.overruns += due - self._k - 1
+            first_sent = due - cfg.backlog_samples
+            for k in range(self._k, due):
                 t_s = k * period
                 if cfg.duration_s and t_s > cfg.duration_s + 1e-9:
-                    return self._finish("duration", t_s)
-                # apply every command already waiting before judging the command timeout:
-                # after a stall of this process the host's frames are queued, not missing
-                for _ in range(1000):  # bounded: at most this many queued datagrams
-                    pending = self.link.recv(0.0)
-                    if not pending:
-                        break
-                    self._apply(pending, t0)
-                frame = core.sample(t_s)
-                if frame is not None:
-                    self.link.send(frame)
-                k += 1
-                behind = int((wall - t0) / period) + 1
-                if behind > k:
-                    core.stats.overruns += behind - k
-                    k = behind
-                next_deadline = t0 + k * period
-            reason = self._housekeeping(wall)
-            if reason:
-                return self._finish(reason, wall - t0)
-            self._watch_host(wall, max(core.t_plant_s, wall - t0))
-            # wake at the next sample, or when the command timeout runs out between two
-            # samples (the motors are cut on time, not at the next sample)
-            wake = next_deadline
-            if core.armed and not core.motor_cut:
-                wake = min(wake, t0 + core.last_cmd_t_s + cfg.command_timeout_s + 1e-6)
-            timeout = max(0.0, wake - self.clock())
-            self._apply(self.link.recv(timeout), t0)
-            now = self.clock() - t0
-            if core.armed and not core.motor_cut and now > core.last_cmd_t_s + cfg.command_timeout_s:
-                core.watchdog(max(core.t_plant_s, now))
-        return self._finish("stopped", self.clock() - t0)
+                    self._t_exit = t_s
+                    return "duration", wall
+                frame = core.sample(t_s, judge_timeout=not heard)
+                if frame is None:
+                    continue
+                if k < first_sent:
+                    core.stats.backlog_dropped += 1
+                    continue
+                if k < due - 1:
+                    core.stats.late_samples += 1
+                self.link.send(frame)
+            self._k = due
+            for f in pending:
+                self._apply_one(f, max(core.t_plant_s, wall - t0), wall, judge_timeout=not heard)
+        reason = self._housekeeping(wall)
+        if reason:
+            self._t_exit = wall - t0
+            return reason, wall
+        self._watch_host(wall, max(core.t_plant_s, wall - t0))
+        wake = t0 + self._k * period
+        if core.armed and not core.motor_cut:
+            wake = min(wake, t0 + core.last_cmd_t_s + cfg.command_timeout_s + 1e-6)
+        return None, wake
+
+    def realtime_watchdog(self, wall: float) -> None:
+        """Real time: cut the motors when the command timeout ran out at ``wall``."""
+        core = self.core
+        now = wall - self._t0
+        if core.armed and not core.motor_cut and now > core.last_cmd_t_s + core.config.command_timeout_s:
+            core.watchdog(max(core.t_plant_s, now))
 
     def _apply(self, frames: list[Any], t0: float) -> None:
         """Real time: apply received frames at their arrival time on the rig clock."""
         core = self.core
         for f in frames:
             wall = self.clock()
-            t_s = max(core.t_plant_s, wall - t0)
-            if isinstance(f, ActuatorFrame):
-                core.on_actuator(f, t_s)
-            else:
-                self._handle_common(f, t_s, wall)
+            self._apply_one(f, max(core.t_plant_s, wall - t0), wall)
+
+    def _apply_one(self, f: Any, t_s: float, wall: float, *, judge_timeout: bool = True) -> None:
+        if isinstance(f, ActuatorFrame):
+            self.core.on_actuator(f, t_s, judge_timeout=judge_timeout)
+        else:
+            self._handle_common(f, t_s, wall)
 
 
 # ---------------------------------------------------------------------- assembly

@@ -218,13 +218,13 @@ def test_failsafe_on_a_scheduled_sensor_dropout_realtime(tmp_path, servo_artifac
     assert resumed.size > 0
     t_resume = run["t_s"][i + resumed[0] + 1]
     assert abs((t_resume - t_last) - 0.5) < 0.15, why
-    # FAILSAFE (and 0 V) in the first cycle at or past the deadline t_last + timeout:
-    # at most timeout_periods cycles later (fewer if the pacer skipped deadlines), and
-    # within one period after the deadline, plus only what that cycle itself was late
-    # (its measured period beyond nominal: the VM descheduling the process)
+    # FAILSAFE (and 0 V) on the timeout_periods-th cycle that found no new frame (the
+    # silence is counted in the cycles that looked, a late cycle counts one), within one
+    # period after the deadline plus what those cycles were late (their measured periods
+    # beyond nominal: the VM descheduling the process, an overrun, not rig silence)
     t_fs = run["t_s"][i]
-    late = max(0.0, run["period_s"][i] - period)
-    assert 1 <= i - new[-1] <= timeout_periods, why
+    late = float(np.sum(np.clip(run["period_s"][new[-1] + 1 : i + 1] - period, 0.0, None)))
+    assert i - new[-1] == timeout_periods, why
     # not early either (cycle start times jitter by a fraction of a period around the
     # deadlines, so 20 cycles can span 19.98 periods)
     assert (timeout_periods - 0.5) * period <= t_fs - t_last, why

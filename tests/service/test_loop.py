@@ -296,3 +296,39 @@ def test_the_service_refuses_an_artifact_for_other_plant_parameters(servo_artifa
         path.write_text(json.dumps(data))
         with pytest.raises(ArtifactError, match=match):
             build_controller(path, ServiceConfig())
+
+
+def _burst(last, n, skip=0):
+    """The ``n`` samples a rig sends after ``last`` (``skip`` of them lost first)."""
+    return [dataclasses.replace(last, seq=last.seq + skip + k,
+                                rig_time_us=last.rig_time_us + (skip + k) * 10_000)
+            for k in range(1, n + 1)]  # fmt: skip
+
+
+def test_a_late_cycle_is_the_services_overrun_not_the_rigs_silence(servo_artifact):
+    """The host stalled both processes for 9 periods; the service wakes first and finds
+    nothing yet (the rig has not sent what it owes): one period of silence, not nine. The
+    rig's owed samples come in the next cycle, fresh. A rig that is really silent fails
+    safe on the 3rd on-time cycle that finds nothing."""
+    loop, link, _ = make_loop(servo_artifact)
+    t = run_until_running(loop, link)
+    last = loop.last_sensor
+    step(loop, link, t + 0.09, frames=[])  # 9 periods late, the link drained: empty
+    assert loop.state == State.RUNNING
+    burst = _burst(last, 10)
+    step(loop, link, t + 0.10, frames=burst)
+    assert loop.state == State.RUNNING and loop.last_sensor == burst[-1]
+    for k in range(1, 3):
+        step(loop, link, t + 0.10 + k * 0.01, frames=[])
+        assert loop.state == State.RUNNING
+    step(loop, link, t + 0.13, frames=[])
+    assert loop.sm.reason == FailsafeReason.SENSOR_TIMEOUT
+
+
+def test_a_gap_before_a_burst_counts_though_the_burst_itself_is_contiguous(servo_artifact):
+    """Samples lost on the wire before a burst: the largest rig-clock gap of the cycle's
+    frames counts, not the last pair's."""
+    loop, link, _ = make_loop(servo_artifact)
+    t = run_until_running(loop, link)
+    step(loop, link, t, frames=_burst(loop.last_sensor, 3, skip=3))  # 3 samples lost
+    assert loop.sm.reason == FailsafeReason.SENSOR_TIMEOUT

@@ -147,7 +147,6 @@ class ServiceLoop:
         self._new_sensor = False
         self._gap_periods = 0
         self._periods_without_sensor = 0
-        self._t_fresh = 0.0
         self._cycles_since_fresh = 0
         self._fresh_streak = 0
         self._link_errors = 0
@@ -226,9 +225,13 @@ class ServiceLoop:
             if isinstance(f, SensorFrame):
                 last = self.last_sensor
                 if last is not None:
-                    # samples the rig did not send (a drop-out), from its own clock
+                    # samples the rig did not send (a drop-out), from its own clock; the
+                    # largest gap of what came since the last cycle (a burst the rig owed
+                    # after a stall has none between its frames)
                     gap = (f.rig_time_us - last.rig_time_us) * 1e-6 / self.config.period_s
-                    self._gap_periods = max(0, round(gap) - 1)
+                    gap_periods = round(gap) - 1
+                    if gap_periods > self._gap_periods:
+                        self._gap_periods = gap_periods
                 self.last_sensor = f
                 self._new_sensor = True
                 self.counters.sensor_frames += 1
@@ -269,24 +272,25 @@ class ServiceLoop:
             self.link.send(ArmCommand(arm=False))
 
         # ---- read: age of the newest sensor frame
+        # The timeout measures the rig's silence, in the rig's time and in the cycles that
+        # found nothing, never the service's own lateness: the pacer drained the link
+        # before this cycle (what the rig sent while this process stalled is read now), so
+        # a late cycle counts one period like any other; its lateness is an overrun,
+        # counted by the pacer (the rig's own command timeout guards a stalled service).
         meas = self.last_sensor
         status = 0 if meas is None else int(meas.status)
         if self._new_sensor:
             # In the arrival cycle, a jump of the rig's clock counts as the periods it
-            # skipped (lockstep drop-outs: the loop did not cycle meanwhile); from the
-            # next cycle on the sample is fresh and the count starts again.
+            # skipped (lockstep drop-outs, frames lost on the wire); from the next cycle on
+            # the sample is fresh and the count starts again.
             self._periods_without_sensor = self._gap_periods
             self._fresh_streak = self._fresh_streak + 1 if self._gap_periods == 0 else 0
             self._gap_periods = 0
-            self._t_fresh = t_rel
             self._cycles_since_fresh = 0
         else:
             self._fresh_streak = 0
             self._cycles_since_fresh += 1
-            # periods since the last fresh frame, by the clock as well: a late cycle (the
-            # pacer skipped deadlines) must not stretch the timeout
-            elapsed = int((t_rel - self._t_fresh) / cfg.period_s + 1e-6)
-            self._periods_without_sensor = max(self._cycles_since_fresh, elapsed)
+            self._periods_without_sensor = self._cycles_since_fresh
             self.counters.missed_periods += 1
         self._new_sensor = False
 

@@ -32,6 +32,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
+import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -69,6 +70,7 @@ from sim.faults import (
     wire_filters,
 )
 from sim.model import ActuatorPath, Plant, TRMSParams, lowpass_coefficients, lowpass_step
+from sim.realtime import DEFAULT_PRIORITY, Privileges, acquire
 from sim.scenario import Scenario
 from sim.sensors import SensorModel
 from sim.tomlfile import read_toml
@@ -112,6 +114,12 @@ class RigConfig:
         transmit queue). The older ones beyond are integrated and measured but not sent
         (``backlog_dropped``): the host sees the jump of the rig clock. Default 32, which a
         service cycle's read budget (64 frames) takes in one read.
+    rt_priority, lock_memory : int, bool
+        Real time: ask for SCHED_FIFO at this priority for the rig's thread (0: do not)
+        and, when the rig is its process's main thread (``trms-hil sim``), locked memory,
+        where permitted (:mod:`sim.realtime`; the summary says what was granted). A rig
+        thread inside the service's process (the CAN demo) runs at the loop's priority,
+        or it would starve behind it; the process's memory is the service's to lock.
     signing_key_file : str or None
         MAVLink 2 signing key (32 bytes); relative paths are relative to the config file.
     signing : str
@@ -145,6 +153,9 @@ class RigConfig:
                              doc="lockstep: resend the current sample after this silence")  # fmt: skip
     backlog_samples: int = integer(32, lo=1, hi=1024,
                                    doc="real time: samples owed after a stall sent at most")  # fmt: skip
+    rt_priority: int = integer(DEFAULT_PRIORITY, lo=0, hi=99,
+                               doc="real time: SCHED_FIFO priority asked for (0: do not ask)")  # fmt: skip
+    lock_memory: bool = flag(True, doc="real time: lock the process's memory (mlockall, on fault)")
     signing_key_file: str | None = text(None, max_len=4096, optional=True,
                                         doc="MAVLink 2 key file, relative to the config file")  # fmt: skip
     signing: str = text("auto", choices=("auto", "on", "off"),
@@ -716,6 +727,8 @@ class RigSummary:
     final_state: list[float]
     events: list[tuple[float, str, float]] = field(default_factory=list)
     last_echo: int = -1
+    #: real time: what was asked for and granted (:class:`sim.realtime.Privileges`)
+    realtime: dict[str, Any] = field(default_factory=dict)
 
     def as_dict(self) -> dict[str, Any]:
         """JSON-ready dict."""
@@ -727,6 +740,7 @@ class RigSummary:
             "final_state": self.final_state,
             "events": [{"t_s": t, "what": w, "last_command_s": c} for t, w, c in self.events],
             "last_echo": self.last_echo,
+            "realtime": self.realtime,
         }
 
 
@@ -785,6 +799,7 @@ class RigRunner:
         self._t0 = 0.0
         self._k = 0
         self._t_exit = 0.0
+        self._privileges: Privileges | None = None
 
     def stop(self) -> None:
         """Ask :meth:`run` to return (safe from a signal handler)."""
@@ -842,6 +857,8 @@ class RigRunner:
             list(core.x),
             list(core.events),
             core.last_echo,
+            {} if self._privileges is None else {**self._privileges.to_json(),
+                                                 "text": self._privileges.describe()},
         )
 
     def run(self) -> RigSummary:
@@ -917,18 +934,27 @@ class RigRunner:
         return self._finish("stopped", core.t_s)
 
     def _run_realtime(self) -> RigSummary:
-        self.start_realtime(self.clock())
-        t0 = self._t0
-        while not self._stop:
-            wall = self.clock()
-            reason, wake = self.realtime_step(wall)
-            if reason:
-                return self._finish(reason, self._t_exit)
-            # wait for the next sample, or for the moment the command timeout runs out
-            # between two samples (the motors are cut on time, not at the next sample)
-            self._apply(self.link.recv(max(0.0, wake - self.clock())), t0)
-            self.realtime_watchdog(self.clock())
-        return self._finish("stopped", self.clock() - t0)
+        cfg = self.core.config
+        # SCHED_FIFO is per thread; locked memory is the process's: only a rig that is its
+        # process's main thread asks for it
+        main = threading.current_thread() is threading.main_thread()
+        self._privileges = acquire(cfg.rt_priority, cfg.lock_memory and main)
+        try:
+            self.start_realtime(self.clock())
+            t0 = self._t0
+            while not self._stop:
+                wall = self.clock()
+                reason, wake = self.realtime_step(wall)
+                if reason:
+                    return self._finish(reason, self._t_exit)
+                # wait for the next sample, or for the moment the command timeout runs
+                # out between two samples (the motors are cut on time, not at the next)
+                self._apply(self.link.recv(max(0.0, wake - self.clock())), t0)
+                self.realtime_watchdog(self.clock())
+            return self._finish("stopped", self.clock() - t0)
+        finally:
+            if self._privileges is not None:
+                self._privileges.release()
 
     # The real-time rig as steps with the wall time passed in (``_run_realtime`` is the
     # loop around them; tests drive them with their own clock).

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import inspect
 import json
 import os
 import sys
@@ -26,6 +27,8 @@ def main() -> int:
     ap.add_argument("groups", nargs="+", choices=(*GROUPS, "all"), metavar="GROUP",
                     help=f"one of {', '.join(GROUPS)} or all")
     ap.add_argument("--json", action="store_true", help="print one JSON object per group")
+    ap.add_argument("--long", action="store_true",
+                    help="the long figures of the groups that have them (loop: a 10-min run)")
     args = ap.parse_args()
     groups = GROUPS if "all" in args.groups else args.groups
     from threadpoolctl import threadpool_limits
@@ -37,7 +40,8 @@ def main() -> int:
             except ModuleNotFoundError as exc:
                 print(f"bench: group {g!r} is not available ({exc})", file=sys.stderr)
                 return 2
-            result = {"group": g, **mod.run()}
+            kwargs = {"long": True} if args.long and "long" in inspect.signature(mod.run).parameters else {}
+            result = {"group": g, **mod.run(**kwargs)}
             if args.json:
                 print(json.dumps(result), flush=True)
             else:

@@ -6,14 +6,30 @@ cycle_us_median, cycle_us_p99 : decode-to-encode compute time of one cycle insid
     service (the archive's ``compute_s``), lockstep run over MAVLink UDP.
 lockstep_rtf_mavlink, lockstep_rtf_inproc : simulated seconds per wall second of the
     default 80 s scenario (rig process over MAVLink UDP loopback / rig core in-process).
-rt1k_overruns, rt1k_jitter_p99_us : a real-time run at 1 kHz over UDP loopback
-    (``RT1K_S`` seconds, default 30): deadline overruns, and the 99th percentile of
-    |period - 1 ms| from the archive's ``period_s``; ``rt1k_max_lateness_ms`` beside them.
+rt1k_late_vs_bare : late cycles of the service loop at 1 kHz (a real-time demo over UDP
+    loopback, ``RT1K_S`` seconds, default 30) over those of a bare timer loop (the same
+    pacer, the same privileges, nothing else) run for half that time just before and
+    half just after it: the ratio of their late fractions (a cycle is late when it starts
+    more than 10 % of a period after its deadline: the pacer's overrun). A bare loop with
+    no late cycle counts as one. ``rt1k_late``, ``rt1k_cycles``, ``rt1k_bare_late``,
+    ``rt1k_bare_cycles`` beside it; ``rt1k_overruns`` is ``rt1k_late`` (its old name),
+    ``rt1k_jitter_p99_us`` the 99th percentile of |period - 1 ms| from the archive,
+    ``rt1k_max_lateness_ms``, ``rt1k_bare_max_lateness_ms``.
+rt100_spurious_failsafes : failsafes of a fault-free real-time demo at 100 Hz with the
+    default configuration (the service's 3-period sensor timeout, the rig's 100 ms
+    command timeout), the default scenario's steps repeated, ``RT100_S`` seconds (default
+    60; 600 with ``--long``, the issue's 10-minute figure). Beside it: ``rt100_seconds``,
+    ``rt100_failsafe_reason``, ``rt100_overruns``, ``rt100_max_lateness_ms``, and the
+    rig's ``rt100_rig_stalls`` / ``rt100_rig_late_samples`` (samples it owed after a
+    stall of its process and sent late, stamped).
+rt_privileges : what the real-time runs were granted (SCHED_FIFO, locked memory).
 spin_gaps_over_1ms_per_s, spin_gap_max_ms : how often, and how long, a bare Python spin
     loop is descheduled on this machine; the floor under the real-time figures.
 
 The controller is the reference LQI servo (trms_hil.design.lqi), discretized at the
 loop period; the loop cost does not depend on which artifact is loaded beyond its order.
+The machine is shared: quote the ratios (measured in one run), the absolute figures with
+the load (``load_avg_1m`` at the start and the end).
 """
 
 from __future__ import annotations
@@ -29,6 +45,7 @@ from pathlib import Path
 import numpy as np
 
 CLI = [sys.executable, "-m", "trms_hil"]
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def _artifact(dirpath: Path, Ts: float) -> Path:
@@ -57,10 +74,51 @@ def _demo(link: str, ctrl: Path, out: Path, extra: list[str] | None = None) -> d
     return res
 
 
-def run() -> dict:
+_BARE = """
+import json, sys
+from sim.realtime import acquire
+from trms_hil.runtime.pacing import RealTimePacer
+seconds, period = float(sys.argv[1]), float(sys.argv[2])
+acquire()
+pacer = RealTimePacer(period)
+pacer.start()
+for _ in range(int(seconds / period)):
+    pacer.wait()
+st = pacer.stats
+print(json.dumps({"cycles": st.cycles, "late": st.overruns, "max_lateness_s": st.max_lateness_s}))
+"""
+
+
+def _bare_timer(seconds: float, period_s: float) -> dict:
+    """A bare timer loop: the service's pacer and privileges, no work, its own process."""
+    proc = subprocess.run([sys.executable, "-c", _BARE, str(seconds), str(period_s)],
+                          capture_output=True, text=True, check=True)  # fmt: skip
+    return json.loads(proc.stdout)
+
+
+def _repeated_default(path: Path, seconds: float) -> None:
+    """The default scenario with its 80 s of steps repeated for ``seconds``."""
+    import re
+
+    text = (ROOT / "sim" / "scenarios" / "default.toml").read_text()
+    reps = int(np.ceil(seconds / 80.0))
+    pitch_t = [t + 80.0 * k for k in range(reps) for t in (2.0, 22.0, 42.0, 62.0)]
+    yaw_t = [t + 80.0 * k for k in range(reps) for t in (12.0, 32.0, 52.0, 72.0)]
+    text = re.sub(r"(?m)^duration_s = .*$", f"duration_s = {seconds}", text)
+    text = re.sub(r"(?m)^name = .*$", 'name = "rt100"', text)
+    text = re.sub(r"(?s)\[reference\.pitch\].*?(?=\n\[reference\.yaw\])",
+                  f"[reference.pitch]\ntimes_s = {pitch_t}\nvalues_rad = {[0.2, 0.0, -0.2, 0.0] * reps}\n",
+                  text)  # fmt: skip
+    text = re.sub(r"(?s)\[reference\.yaw\].*?(?=\n\[sensors\])",
+                  f"[reference.yaw]\ntimes_s = {yaw_t}\nvalues_rad = {[0.4, 0.0, -0.4, 0.0] * reps}\n",
+                  text)  # fmt: skip
+    path.write_text(text)
+
+
+def run(long: bool = False) -> dict:
     from trms_hil.telemetry.archive import read_run
 
-    out: dict = {}
+    out: dict = {"load_avg_1m_start": round(os.getloadavg()[0], 2)}
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
         ctrl = _artifact(tmp, 0.01)
@@ -75,7 +133,7 @@ def run() -> dict:
                 c = run["compute_s"][np.isfinite(run["compute_s"])] * 1e6
                 out["cycle_us_median"] = round(float(np.median(c)), 1)
                 out["cycle_us_p99"] = round(float(np.percentile(c, 99)), 1)
-        # 1 kHz real time over UDP loopback
+        # 1 kHz real time over UDP loopback, bracketed by a bare timer loop
         seconds = float(os.environ.get("RT1K_S", "30"))
         ctrl1k = _artifact(tmp, 0.001)
         sc = tmp / "rt1k.toml"
@@ -89,18 +147,47 @@ def run() -> dict:
         cfg.write_text("[safety]\nsensor_timeout_periods = 1000\n")
         rig_cfg = tmp / "rt1k_rig.toml"  # likewise the rig's 100 ms command timeout
         rig_cfg.write_text("[rig]\ncommand_timeout_s = 1.0\n")
+        bare = [_bare_timer(seconds / 2, 1e-3)]
         _demo("mavlink", ctrl1k, tmp / "rt1k",
               ["--realtime", "--scenario", str(sc), "--config", str(cfg),
                "--rig-config", str(rig_cfg)])  # fmt: skip
+        bare.append(_bare_timer(seconds / 2, 1e-3))
         summary = json.loads((tmp / "rt1k" / "summary.json").read_text())
         run = read_run(tmp / "rt1k")
         period = run["period_s"][np.isfinite(run["period_s"])]
-        out["rt1k_overruns"] = int(summary["counters"]["pacing"]["overruns"])
+        pacing = summary["counters"]["pacing"]
+        late, cycles = int(pacing["overruns"]), int(pacing["cycles"])
+        bare_late = sum(b["late"] for b in bare)
+        bare_cycles = sum(b["cycles"] for b in bare)
+        out["rt1k_late_vs_bare"] = round((late / cycles) / (max(bare_late, 1) / bare_cycles), 2)
+        out["rt1k_late"] = late
+        out["rt1k_cycles"] = cycles
+        out["rt1k_bare_late"] = bare_late
+        out["rt1k_bare_cycles"] = bare_cycles
+        out["rt1k_overruns"] = late
         out["rt1k_jitter_p99_us"] = round(float(np.percentile(np.abs(period - 1e-3), 99)) * 1e6, 1)
         out["rt1k_seconds"] = seconds
-        out["rt1k_max_lateness_ms"] = round(summary["counters"]["pacing"]["max_lateness_s"] * 1e3, 1)
+        out["rt1k_max_lateness_ms"] = round(pacing["max_lateness_s"] * 1e3, 1)
+        out["rt1k_bare_max_lateness_ms"] = round(max(b["max_lateness_s"] for b in bare) * 1e3, 1)
         out["rt1k_failsafe"] = summary["failsafe_reason"]
+        out["rt_privileges"] = summary.get("realtime", {}).get("text", "")
+        # 100 Hz, fault-free, the default configuration: every failsafe is spurious
+        seconds = 600.0 if long else float(os.environ.get("RT100_S", "60"))
+        sc = tmp / "rt100.toml"
+        _repeated_default(sc, seconds)
+        res = _demo("mavlink", ctrl, tmp / "rt100", ["--realtime", "--scenario", str(sc)])
+        summary = json.loads((tmp / "rt100" / "summary.json").read_text())
+        pacing = summary["counters"]["pacing"]
+        rig = res["counters"].get("rig") or {}
+        out["rt100_spurious_failsafes"] = int(summary["counters"]["loop"]["failsafes"])
+        out["rt100_failsafe_reason"] = summary["failsafe_reason"]
+        out["rt100_seconds"] = round(float(summary["sim_s"]), 2)
+        out["rt100_overruns"] = int(pacing["overruns"])
+        out["rt100_max_lateness_ms"] = round(pacing["max_lateness_s"] * 1e3, 1)
+        out["rt100_rig_stalls"] = int(rig.get("stats", {}).get("stalls", -1))
+        out["rt100_rig_late_samples"] = int(rig.get("stats", {}).get("late_samples", -1))
     out.update(_machine_stalls(5.0))
+    out["load_avg_1m_end"] = round(os.getloadavg()[0], 2)
     return out
 
 

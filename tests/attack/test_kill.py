@@ -87,10 +87,11 @@ def stop(*procs: subprocess.Popen) -> list[tuple[str, str]]:
 
 
 def test_sigkill_of_the_service(tmp_path, servo_artifact):
-    """The rig's command timeout (100 ms) and host timeout (3 s) are its defaults."""
+    """The rig's command timeout (100 ms) and host timeout (3 s) are its defaults (its 9 s
+    leave room for the service's start-up on a loaded machine, ~2 s, before the kill)."""
     service, rig, out = start(tmp_path, servo_artifact,
                               service_cfg="[safety]\nsensor_timeout_periods = 50\n",
-                              rig_extra=("--duration", "6"))  # fmt: skip
+                              rig_extra=("--duration", "9"))  # fmt: skip
     try:
         wait_running(out, service, 150)
         os.kill(service.pid, signal.SIGKILL)

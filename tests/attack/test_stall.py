@@ -93,7 +93,10 @@ def test_stalls_of_the_service_or_the_host_are_overruns_a_silent_rig_fails_safe(
     summary = json.loads((out / "summary.json").read_text())
     assert [t["to"] for t in summary["transitions"]].count("FAILSAFE") == 1
     assert summary["counters"]["pacing"]["overruns"] >= 2
-    rig_stats = json.loads(outs[1][0].strip().splitlines()[-1])["stats"]
+    assert "SCHED_FIFO" in summary["realtime"]["text"]  # what was granted, said either way
+    rig_summary = json.loads(outs[1][0].strip().splitlines()[-1])
+    assert "SCHED_FIFO" in rig_summary["realtime"]["text"]
+    rig_stats = rig_summary["stats"]
     assert rig_stats["stalls"] >= 1 and rig_stats["late_samples"] >= 1  # owed, sent late
     assert rig_stats["motor_cuts"] == 0
 

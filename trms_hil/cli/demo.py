@@ -47,6 +47,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "trms-hil sim, or restart:at=S[,down_s=S] (the service restarts "
                         "while the rig runs); docs/reliability.md")  # fmt: skip
     parser.add_argument("--json", action="store_true", help="print one JSON object")
+    parser.add_argument("--quiet", action="store_true",
+                        help="no live status line in real time (drawn only on a terminal)")
 
 
 def _rig_cmd(link: str, scenario: str, realtime: bool, rig_config: str | None,
@@ -138,8 +140,11 @@ def run(args: argparse.Namespace) -> int:
                                        faults=rig_faults), rig_link)  # fmt: skip
         rig_thread = threading.Thread(target=rig_runner.run, name="virtual-rig", daemon=True)
         rig_thread.start()
+    from trms_hil.runtime.status import StatusLine
+
     session = {"controller_path": controller, "scenario": scenario, "config": cfg,
                "viewer": viewer, "gcs_url": args.gcs,
+               "status": args.realtime and StatusLine.wanted(args.quiet or args.json),
                "metadata_extra": {"demo_link": args.link, "faults": args.fault}}  # fmt: skip
     try:
         if restart is not None:
@@ -221,4 +226,6 @@ def _print_table(scenario: str, link: str, controller: Path, summary, wall: floa
     print(f"  run directory  {summary.run_dir}")
     print(f"  {summary.cycles} cycles, {summary.sim_s:.2f} s simulated in {wall:.2f} s wall "
           f"({summary.sim_s / max(wall, 1e-9):.0f}x real time), final state {summary.final_state}")  # fmt: skip
+    if summary.realtime:
+        print(f"  {summary.realtime_text()}")
     print()

@@ -6,6 +6,11 @@
 The rig stays disarmed until a ground station arms it (COMMAND_LONG
 MAV_CMD_COMPONENT_ARM_DISARM on the ``[gcs]`` URL), or ``--arm`` is given. SIGINT/SIGTERM:
 the safe command goes out, the rig is disarmed, telemetry is flushed, exit 0.
+
+On a terminal a live status line shows the state, the cycle's lateness, the last pitch
+and yaw and the link counters (not with ``--quiet`` or ``--json``). In real time the loop
+asks for SCHED_FIFO and locked memory where permitted; the end-of-run line says what was
+granted (docs/service.md).
 """
 
 from __future__ import annotations
@@ -34,6 +39,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--force", action="store_true",
                         help="reuse an existing --out directory (its run files are removed first)")
     parser.add_argument("--json", action="store_true", help="print the summary as JSON")
+    parser.add_argument("--quiet", action="store_true",
+                        help="no live status line (it is drawn only on a terminal anyway)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -43,6 +50,7 @@ def run(args: argparse.Namespace) -> int:
     from trms_hil.links.base import open_link
     from trms_hil.runtime.service import EXIT_TELEMETRY, load_service_config
     from trms_hil.runtime.session import build_controller, choose_viewer, run_session, signing_for
+    from trms_hil.runtime.status import StatusLine
     from trms_hil.telemetry.rundir import RunDir
 
     cfg = load_service_config(args.config)
@@ -78,6 +86,7 @@ def run(args: argparse.Namespace) -> int:
             arm=args.arm,
             viewer=viewer,
             gcs_url=args.gcs,
+            status=StatusLine.wanted(args.quiet or args.json),
         )
     run_dir.close()
     if args.json:
@@ -85,4 +94,6 @@ def run(args: argparse.Namespace) -> int:
     else:
         print(f"trms-hil serve: {summary.cycles} cycles, {summary.sim_s:.2f} s, final state "
               f"{summary.final_state}, exit: {summary.exit_reason}; run directory {summary.run_dir}")  # fmt: skip
+        if summary.realtime:
+            print(f"  {summary.realtime_text()}")
     return EXIT_TELEMETRY if summary.telemetry_errors else 0

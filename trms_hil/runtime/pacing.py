@@ -39,6 +39,8 @@ class PacingStats:
     overruns: int = 0
     skipped_deadlines: int = 0
     max_lateness_s: float = 0.0
+    #: the last cycle's lateness (the status line shows it)
+    last_lateness_s: float = 0.0
     lockstep_resends: int = 0
     clock_restarts: int = 0
 
@@ -125,10 +127,13 @@ class RealTimePacer:
             pass
         now = self.clock()
         late = now - deadline
-        self.stats.cycles += 1
-        self.stats.max_lateness_s = max(self.stats.max_lateness_s, late)
+        st = self.stats
+        st.cycles += 1
+        st.last_lateness_s = late
+        if late > st.max_lateness_s:
+            st.max_lateness_s = late
         if late > self.tolerance_s:
-            self.stats.overruns += 1
+            st.overruns += 1
         # next deadline: skip the ones already missed entirely
         self._k += 1
         missed = int(late // self.period_s)

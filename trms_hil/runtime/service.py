@@ -23,6 +23,7 @@ from firmware_iface.frames import ArmCommand, NodeState, SensorFrame
 from firmware_iface.link import SIGNING_MODES
 from firmware_iface.units import VOLTAGE_MAX_V
 from sim.errors import ConfigError as _BaseConfigError
+from sim.realtime import DEFAULT_PRIORITY, Privileges, acquire
 from sim.validate import (
     check_fields,
     flag,
@@ -63,6 +64,9 @@ class LoopSection:
                                       doc="wait this long for the rig's first sensor frame (else exit 3)")  # fmt: skip
     arm_timeout_s: float = number(3.0, unit="s", lo=0.1, hi=30.0,
                                   doc="an arm request the rig has not confirmed by then expires")  # fmt: skip
+    rt_priority: int = integer(DEFAULT_PRIORITY, lo=0, hi=99,
+                               doc="real time: SCHED_FIFO priority asked for the loop thread (0: do not ask)")  # fmt: skip
+    lock_memory: bool = flag(True, doc="real time: lock the process's memory (mlockall, on fault)")
 
     def __post_init__(self) -> None:
         check_fields(self, "loop")
@@ -209,9 +213,21 @@ class RunSummary:
     counters: dict[str, Any]
     exit_reason: str
     telemetry_errors: list[str] = field(default_factory=list)
+    #: real time: what was asked for and granted (sim.realtime.Privileges), and
+    #: ``"text"``, the one line of :meth:`realtime_text`; empty in lockstep
+    realtime: dict[str, Any] = field(default_factory=dict)
 
     def to_json(self) -> dict[str, Any]:
         return asdict(self)
+
+    def realtime_text(self) -> str:
+        """The end-of-run line of a real-time run ("" in lockstep): what was granted,
+        the overruns and the worst lateness."""
+        if not self.realtime:
+            return ""
+        p = self.counters.get("pacing", {})
+        return (f"real time: {self.realtime.get('text', '')}; {p.get('overruns', 0)} overruns, "
+                f"max lateness {p.get('max_lateness_s', 0.0) * 1e3:.1f} ms")  # fmt: skip
 
 
 #: Exit code of serve/demo when telemetry could not be written completely.
@@ -281,6 +297,7 @@ def run_service(
     install_signals: bool = True,
     alarm: TelemetryAlarm | None = None,
     crash: bool = False,
+    status: bool = False,
 ) -> RunSummary:
     """Run the loop on ``link`` until done; see the module docstring.
 
@@ -293,6 +310,13 @@ def run_service(
     crash : bool
         End like a process that died: no safe command, no disarm (fault injection: the
         demo's ``--fault restart``).
+    status : bool
+        Draw the live status line (:mod:`trms_hil.runtime.status`; the caller decides:
+        a terminal, no ``--quiet``).
+
+    In real time the loop thread asks for SCHED_FIFO (``[loop] rt_priority``) and the
+    process for locked memory (``[loop] lock_memory``) where permitted; what was granted
+    is in the summary (``realtime``); a refusal only means normal priority.
     """
     flag = _StopFlag()
     if stop is not None:
@@ -320,6 +344,11 @@ def run_service(
     else:
         pacer = RealTimePacer(period)
     loop.set_overrun_source(lambda: pacer.stats.overruns)
+    line = None
+    if status:  # its thread starts before the loop thread's priority is raised
+        from trms_hil.runtime.status import StatusLine, take_snapshot
+
+        line = StatusLine(lambda: take_snapshot(loop, pacer, link)).start()
     if arm:
         loop.request_arm()
     # Everything allocated so far (libraries, controller, sinks) is long-lived: move it out
@@ -327,6 +356,9 @@ def run_service(
     # walk it (measured: 118 ms stalls at 1 kHz without this).
     gc.collect()
     gc.freeze()
+    privileges: Privileges | None = None
+    if not lockstep:
+        privileges = acquire(config.loop.rt_priority, config.loop.lock_memory)
     wall0 = time.perf_counter()
     t_sim = 0.0
     exit_reason = "duration reached"
@@ -381,6 +413,10 @@ def run_service(
                 link.send(ArmCommand(arm=False))
         except Exception:  # the link may be gone; the rig cuts its motors on timeout
             pass
+        if privileges is not None:
+            privileges.release()
+        if line is not None:
+            line.stop()
         for sig, h in old_handlers.items():
             signal.signal(sig, h)
     wall = time.perf_counter() - wall0
@@ -414,6 +450,8 @@ def run_service(
         counters=counters,
         exit_reason=exit_reason,
         telemetry_errors=list(alarm.errors) if alarm is not None else [],
+        realtime={} if privileges is None else {**privileges.to_json(),
+                                                "text": privileges.describe()},
     )
     text = json.dumps(summary.to_json(), indent=2) + "\n"
     try:

@@ -80,9 +80,11 @@ def run_session(
     gcs_url: str | None = None,
     metadata_extra: dict[str, Any] | None = None,
     crash: bool = False,
+    status: bool = False,
 ) -> RunSummary:
     """Run the service loop on ``link`` with telemetry into ``run_dir`` (a
-    :class:`~trms_hil.telemetry.rundir.RunDir`, or a path created new here)."""
+    :class:`~trms_hil.telemetry.rundir.RunDir`, or a path created new here); ``status``:
+    draw the live status line (see :func:`~trms_hil.runtime.service.run_service`)."""
     from trms_hil.telemetry.archive import run_metadata
     from trms_hil.telemetry.session import open_recorder
 
@@ -127,7 +129,7 @@ def run_session(
             raise
     return run_service(link, loop, config, run_dir=run_dir, recorder=recorder,
                        duration_s=duration_s, arm=arm, gcs=gcs, alarm=alarm,
-                       crash=crash)  # fmt: skip
+                       crash=crash, status=status)  # fmt: skip
 
 
 def signing_for(url: str, link: LinkSection, name: str) -> SigningConfig | None:

@@ -62,7 +62,8 @@ def _serve_with_rig(out, controller):
     port = _free_udp_port()
     service = subprocess.Popen(
         [*CLI, "serve", "--link", f"mavlink:udpin:127.0.0.1:{port}", "--controller",
-         str(controller), "--lockstep", "--arm", "--gcs", "", "--out", str(out), "--json"],
+         str(controller), "--lockstep", "--arm", "--gcs", "", "--out", str(out), "--json",
+         "--duration", "3600"],  # lockstep stops at the scenario's end unless told: until killed
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
     rig = subprocess.Popen(

@@ -263,3 +263,70 @@ def test_signing_refuses_unsigned_and_wrong_key_commands(loop, tmp_path):
     gcs.close()
     for c in (unsigned, wrong, signed):
         c.close()
+
+
+def test_named_values_at_their_rate_carry_reference_voltages_and_state(loop):
+    """NAMED_VALUE_FLOAT (what MAVProxy's graph and QGroundControl's analyze view plot):
+    the set of NAMED_VALUES at values_rate_hz of the ground station's own clock, each value
+    the loop's own (reference after the gains, applied voltages, state, failsafe reason);
+    the heartbeat names the state in custom_mode and flags RUNNING as AUTO."""
+    from trms_hil.runtime.gcs import MODE_NAMES, NAMED_VALUES
+
+    clock = Clock()
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind(("127.0.0.1", 0))
+    port = sock.getsockname()[1]
+    gcs = GroundStation(f"mavlink:udpout:127.0.0.1:{port}", loop, standard_params(loop),
+                        clock=clock, values_rate_hz=4.0, attitude_rate_hz=0.0)  # fmt: skip
+    loop.request_arm()
+    step(loop, 230)  # the rig arms, RUNNING; the pitch step of the scenario is at 2 s
+    assert loop.state == State.RUNNING
+    for k in range(9):  # 2 s of the ground station's clock at 4 Hz: 9 sets (t = 0 .. 2)
+        clock.t = 0.25 * k
+        gcs.poll(1.2)
+    parser = MAV.MAVLink(None)
+    sock.settimeout(0.5)
+    msgs: list = []
+    while len(kinds(msgs, "NAMED_VALUE_FLOAT")) < 9 * len(NAMED_VALUES):
+        msgs.extend(parser.parse_buffer(sock.recv(65535)) or [])
+    nv = kinds(msgs, "NAMED_VALUE_FLOAT")
+    assert len(nv) == 9 * len(NAMED_VALUES) == gcs.counters.named_values
+    last = {m.name: m.value for m in nv[-len(NAMED_VALUES):]}
+    assert list(last) == list(NAMED_VALUES)  # names in order, <= 10 chars, upper case
+    assert all(len(n) <= 10 and n == n.upper() for n in last)
+    assert last["REF_PITCH"] == pytest.approx(loop.last_ref[0], abs=1e-7) and last["REF_PITCH"] > 0
+    assert last["U1_V"] == pytest.approx(loop.last_u[0], abs=1e-6)
+    assert last["U2_V"] == pytest.approx(loop.last_u[1], abs=1e-6)
+    assert last["STATE"] == int(State.RUNNING) and last["FS_REASON"] == 0
+    assert {m.time_boot_ms for m in nv} == {1200}  # stamped with loop time
+    hb = kinds(msgs, "HEARTBEAT")[-1]
+    assert MODE_NAMES[hb.custom_mode] == "RUNNING"
+    assert hb.base_mode & MAV.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+    assert hb.base_mode & MAV.MAV_MODE_FLAG_SAFETY_ARMED and hb.base_mode & MAV.MAV_MODE_FLAG_AUTO_ENABLED
+    gcs.close()
+    sock.close()
+
+
+def test_a_parameter_download_over_ftp_is_nakked_so_the_gcs_falls_back(loop):
+    """MAVProxy and QGroundControl try MAVLink FTP (@PARAM/param.pck) first; the service has
+    no files and answers NAK (UnknownCommand) to the request's sequence + 1, addressed to
+    the asker, so the ground station falls back to PARAM_REQUEST_LIST at once."""
+    gcs, port = make_gcs(loop)
+    c = Client(port)
+    step(loop)
+    header = bytes([7, 0, 3, 4, 20, 0, 0, 0, 0, 0, 0, 0])  # seq 7, session 3, OpenFileRO, 20 B
+    payload = (header + b"@PARAM/param.pck".ljust(20, b"\0")).ljust(251, b"\0")
+    c.send(c.codec.encode_message(MAV.MAVLink_file_transfer_protocol_message(0, 1, 1, payload)))
+    assert serve_until(gcs, lambda: gcs.counters.ftp_refused == 1)
+    (reply,) = kinds(c.recv_all(), "FILE_TRANSFER_PROTOCOL")
+    assert (reply.target_system, reply.target_component) == (255, 190)
+    raw = bytes(reply.payload)
+    assert raw[0] | raw[1] << 8 == 8 and raw[2] == 3  # seq + 1, same session
+    assert (raw[3], raw[4], raw[5], raw[12]) == (129, 1, 4, 7)  # NAK, size 1, OpenFileRO, UnknownCommand
+    # to another system: not ours to answer
+    c.send(c.codec.encode_message(MAV.MAVLink_file_transfer_protocol_message(0, 42, 1, payload)))
+    for k in range(5):
+        gcs.poll(0.01 * k)
+    assert gcs.counters.ftp_refused == 1
+    gcs.close()
+    c.close()

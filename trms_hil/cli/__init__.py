@@ -7,6 +7,21 @@ Each sub-command lives in its own module of this package and provides two functi
 
 Command modules keep their heavy imports inside ``run`` so that ``trms-hil --help`` and
 every ``--help`` stay fast. A command whose module is not installed is not offered.
+
+Every command reports a user error as one line on stderr, ``trms-hil: error: ...`` (or
+``trms-hil CMD: error: ...`` for a malformed command line), never a traceback, and exits
+with the same codes:
+
+==  =====================================================================================
+0   done
+1   the run ended in FAILSAFE (``demo``), or the check found a problem (``doctor``)
+2   bad input: a malformed command line, URL, configuration, artifact or data file, an
+    output path that cannot be written
+3   the rig or a link is unreachable: an address or port that cannot be bound (busy), no
+    sensor frame within the start-up timeout, the link failed while running
+4   the run finished but its telemetry is incomplete (write errors)
+130 interrupted (SIGINT before the run started)
+==  =====================================================================================
 """
 
 from __future__ import annotations
@@ -14,8 +29,13 @@ from __future__ import annotations
 import argparse
 import importlib
 import importlib.util
+import math
 import sys
 from collections.abc import Sequence
+from typing import NoReturn
+
+#: Exit codes of every command (see the module docstring).
+EXIT_OK, EXIT_FAILSAFE, EXIT_BAD_INPUT, EXIT_UNREACHABLE, EXIT_TELEMETRY = 0, 1, 2, 3, 4
 
 # (command, module, one-line help)
 COMMANDS: tuple[tuple[str, str, str], ...] = (
@@ -32,6 +52,26 @@ COMMANDS: tuple[tuple[str, str, str], ...] = (
     ("doctor", "doctor", "check this machine for real-time runs: latency, ports, viewer"),
     ("log", "log", "raw traffic logs: decode a .tlog or candump .log"),
 )
+
+
+class Parser(argparse.ArgumentParser):
+    """An argument parser whose errors are one line on stderr (exit 2): the usage is in
+    ``--help``, not repeated above every mistake."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(EXIT_BAD_INPUT, f"{self.prog}: error: {' '.join(message.split())} "
+                  f"(see {self.prog} --help)\n")  # fmt: skip
+
+
+def seconds(text: str) -> float:
+    """argparse type of a duration in seconds: a finite number > 0."""
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"expected a duration in s (a finite number > 0), got {text!r}")
+    return value
 
 
 def _user_error_types() -> tuple[type[BaseException], ...]:
@@ -52,7 +92,7 @@ def build_parser() -> argparse.ArgumentParser:
     """Build the top-level parser with every installed sub-command."""
     from trms_hil import __version__
 
-    parser = argparse.ArgumentParser(
+    parser = Parser(
         prog="trms-hil",
         description="Hardware-in-the-loop service for the twin rotor MIMO system (TRMS).",
     )

@@ -112,6 +112,9 @@ def run(args: argparse.Namespace) -> int:
         )
     spec.box()  # validates the varied names and the perturbation
     out = Path(args.out) if args.out else Path("runs") / time.strftime("campaign-%Y%m%d-%H%M%S")
+    from trms_hil.cli.paths import check_output_dir
+
+    check_output_dir(out)  # a file there is one line, before the campaign runs
     bar = None
     progress = None
     if sys.stderr.isatty():

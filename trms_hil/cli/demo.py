@@ -8,6 +8,11 @@ the archive.
     --link mavlink   rig process, MAVLink 2 over UDP on 127.0.0.1 (default)
     --link can       rig thread on a python-can virtual bus (CAN frames via cantools)
     --link inproc    rig core called directly (no wire; fastest)
+
+With ``--realtime`` the service also serves a ground station on the ``[gcs]`` URL
+(default ``mavlink:udpout:127.0.0.1:14550``, where MAVProxy and QGroundControl listen;
+``--gcs none`` turns it off; docs/ground-station.md). A lockstep run lasts a fraction of
+a second: it serves one only when ``--gcs URL`` asks.
 """
 
 from __future__ import annotations
@@ -25,6 +30,8 @@ from typing import Any
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from trms_hil.cli import seconds
+
     parser.add_argument("--link", choices=("mavlink", "can", "inproc"), default="mavlink")
     parser.add_argument("--scenario", default="default", metavar="NAME|FILE")
     parser.add_argument("--controller", metavar="FILE", help="artifact (default: shipped MOI)")
@@ -32,13 +39,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--rig-config", metavar="FILE",
                         help="virtual rig config TOML ([rig], [faults]; see trms-hil sim)")
     parser.add_argument("--realtime", action="store_true", help="run at wall-clock speed")
+    parser.add_argument("--duration", type=seconds, metavar="S",
+                        help="stop after S seconds of loop time (default: the scenario's duration)")  # fmt: skip
     # the same words as trms_hil.telemetry.session.add_viewer_argument (not imported here:
     # it pulls in numpy and pyarrow, and every command's arguments are built at start-up)
     parser.add_argument("--viewer", nargs="+", metavar="MODE",
                         help="live Rerun viewer: spawn | web | connect [URL] (127.0.0.1 only)")
     parser.add_argument("--no-rerun", action="store_true", help="do not write the .rrd")
-    parser.add_argument("--gcs", metavar="URL", default="",
-                        help="also serve a ground station, e.g. mavlink:udpout:127.0.0.1:14550")
+    parser.add_argument("--gcs", metavar="URL|none", default=None,
+                        help="ground-station URL (default with --realtime: the config's [gcs] "
+                        "url, mavlink:udpout:127.0.0.1:14550; lockstep: none); none: off")  # fmt: skip
     parser.add_argument("--out", metavar="DIR", help="run directory, created new (default runs/demo-TIME)")
     parser.add_argument("--force", action="store_true",
                         help="reuse an existing --out directory (its run files are removed first)")
@@ -60,6 +70,31 @@ def _rig_cmd(link: str, scenario: str, realtime: bool, rig_config: str | None,
     for spec in faults or []:
         cmd += ["--fault", spec]
     return cmd + (["--config", rig_config] if rig_config else [])
+
+
+def _gcs_url(arg: str | None, realtime: bool, configured: str) -> str:
+    """The ground-station URL of a demo ("": none); see the module docstring."""
+    if arg is None:
+        return configured if realtime else ""
+    return "" if arg.strip().lower() in ("", "none") else arg
+
+
+def _check_rate(config: str | None, scenario: Any) -> None:
+    """The demo runs at the scenario's rate: a ``[loop] rate_hz`` in the configuration
+    that says otherwise is refused (one line), never silently overridden."""
+    if config is None:
+        return
+    from sim.validate import read_toml
+    from trms_hil.core.errors import ConfigError
+
+    loop = read_toml(config, "config file", ConfigError).get("loop", {})
+    rate = loop.get("rate_hz") if isinstance(loop, dict) else None
+    if isinstance(rate, (int, float)) and not isinstance(rate, bool) and rate != scenario.rate_hz:
+        raise ConfigError(
+            f"{config}: [loop] rate_hz = {rate:g} Hz, but the demo runs at its scenario's rate "
+            f"({scenario.name!r}: {scenario.rate_hz:g} Hz); remove the key or pick a scenario "
+            "at that rate"
+        )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -86,13 +121,21 @@ def run(args: argparse.Namespace) -> int:
     restart = next((f for f in faults if f.kind == "restart"), None)
     if args.link == "inproc" and any(f.kind in WIRE_KINDS or f.kind == "restart" for f in faults):
         raise TrmsError("--link inproc has no wire: wire faults and restart need --link mavlink or can")
+    if args.link == "inproc" and args.realtime:
+        raise TrmsError("--link inproc runs in lockstep only")
     scenario = load_scenario(args.scenario)
+    _check_rate(args.config, scenario)
     cfg = load_service_config(args.config, rate_hz=scenario.rate_hz)  # runs at the scenario's rate
     pacing = "realtime" if args.realtime else "lockstep"
     # the CAN demo's rig is a thread of this process: no spinning against the GIL
     cfg = config_for_scenario(cfg, scenario, pacing=pacing, rerun=not args.no_rerun,
                               spin=args.link != "can")  # fmt: skip
     viewer = choose_viewer(args.viewer, cfg.telemetry.viewer)
+    gcs_url = _gcs_url(args.gcs, args.realtime, cfg.gcs.url)
+    if gcs_url:
+        from firmware_iface.transport import parse_link_url
+
+        parse_link_url(gcs_url)  # a malformed URL is refused before anything starts
     controller = Path(args.controller) if args.controller else DEFAULT_CONTROLLER
     run_path = Path(args.out) if args.out else Path("runs") / time.strftime("demo-%Y%m%d-%H%M%S")
     build_controller(controller, cfg)  # a bad artifact is refused before anything starts
@@ -102,8 +145,6 @@ def run(args: argparse.Namespace) -> int:
     rig_runner = None
     rig_faults = [f for f in faults if f.kind != "restart"]
     if args.link == "inproc":
-        if args.realtime:
-            raise TrmsError("--link inproc runs in lockstep only")
         rig_opts: dict[str, Any] = {"faults": rig_faults}
         if args.rig_config:
             from sim.rig import load_rig_config
@@ -143,7 +184,7 @@ def run(args: argparse.Namespace) -> int:
     from trms_hil.runtime.status import StatusLine
 
     session = {"controller_path": controller, "scenario": scenario, "config": cfg,
-               "viewer": viewer, "gcs_url": args.gcs,
+               "viewer": viewer, "gcs_url": gcs_url,
                "status": args.realtime and StatusLine.wanted(args.quiet or args.json),
                "metadata_extra": {"demo_link": args.link, "faults": args.fault}}  # fmt: skip
     try:
@@ -157,7 +198,8 @@ def run(args: argparse.Namespace) -> int:
             link.close()
             time.sleep(restart.get("down_s"))  # the service is down (the rig runs on)
             link = open_link(reopen_url, **reopen_opts)
-        summary = run_session(link, run_dir=run_dir, duration_s=scenario.duration_s, **session)
+        duration_s = args.duration if args.duration is not None else scenario.duration_s
+        summary = run_session(link, run_dir=run_dir, duration_s=duration_s, **session)
         if restart is not None:
             summary.counters["before_restart"] = {"cycles": before.cycles,
                                                   "final_state": before.final_state}  # fmt: skip

@@ -15,6 +15,8 @@ from pathlib import Path
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from trms_hil.cli import seconds
+
     sub = parser.add_subparsers(dest="model_command", metavar="ACTION")
     sub.required = True
     lin = sub.add_parser("linearize", help="trim and linearize; print A, B, C, D, x0, u0")
@@ -27,7 +29,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     simp.add_argument("--out", type=Path, required=True, help="CSV of the states")
     simp.add_argument("--variant", type=int, choices=(6, 7), default=6)
     simp.add_argument("--params", type=Path)
-    simp.add_argument("--dt", type=float, default=0.001, help="max RK4 step [s] (default 1 ms)")
+    simp.add_argument("--dt", type=seconds, default=0.001, help="max RK4 step [s] (default 1 ms)")
     par = sub.add_parser("params", help="write the default parameters as TOML")
     par.add_argument("--out", type=Path, required=True)
 
@@ -100,12 +102,14 @@ def _simulate(args: argparse.Namespace) -> int:
     import math as _m
 
     from sim.model import Plant
+    from trms_hil.cli.paths import check_output_file
 
+    check_output_file(args.out, "--out")
     data = _read_inputs(args.input)
     plant = Plant(_params(args.params), args.variant)
     names = ["theta", "theta_dot", "phi", "phi_dot", "tau1", "tau2", "z"][: plant.n_states]
     x = plant.x0()
-    with args.out.open("w") as out:
+    with _open_out(args.out) as out:
         out.write("t," + ",".join(names) + ",u1,u2\n")
         for k in range(len(data)):
             t, u1, u2 = data[k]
@@ -117,12 +121,27 @@ def _simulate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _open_out(path: Path):
+    from trms_hil.core.errors import TrmsError
+
+    try:
+        return path.open("w")
+    except OSError as exc:
+        raise TrmsError(f"--out {path}: cannot write it ({exc.strerror})") from None
+
+
 def run(args: argparse.Namespace) -> int:
     if args.model_command == "linearize":
         return _linearize(args)
     if args.model_command == "simulate":
         return _simulate(args)
     from sim.model import TRMSParams, save_params
+    from trms_hil.cli.paths import check_output_file
+    from trms_hil.core.errors import TrmsError
 
-    save_params(TRMSParams(), args.out)
+    check_output_file(args.out, "--out")
+    try:
+        save_params(TRMSParams(), args.out)
+    except OSError as exc:
+        raise TrmsError(f"--out {args.out}: cannot write it ({exc.strerror})") from None
     return 0

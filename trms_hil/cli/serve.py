@@ -22,12 +22,16 @@ from pathlib import Path
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from trms_hil.cli import seconds
+
     parser.add_argument("--link", required=True, help="link URL, e.g. mavlink:udpin:0.0.0.0:14560")
     parser.add_argument("--controller", required=True, metavar="FILE", help="controller artifact")
     parser.add_argument("--config", metavar="FILE", help="service config TOML")
     parser.add_argument("--scenario", default="default", metavar="NAME|FILE",
                         help="reference steps to run (default: the default scenario)")
-    parser.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
+    parser.add_argument("--duration", type=seconds, metavar="S",
+                        help="stop after S seconds (default: until stopped; --lockstep: the "
+                        "scenario's duration)")  # fmt: skip
     parser.add_argument("--arm", action="store_true", help="arm at start (no ground station)")
     parser.add_argument("--lockstep", action="store_true", help="lockstep with a virtual rig")
     parser.add_argument("--gcs", metavar="URL", help="ground-station URL ('' to disable)")
@@ -82,7 +86,8 @@ def run(args: argparse.Namespace) -> int:
             scenario=scenario,
             config=cfg,
             run_dir=run_dir,
-            duration_s=args.duration,
+            duration_s=args.duration if args.duration is not None or not args.lockstep
+            else scenario.duration_s,
             arm=args.arm,
             viewer=viewer,
             gcs_url=args.gcs,

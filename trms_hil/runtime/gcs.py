@@ -1,11 +1,15 @@
 """Ground-station side over MAVLink (QGroundControl, MAVProxy, pymavlink scripts).
 
 The service appears as a vehicle: HEARTBEAT at 1 Hz from component 1 of its system id
-(MAV_TYPE_GENERIC, MAV_AUTOPILOT_GENERIC, armed flag from the state machine),
-ATTITUDE at a configurable rate (pitch θ, yaw φ and their rates; roll 0), STATUSTEXT on
-every state change, COMMAND_LONG MAV_CMD_COMPONENT_ARM_DISARM answered with COMMAND_ACK,
-and the PARAM protocol (PARAM_REQUEST_LIST / _READ / PARAM_SET -> PARAM_VALUE) for the
-:class:`~trms_hil.runtime.state.Tunables`.
+(MAV_TYPE_GENERIC, MAV_AUTOPILOT_GENERIC; ``custom_mode`` is the service state, see
+:data:`MODE_NAMES`, with MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, SAFETY_ARMED while armed and
+AUTO_ENABLED while RUNNING), ATTITUDE at a configurable rate (pitch θ, yaw φ and their
+rates; roll 0), NAMED_VALUE_FLOAT at a configurable rate (:data:`NAMED_VALUES`: the
+reference, the applied voltages, the state and failsafe reason, for a ground station's
+graph), STATUSTEXT on every state change, COMMAND_LONG MAV_CMD_COMPONENT_ARM_DISARM
+answered with COMMAND_ACK, and the PARAM protocol (PARAM_REQUEST_LIST / _READ /
+PARAM_SET -> PARAM_VALUE) for the :class:`~trms_hil.runtime.state.Tunables`.
+docs/ground-station.md shows MAVProxy and QGroundControl on it.
 
 What a ground station may do is bounded:
 
@@ -28,6 +32,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import struct
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -41,12 +46,33 @@ from firmware_iface.mavlink.signing import SigningConfig
 from firmware_iface.transport import UdpInEndpoint, open_endpoint, parse_link_url
 from sim.validate import spec_of
 from trms_hil.core.errors import LinkError
-from trms_hil.runtime.state import State, Tunables, max_timeout_periods
+from trms_hil.core.types import State
+from trms_hil.runtime.state import Tunables, max_timeout_periods
 
 DEFAULT_GCS_URL = "mavlink:udpout:127.0.0.1:14550"
 #: The usual ground-station system id (QGroundControl, MAVProxy).
 DEFAULT_GCS_IDS = (255,)
 MAV_RESULT_IN_PROGRESS = 5
+#: MAVLink FTP (FILE_TRANSFER_PROTOCOL payload): NAK opcode and "unknown command"; the
+#: service has no file system, and a NAK makes a ground station that tries parameters over
+#: FTP first (MAVProxy, QGroundControl) fall back to the PARAM protocol at once.
+_FTP_NAK, _FTP_ERR_UNKNOWN_COMMAND = 129, 7
+_FTP_HEADER = struct.Struct("<HBBBBBBI")  # seq, session, opcode, size, req_opcode, burst, pad, offset
+
+#: HEARTBEAT ``custom_mode`` -> the name a ground station shows (the service state; the
+#: MAVProxy module ``trms_hil.runtime.gcs_mavproxy`` registers this table).
+MODE_NAMES: dict[int, str] = {int(s): s.name for s in State}
+
+#: NAMED_VALUE_FLOAT names (upper case, <= 10 characters, as MAVProxy's ``graph
+#: NAMED_VALUE_FLOAT[NAME].value`` wants them) and their units.
+NAMED_VALUES: dict[str, str] = {
+    "REF_PITCH": "rad",  # pitch reference (after the REF_PITCH_GAIN parameter)
+    "REF_YAW": "rad",  # yaw reference
+    "U1_V": "V",  # main-rotor voltage sent (after saturation)
+    "U2_V": "V",  # tail-rotor voltage sent
+    "STATE": "",  # MODE_NAMES' number
+    "FS_REASON": "",  # failsafe reason number (0: none; docs/service.md)
+}
 
 
 @dataclass(frozen=True)
@@ -65,6 +91,7 @@ class Param:
 class GcsCounters:
     heartbeats: int = 0
     attitudes: int = 0
+    named_values: int = 0
     statustexts: int = 0
     commands: int = 0
     commands_refused: int = 0
@@ -72,6 +99,7 @@ class GcsCounters:
     params_set: int = 0
     params_refused: int = 0
     not_allowed: int = 0
+    ftp_refused: int = 0
     budget_dropped: int = 0
     send_errors: int = 0
 
@@ -91,7 +119,9 @@ class GroundStation:
     system_id : int
         Our system id (not 0 or 255).
     attitude_rate_hz : float
-        ATTITUDE rate (default 20 Hz).
+        ATTITUDE rate (default 20 Hz; 0: none).
+    values_rate_hz : float
+        Rate of the :data:`NAMED_VALUES` set (default 10 Hz; 0: none).
     signing : SigningConfig or None
         Sign everything and refuse unsigned frames.
     allowed_ids : sequence of int
@@ -112,6 +142,7 @@ class GroundStation:
         *,
         system_id: int = 1,
         attitude_rate_hz: float = 20.0,
+        values_rate_hz: float = 10.0,
         signing: SigningConfig | None = None,
         allowed_ids: Sequence[int] = DEFAULT_GCS_IDS,
         clock: Callable[[], float] = time.monotonic,
@@ -133,11 +164,14 @@ class GroundStation:
         self._order = [p.name for p in params]
         self.allowed_ids = frozenset(allowed_ids)
         self.attitude_period_s = 1.0 / attitude_rate_hz if attitude_rate_hz > 0 else math.inf
+        self.values_period_s = 1.0 / values_rate_hz if values_rate_hz > 0 else math.inf
+        self._names = [n.encode() for n in NAMED_VALUES]
         self.clock = clock
         self.budget = budget if budget is not None else ReadBudget()
         self.counters = GcsCounters()
         self._next_hb = -math.inf
         self._next_att = -math.inf
+        self._next_values = -math.inf
         self._closed = False
         self._udpin = isinstance(self.endpoint, UdpInEndpoint)
         self._src: list[int] = []
@@ -157,6 +191,8 @@ class GroundStation:
         base = MAV.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
         if st in (State.ARMED, State.RUNNING, State.FAILSAFE):
             base |= MAV.MAV_MODE_FLAG_SAFETY_ARMED
+        if st == State.RUNNING:  # the scenario's reference program drives the rig
+            base |= MAV.MAV_MODE_FLAG_AUTO_ENABLED
         status = {
             State.DISARMED: MAV.MAV_STATE_STANDBY,
             State.ARMED: MAV.MAV_STATE_ACTIVE,
@@ -177,6 +213,17 @@ class GroundStation:
             0.0, m.pitch_rate_rad_s, m.yaw_rate_rad_s,
         ))  # fmt: skip
         self.counters.attitudes += 1
+
+    def _named_values(self, t_s: float) -> None:
+        loop = self.loop
+        ref = loop.last_ref
+        u = loop.last_u
+        ms = int(max(0.0, t_s) * 1000) & 0xFFFFFFFF
+        values = (ref[0], ref[1], u[0], u[1], float(int(loop.state)), float(int(loop.sm.reason)))
+        msg = MAV.MAVLink_named_value_float_message
+        for name, value in zip(self._names, values):
+            self._send(msg(ms, name, float(value)))
+        self.counters.named_values += len(values)
 
     def statustext(self, text: str, severity: int = 6) -> None:
         """Send a STATUSTEXT (severity 6 = INFO, 4 = WARNING, 2 = CRITICAL)."""
@@ -234,10 +281,26 @@ class GroundStation:
         elif mtype == "PARAM_SET":
             if self._allowed(src):
                 self._param_set(_param_name(msg.param_id), msg.param_value)
+        elif mtype == "FILE_TRANSFER_PROTOCOL":
+            self._ftp_nak(msg, src)
         elif mtype == "COMMAND_LONG":
             self.counters.commands += 1
             if self._allowed(src):
                 self._ack(msg.command, MAV.MAV_RESULT_UNSUPPORTED, src)
+
+    def _ftp_nak(self, msg: Any, src: int) -> None:
+        if msg.target_system not in (0, self.codec.system_id):
+            return
+        raw = bytes(msg.payload)
+        if len(raw) < _FTP_HEADER.size:
+            return
+        seq, session, opcode = _FTP_HEADER.unpack_from(raw)[:3]
+        reply = _FTP_HEADER.pack((seq + 1) & 0xFFFF, session, _FTP_NAK, 1, opcode, 0, 0, 0)
+        reply += bytes([_FTP_ERR_UNKNOWN_COMMAND])
+        self._send(MAV.MAVLink_file_transfer_protocol_message(
+            0, src >> 8, src & 0xFF, reply.ljust(251, b"\0")
+        ))  # fmt: skip
+        self.counters.ftp_refused += 1
 
     def _arm_command(self, arm: bool, src: int) -> None:
         loop = self.loop
@@ -318,6 +381,9 @@ class GroundStation:
         if now >= self._next_att:
             self._attitude(t_s)
             self._next_att = now + self.attitude_period_s
+        if now >= self._next_values:
+            self._named_values(t_s)
+            self._next_values = now + self.values_period_s
 
     def close(self) -> None:
         if not self._closed:
@@ -351,5 +417,5 @@ def standard_params(loop: Any) -> list[Param]:
     ]
 
 
-__all__ = ["DEFAULT_GCS_IDS", "DEFAULT_GCS_URL", "GroundStation", "Param", "Tunables",
-           "standard_params"]  # fmt: skip
+__all__ = ["DEFAULT_GCS_IDS", "DEFAULT_GCS_URL", "MODE_NAMES", "NAMED_VALUES", "GroundStation",
+           "Param", "Tunables", "standard_params"]  # fmt: skip

@@ -164,6 +164,7 @@ class ServiceLoop:
         self._overruns: Callable[[], int] = lambda: 0
         self._n_transitions = 0
         self.last_u = config.safe_command_v
+        self.last_ref: tuple[float, float] = (0.0, 0.0)  # the reference of the last cycle, rad
         self.last_frame: ActuatorFrame | None = None
         self.listeners: list[Callable[[float, State, State, str], None]] = []
         #: called with (t_s, accepted, why) when an arm request is confirmed or expires
@@ -365,6 +366,7 @@ class ServiceLoop:
         # ---- reference and controller
         r = self.reference(t_rel)
         ref = (r[0] * tun.ref_pitch_gain, r[1] * tun.ref_yaw_gain)
+        self.last_ref = ref
         u_cmd = v = cfg.safe_command_v
         u = cfg.safe_command_v
         if sm.state == State.ARMED and meas is not None:

@@ -79,6 +79,8 @@ class GcsSection:
     url: str = text("mavlink:udpout:127.0.0.1:14550", max_len=256,
                     doc='MAVLink URL of the ground station ("" disables it)')  # fmt: skip
     attitude_rate_hz: float = number(20.0, unit="Hz", lo=0.0, hi=100.0, doc="ATTITUDE rate (0: none)")
+    values_rate_hz: float = number(10.0, unit="Hz", lo=0.0, hi=50.0,
+                                   doc="NAMED_VALUE_FLOAT rate: reference, voltages, state (0: none)")  # fmt: skip
     system_id: int = integer(1, lo=1, hi=254, doc="our system id towards the ground station")
     ground_station_ids: tuple[int, ...] = integers((255,), lo=1, hi=255, max_len=16,
                                                    doc="system ids whose commands are taken")  # fmt: skip

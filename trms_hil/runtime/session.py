@@ -122,6 +122,7 @@ def run_session(
             gcs = GroundStation(url, loop, standard_params(loop),
                                 system_id=config.gcs.system_id,
                                 attitude_rate_hz=config.gcs.attitude_rate_hz,
+                                values_rate_hz=config.gcs.values_rate_hz,
                                 signing=signing_for(url, config.link, "gcs"),
                                 allowed_ids=config.gcs.ground_station_ids)  # fmt: skip
         except BaseException:

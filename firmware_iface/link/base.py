@@ -243,6 +243,48 @@ class PeerLock:
         return True
 
 
+#: Time stamps of a raw traffic log: ``wall`` (the Unix clock when the frame passed) or
+#: ``rig`` (lockstep: the rig's own clock, see :class:`TapClock`).
+TAP_TIMES = ("wall", "rig")
+
+
+class TapClock:
+    """Time stamps for a link's raw traffic log.
+
+    ``wall``: ``time.time()`` when a frame is sent or received. ``rig``: the Unix time the
+    link was opened plus the rig time of the newest sensor sample that passed (sent by a
+    rig link, or received from the locked peer by a host link): a lockstep run's log then
+    carries the run's own time line (samples exactly one period apart, however fast the
+    run went), not the wall clock of a run 100 times faster than real time. A frame of
+    ours is stamped with the sample it answers.
+
+    Raises
+    ------
+    TransportError
+        An unknown mode.
+    """
+
+    __slots__ = ("_rig_s", "_t0", "rig")
+
+    def __init__(self, mode: str = "wall") -> None:
+        if mode not in TAP_TIMES:
+            raise TransportError(f"tap time {mode!r}: expected one of {', '.join(TAP_TIMES)}")
+        self.rig = mode == "rig"
+        self._t0 = time.time()
+        self._rig_s = 0.0
+
+    def saw(self, frame: Any) -> None:
+        """Follow the rig's clock (a no-op unless ``rig``)."""
+        if self.rig and type(frame) is SensorFrame:
+            self._rig_s = frame.rig_time_us * 1e-6
+
+    def now(self, t_unix_s: float | None = None) -> float:
+        """The stamp of a frame passing now (``t_unix_s``: its own wall stamp, if any)."""
+        if self.rig:
+            return self._t0 + self._rig_s
+        return time.time() if t_unix_s is None else t_unix_s
+
+
 class Link(ABC):
     """One end of the service-rig connection, exchanging :mod:`firmware_iface.frames`.
 

@@ -18,7 +18,7 @@ from typing import Any
 from firmware_iface.can.codec import CanCodec
 from firmware_iface.errors import LinkError, LinkUrlError, WireError
 from firmware_iface.frames import Frame, Heartbeat
-from firmware_iface.link.base import Link, ReadBudget, Role
+from firmware_iface.link.base import Link, ReadBudget, Role, TapClock
 from firmware_iface.transport import open_can_bus, parse_link_url
 
 #: (own node id, expected peer node id) per role.
@@ -41,7 +41,7 @@ class CanLink(Link):
         Only this node can become the peer (default: node 1 for a host, any for a rig).
     component_id : int
         Component id in our heartbeats (1).
-    tap, tx_filter, rx_filter
+    tap, tap_time, tx_filter, rx_filter
         As for :class:`~firmware_iface.link.mavlink.MavlinkLink` (items are
         ``can.Message`` objects).
     bus_options : dict
@@ -61,6 +61,7 @@ class CanLink(Link):
         peer_node: Any = _UNSET,
         component_id: int = 1,
         tap: Any = None,
+        tap_time: str = "wall",
         tx_filter: Any = None,
         rx_filter: Any = None,
         bus_options: dict[str, Any] | None = None,
@@ -86,6 +87,7 @@ class CanLink(Link):
             raise LinkError(f"{url}: {exc}") from None
         self.channel = parsed.device or "can0"
         self._tap = tap
+        self._tap_clock = TapClock(tap_time)
         self._tx_filter = tx_filter
         self._rx_filter = rx_filter
 
@@ -97,9 +99,11 @@ class CanLink(Link):
         except can.CanError as exc:
             raise OSError(str(exc)) from None
         if self._tap is not None:
-            self._tap.write(msg.arbitration_id, bytes(msg.data), t_unix_s=time.time())
+            self._tap.write(msg.arbitration_id, bytes(msg.data), t_unix_s=self._tap_clock.now())
 
     def _send_frame(self, frame: Frame) -> None:
+        if self._tap is not None:
+            self._tap_clock.saw(frame)
         msgs = self.codec.encode(frame)
         self.t_encoded = time.perf_counter()
         flt = self._tx_filter
@@ -141,10 +145,8 @@ class CanLink(Link):
                         pending.append(msg)
                     else:
                         pending.extend(flt.apply(msg, self.clock()))
+                tap = self._tap
                 for m in pending:
-                    if self._tap is not None:
-                        self._tap.write(m.arbitration_id, bytes(m.data),
-                                        t_unix_s=m.timestamp or time.time())  # fmt: skip
                     frame = decode(m)
                     if frame is not None:
                         ident = (
@@ -154,6 +156,12 @@ class CanLink(Link):
                         )
                         if admit(frame, None, ident):
                             out.append(frame)
+                            if tap is not None:
+                                self._tap_clock.saw(frame)
+                if tap is not None:  # after the decode: a sample's messages get its rig time
+                    now = self._tap_clock.now
+                    for m in pending:
+                        tap.write(m.arbitration_id, bytes(m.data), t_unix_s=now(m.timestamp or None))
                 n = len(pending)
                 pending.clear()
                 if not self._take_budget(8 * n, max(1, n)):

@@ -16,7 +16,7 @@ from typing import Any
 
 from firmware_iface.errors import LinkError, LinkUrlError, WireError
 from firmware_iface.frames import Frame
-from firmware_iface.link.base import Link, Peer, ReadBudget, Role
+from firmware_iface.link.base import Link, Peer, ReadBudget, Role, TapClock
 from firmware_iface.mavlink.codec import MAX_FRAME_LEN, MavlinkCodec
 from firmware_iface.mavlink.signing import SigningConfig
 from firmware_iface.transport import UdpInEndpoint, open_endpoint, parse_link_url
@@ -104,6 +104,7 @@ class MavlinkLink(Link):
         peer_system: Any = _UNSET,
         signing: SigningConfig | None = None,
         tap: Any = None,
+        tap_time: str = "wall",
         tx_filter: Any = None,
         rx_filter: Any = None,
         budget: ReadBudget | None = None,
@@ -134,6 +135,7 @@ class MavlinkLink(Link):
         self._stream = bool(getattr(self.endpoint, "is_stream", False))
         self._recv_from = getattr(self.endpoint, "recv_from", None)
         self._tap = tap
+        self._tap_clock = TapClock(tap_time)
         self._tx_filter = tx_filter
         self._rx_filter = rx_filter
         self._rx_split = FrameSplitter() if (tap is not None and self._stream) else None
@@ -169,7 +171,8 @@ class MavlinkLink(Link):
             for d in flt.apply(data, self.clock()):
                 self._transmit(d)
         if self._tap is not None:
-            self._tap.write(data, t_unix_s=time.time())
+            self._tap_clock.saw(frame)
+            self._tap.write(data, t_unix_s=self._tap_clock.now())
 
     def _rx(self, timeout_s: float) -> tuple[bytes, Any]:
         rf = self._recv_from
@@ -179,7 +182,7 @@ class MavlinkLink(Link):
         return self.endpoint.recv(timeout_s), None
 
     def _log_rx(self, data: bytes) -> None:
-        t = time.time()
+        t = self._tap_clock.now()
         if self._rx_split is None:
             self._tap.write(data, t_unix_s=t)
             return
@@ -216,15 +219,18 @@ class MavlinkLink(Link):
                 else:
                     pending.append((data, addr))
             n = 0
+            tap = self._tap
             for d, a in pending:
-                if self._tap is not None:
-                    self._log_rx(d)
                 src.clear()
                 frames = decode(d, src)
                 n += len(frames)
                 for f, ident in zip(frames, src):
                     if admit(f, a, ident):
                         out.append(f)
+                        if tap is not None:
+                            self._tap_clock.saw(f)
+                if tap is not None:  # logged as received, stamped after the decode (rig time)
+                    self._log_rx(d)
             pending.clear()
             if not self._take_budget(len(data), max(1, n)):
                 if not self._stream:

@@ -88,6 +88,12 @@ class Console:
 def test_mavproxy_detects_lists_params_arms_disarms_and_sees_named_values(tmp_path):
     assert MAVPROXY.exists(), "MAVProxy is a test dependency (pyproject [test], constraints.txt)"
     port = _free_udp_port()
+    # this test is about the ground station: timeouts that a loaded 2-core machine does not
+    # trip (the rig's 100 ms command timeout, the service's 3 periods), as tests/service do
+    cfg = tmp_path / "service.toml"
+    cfg.write_text("[safety]\nsensor_timeout_periods = 50\n")
+    rig_cfg = tmp_path / "rig.toml"
+    rig_cfg.write_text("[rig]\ncommand_timeout_s = 0.5\n")
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     mavproxy = subprocess.Popen(
         [sys.executable, str(MAVPROXY), "--master", f"udpin:127.0.0.1:{port}", "--nowait",
@@ -98,6 +104,7 @@ def test_mavproxy_detects_lists_params_arms_disarms_and_sees_named_values(tmp_pa
     demo = subprocess.Popen(
         [sys.executable, "-m", "trms_hil", "demo", "--realtime", "--link", "can", "--no-rerun",
          "--gcs", f"mavlink:udpout:127.0.0.1:{port}", "--duration", "40",
+         "--config", str(cfg), "--rig-config", str(rig_cfg),
          "--out", str(tmp_path / "run")],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
@@ -107,7 +114,7 @@ def test_mavproxy_detects_lists_params_arms_disarms_and_sees_named_values(tmp_pa
         con.expect(r"Loaded module trms_hil\.runtime\.gcs_mavproxy")
         con.expect(r"Detected vehicle 1:1 on link 0", 15.0)
         # the mode by name (the module's table), not "Mode(2)"
-        con.expect(r"Mode (ARMED|RUNNING)")
+        con.expect(r"Mode (DISARMED|ARMED|RUNNING|FAILSAFE)\b")
         con.expect(r"Received 5 parameters", 10.0)  # MAVProxy's own fetch at connection
         con.type("param show LIM_PITCH_RAD")
         con.expect(r"LIM_PITCH_RAD\s+1(\.0+)?\b")
@@ -117,7 +124,7 @@ def test_mavproxy_detects_lists_params_arms_disarms_and_sees_named_values(tmp_pa
         con.type("arm throttle")
         con.expect(r"Got COMMAND_ACK: COMPONENT_ARM_DISARM: IN_PROGRESS")
         con.expect(r"Got COMMAND_ACK: COMPONENT_ARM_DISARM: ACCEPTED")
-        con.expect(r"Mode (ARMED|RUNNING)")
+        con.expect(r"Mode (ARMED|RUNNING|FAILSAFE)\b")  # armed again (FAILSAFE: see below)
         con.type("status NAMED_VALUE_FLOAT")  # MAVProxy's own message store
         con.expect(r"NAMED_VALUE_FLOAT \{time_boot_ms : \d+, name : [A-Z0-9_]+, value : ")
         con.type("trms")  # the module: every named value and the state by name

@@ -422,7 +422,32 @@ def test_spawn_without_display_falls_back_to_the_web_viewer(tmp_path, silent_por
         cfg = (tmp_path / "config" / "rerun" / "analytics.json").read_text()
         assert '"analytics_enabled":false' in cfg.replace(" ", "")
         assert opt_out_of_analytics() is False  # already off: not run again
+        rep = sink.viewer_report()  # what summary.json says of the viewer
+        assert (rep["asked"], rep["mode"], rep["web_url"], rep["error"]) == ("spawn", "web",
+                                                                            sink.web_url, None)  # fmt: skip
+        assert rep["notes"] == notes and any("held by another program" in n for n in rep["notes"])
     finally:
         sink.close()
     assert sink.viewer_process is not None and sink.viewer_process.poll() is not None
     assert "recording with `rerun" in notes[-1]
+
+
+def test_open_recorder_passes_the_period_and_reports_the_viewer(tmp_path, silent_port):
+    """The loop's nominal period reaches the Rerun sink (the timing view's deadline, not a
+    median guessed from the first batch), and the viewer's outcome reaches the recorder's
+    final stats, which the service writes into summary.json (counters.telemetry.viewer)."""
+    from trms_hil.telemetry.session import open_recorder
+
+    rec = open_recorder(tmp_path / "run", rerun=True, start=False, period_s=0.004,
+                        viewer=ViewerSpec("connect", url=f"rerun+http://127.0.0.1:{silent_port}/proxy"))  # fmt: skip
+    sink = next(s for s in rec._sinks if isinstance(s, RerunSink))
+    assert sink.period_s == 0.004
+    for i in range(20):
+        rec.record(LOOP_SCHEMA.make_row(t_s=i * DT, period_s=0.01, state=2))
+    stats = rec.close()
+    assert sink.period_s == 0.004  # the measured 10 ms did not replace it
+    v = stats.to_json()["viewer"]
+    assert v["asked"] == "connect" and v["mode"] == "none"
+    assert v["error"] and "no Rerun viewer answers" in v["notes"][0]
+    none = open_recorder(tmp_path / "run2", rerun=True, start=False)
+    assert none.close().viewer is None  # no viewer asked: nothing said

@@ -18,6 +18,7 @@ a second: it serves one only when ``--gcs URL`` asks.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import signal
@@ -124,6 +125,8 @@ def run(args: argparse.Namespace) -> int:
     if args.link == "inproc" and args.realtime:
         raise TrmsError("--link inproc runs in lockstep only")
     scenario = load_scenario(args.scenario)
+    if args.duration is not None:  # the run's intended end (its metrics judge windows by it)
+        scenario = dataclasses.replace(scenario, duration_s=args.duration)
     _check_rate(args.config, scenario)
     cfg = load_service_config(args.config, rate_hz=scenario.rate_hz)  # runs at the scenario's rate
     pacing = "realtime" if args.realtime else "lockstep"
@@ -152,7 +155,10 @@ def run(args: argparse.Namespace) -> int:
             rig_opts["rig_config"] = load_rig_config(args.rig_config).replace(pacing="lockstep")
         link = open_link("inproc", scenario=scenario, **rig_opts)
     elif args.link == "mavlink":
-        opts: dict[str, object] = {"tlog": str(run_dir / "traffic.tlog")} if cfg.link.raw_log else {}
+        # a lockstep run's traffic log carries the rig's clock (the run's time line)
+        tap_time = "rig" if pacing == "lockstep" else "wall"
+        opts: dict[str, object] = ({"tlog": str(run_dir / "traffic.tlog"), "tap_time": tap_time}
+                                   if cfg.link.raw_log else {})  # fmt: skip
         signing = signing_for("mavlink:udpin:127.0.0.1:0", cfg.link, "host")
         if signing is not None:
             opts["signing"] = signing
@@ -169,7 +175,8 @@ def run(args: argparse.Namespace) -> int:
         from sim.rig import RigConfig, RigCore, RigRunner, open_rig_link
 
         channel = f"trms-demo-{os.getpid()}"
-        opts = {"candump": str(run_dir / "traffic.log")} if cfg.link.raw_log else {}
+        opts = ({"candump": str(run_dir / "traffic.log"),
+                 "tap_time": "rig" if pacing == "lockstep" else "wall"} if cfg.link.raw_log else {})  # fmt: skip
         link = open_link(f"can:virtual:{channel}", **opts)
         reopen_url, reopen_opts = f"can:virtual:{channel}", {}
         from sim.rig import load_rig_config
@@ -198,8 +205,7 @@ def run(args: argparse.Namespace) -> int:
             link.close()
             time.sleep(restart.get("down_s"))  # the service is down (the rig runs on)
             link = open_link(reopen_url, **reopen_opts)
-        duration_s = args.duration if args.duration is not None else scenario.duration_s
-        summary = run_session(link, run_dir=run_dir, duration_s=duration_s, **session)
+        summary = run_session(link, run_dir=run_dir, duration_s=scenario.duration_s, **session)
         if restart is not None:
             summary.counters["before_restart"] = {"cycles": before.cycles,
                                                   "final_state": before.final_state}  # fmt: skip

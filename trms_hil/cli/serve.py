@@ -70,6 +70,7 @@ def run(args: argparse.Namespace) -> int:
     build_controller(args.controller, cfg)  # a bad artifact is refused before anything starts
     run_dir = RunDir.create(run_path, force=args.force)
     if cfg.link.raw_log:
+        options["tap_time"] = "rig" if args.lockstep else "wall"  # lockstep: the rig's clock
         if args.link.startswith("mavlink:"):
             options["tlog"] = str(run_dir / "traffic.tlog")
         elif args.link.startswith("can:"):

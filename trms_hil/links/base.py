@@ -26,9 +26,9 @@ BACKENDS = {
     "inproc": "trms_hil.links.inproc",
 }
 
-_MAVLINK_OPTIONS = {"system_id", "component_id", "rig_system_id", "signing_key", "signing", "tlog",
+_MAVLINK_OPTIONS = {"system_id", "component_id", "rig_system_id", "signing_key", "signing", "tlog", "tap_time",
                     "budget", "peer_timeout_s", "track_sequence"}  # fmt: skip
-_CAN_OPTIONS = {"node_id", "rig_node_id", "candump", "bus_options", "budget", "peer_timeout_s",
+_CAN_OPTIONS = {"node_id", "rig_node_id", "candump", "tap_time", "bus_options", "budget", "peer_timeout_s",
                 "track_sequence"}  # fmt: skip
 
 
@@ -44,7 +44,7 @@ def open_link(url: str, **options: Any) -> Link:
 
     Options: MAVLink ``system_id``, ``component_id``, ``rig_system_id`` (the rig's system
     id, default 1), ``signing_key`` (key file path), ``tlog`` (path of a .tlog of all
-    traffic); CAN ``node_id``, ``rig_node_id``, ``candump`` (path), ``bus_options``; both
+    traffic; ``tap_time="rig"`` stamps it with the rig's clock, for lockstep runs); CAN ``node_id``, ``rig_node_id``, ``candump`` (path), ``bus_options``; both
     ``budget``, ``peer_timeout_s``, ``track_sequence``. ``inproc``: ``scenario``,
     ``rig_config``, ``params``.
 

@@ -102,7 +102,7 @@ def run_session(
     lockstep = config.loop.pacing == "lockstep"
     alarm = TelemetryAlarm()
     recorder = open_recorder(run_dir, metadata=meta, rerun=config.telemetry.rerun, viewer=viewer,
-                             saturation_v=config.saturation_v,
+                             saturation_v=config.saturation_v, period_s=config.period_s,
                              capacity=1 << 17 if lockstep else 1 << 16,
                              on_error=alarm.report)  # fmt: skip
     loop = ServiceLoop(

@@ -91,6 +91,9 @@ class RecorderStats:
         Largest queue length seen by the writer when it drained.
     capacity : int
         Queue capacity in rows.
+    viewer : dict or None
+        The live viewer, when one was asked for (a sink's ``viewer_report()``: mode, URL,
+        web URL, error, notes such as a fallback from spawn to web).
     """
 
     rows_recorded: int
@@ -105,6 +108,7 @@ class RecorderStats:
     last_sink_error: str
     max_queue_depth: int
     capacity: int
+    viewer: dict[str, Any] | None = None
 
     def to_json(self) -> dict[str, Any]:
         """The counters as a JSON-ready dict."""
@@ -333,7 +337,17 @@ class Recorder:
             last_sink_error=self._last_error,
             max_queue_depth=self._max_depth,
             capacity=self._capacity,
+            viewer=self._viewer_report(),
         )
+
+    def _viewer_report(self) -> dict[str, Any] | None:
+        for sink in self._sinks:
+            report = getattr(sink, "viewer_report", None)
+            if report is not None:
+                got: dict[str, Any] | None = report()
+                if got is not None:
+                    return got
+        return None
 
     @property
     def closed(self) -> bool:

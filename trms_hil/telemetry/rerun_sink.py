@@ -851,6 +851,22 @@ class RerunSink:
         self.viewer_notes.append(text)
         self.notify(text)
 
+    def viewer_report(self) -> dict[str, Any] | None:
+        """The live viewer for ``summary.json`` (None when none was asked for): what was
+        asked, what runs (``spawn``, ``web``, ``connect`` or ``none``), where, and the
+        notes the user was told (a fallback, a busy port, no DISPLAY, an error)."""
+        if self.viewer is None:
+            return None
+        plan = self.viewer_plan
+        return {
+            "asked": self.viewer.mode,
+            "mode": "none" if plan is None or self.viewer_error else plan.action,
+            "url": self.viewer_url,
+            "web_url": self.web_url,
+            "error": self.viewer_error,
+            "notes": list(self.viewer_notes),
+        }
+
     def _viewer_sink(self, spec: ViewerSpec) -> Any:
         rr = self._rr
         plan = plan_viewer(spec)

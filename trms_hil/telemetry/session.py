@@ -28,6 +28,7 @@ def open_recorder(
     rerun: bool = True,
     viewer: Any = None,
     saturation_v: float = 2.5,
+    period_s: float | None = None,
     capacity: int = 65536,
     flush_period_s: float = 0.05,
     extra_sinks: Sequence[Sink] = (),
@@ -49,6 +50,9 @@ def open_recorder(
         :func:`~trms_hil.telemetry.rerun_sink.parse_viewer`.
     saturation_v : float
         Saturation limit drawn in the Rerun control view.
+    period_s : float, optional
+        The loop's nominal period, drawn as the deadline of the Rerun timing view (default:
+        the median measured period of the first batch).
     capacity, flush_period_s, start
         Passed to :class:`Recorder` (``start=False`` for lockstep runs that call
         ``flush()`` themselves).
@@ -62,7 +66,7 @@ def open_recorder(
         from trms_hil.telemetry.rerun_sink import RerunSink
 
         sinks.append(RerunSink(os.fspath(run_dir), schema, saturation_v=saturation_v,
-                               viewer=viewer))
+                               viewer=viewer, period_s=period_s))
     sinks.extend(extra_sinks)
     return Recorder(schema, sinks, capacity=capacity, flush_period_s=flush_period_s, start=start,
                     on_error=on_error)

@@ -165,8 +165,81 @@ def limit_report(
     }
 
 
-def plot_artifact(art: Any, out_dir: str | Path) -> list[str]:
-    """Singular-value plots (open loop, closed loop, sensitivities, weights) and step responses."""
+def _sv_db(M: np.ndarray) -> np.ndarray:
+    """Singular values (largest first) per frequency, in dB."""
+    return 20 * np.log10(np.maximum(np.linalg.svd(M, compute_uv=False), 1e-300))
+
+
+def _crossovers_rad_s(w: np.ndarray, db: np.ndarray) -> list[float]:
+    """Frequencies where a curve crosses 0 dB downward (log-linear interpolation)."""
+    out = []
+    for k in np.nonzero((db[:-1] >= 0) & (db[1:] < 0))[0]:
+        f = db[k] / (db[k] - db[k + 1])
+        out.append(float(w[k] * (w[k + 1] / w[k]) ** f))
+    return out
+
+
+def _sv_panel(ax: Any, w: np.ndarray, M: np.ndarray, color: str, label: str,
+              ls: str = "-") -> np.ndarray:  # fmt: skip
+    """σ̄ (solid/``ls``) and σ̲ (dotted) of ``M`` with labels; returns the dB values."""
+    db = _sv_db(M)
+    ax.semilogx(w, db[:, 0], color=color, ls=ls, label=f"σ̄({label})")
+    ax.semilogx(w, db[:, -1], color=color, ls=":", label=f"σ̲({label})")
+    return db
+
+
+def _nyquist(ax: Any, Ts: float) -> None:
+    wn = math.pi / Ts
+    ax.axvline(wn, color="0.4", lw=1.0, ls="-.", label=f"Nyquist π/Ts = {wn:.0f} rad/s")
+
+
+def _mark_crossovers(ax: Any, w: np.ndarray, db: np.ndarray, name: str) -> list[float]:
+    """0 dB line and the crossover marks of σ̄ and σ̲ of a loop."""
+    ax.axhline(0.0, color="k", lw=0.6)
+    xs = []
+    for col, tag in ((0, "σ̄"), (db.shape[1] - 1, "σ̲")):
+        for wc in _crossovers_rad_s(w, db[:, col]):
+            ax.plot([wc], [0.0], "kv", ms=6)
+            ax.annotate(f"{tag}({name}) ωc = {wc:.3g} rad/s", (wc, 0.0), textcoords="offset points",
+                        xytext=(6, 8 if col == 0 else -14), fontsize=7)  # fmt: skip
+            xs.append(wc)
+    return xs
+
+
+def _settling_s(t: np.ndarray, y: np.ndarray, target: float, band: float) -> float:
+    """First sample time after which ``y`` stays within ``±band·|target|`` of ``target``
+    (inf if the last sample is outside)."""
+    out = np.abs(y - target) > band * abs(target)
+    if out[-1]:
+        return math.inf
+    idx = np.nonzero(out)[0]
+    return float(t[idx[-1] + 1]) if idx.size else float(t[0])
+
+
+def _runtime_step(art: Any, axis: int, amplitude: float, duration_s: float) -> tuple[Any, ...]:
+    """Step of the linear loop the runtime closes (NDI linearized, nominal plant, no delay,
+    no saturation): times, angles (n, 2) and the applied voltages u (n, 2)."""
+    from trms_hil.design.margins import runtime_loop
+    from trms_hil.linsys import step_response
+
+    loop = runtime_loop(art)
+    n = round(duration_s / art.Ts)
+    out = step_response(loop.closed, n, axis, amplitude)
+    return np.arange(n) * art.Ts, out[:, 0:2], out[:, 6:8]
+
+
+def plot_artifact(art: Any, out_dir: str | Path, saturation_v: float = 2.5,
+                  band: float = 0.02) -> list[str]:  # fmt: skip
+    """Singular-value plots (open loop, closed loop, reference, noise weight) and the linear
+    step responses of an artifact, as PNG files in ``out_dir``.
+
+    Every singular-value plot draws σ̄ (solid) and σ̲ (dotted) of each curve with its unit,
+    the Nyquist frequency π/Ts and, for loops, the 0 dB crossovers of σ̄ and σ̲. The step
+    plot (``step_linear.png``) is the loop the runtime closes (NDI linearized, nominal
+    plant): angles with the reference and the ±``band`` settling band of the step, the
+    settling instant marked, and the applied voltages with the ±``saturation_v`` rails (the
+    linear loop does not saturate: a curve beyond them is what the rig would clip).
+    """
     import matplotlib
 
     matplotlib.use("Agg")
@@ -183,10 +256,7 @@ def plot_artifact(art: Any, out_dir: str | Path) -> list[str]:
     So = np.linalg.inv(np.eye(2)[None] + L)
     T_ref = np.einsum("wij,wjk,wkl->wil", So, Gf, Krf)  # r -> y
     KS = np.einsum("wij,wjk->wik", Kyf, So)
-
-    def sv(M: np.ndarray) -> np.ndarray:
-        return 20 * np.log10(np.maximum(np.linalg.svd(M, compute_uv=False), 1e-300))
-
+    vin = "v (NDI virtual input)" if art.structure == "ndi" else "u"
     files = []
 
     def save(fig: Any, name: str) -> None:
@@ -196,40 +266,50 @@ def plot_artifact(art: Any, out_dir: str | Path) -> list[str]:
         plt.close(fig)
         files.append(str(p))
 
-    fig, ax = plt.subplots(figsize=(7, 4.5))
-    ax.semilogx(w, sv(Gf), "C0", label="design plant G")
-    ax.semilogx(w, sv(L), "C1", label="loop G·Ky")
-    ax.set(xlabel="ω (rad/s)", ylabel="singular values (dB)", title="Open loop (cf. Fig. 11)")
-    ax.grid(True, which="both", alpha=0.3)
-    _dedupe_legend(ax)
+    def finish(ax: Any, ylabel: str, title: str) -> None:
+        ax.set(xlabel="ω (rad/s)", ylabel=ylabel, title=title)
+        ax.set_xlim(w[0], 1.15 * math.pi / art.Ts)
+        ax.grid(True, which="both", alpha=0.3)
+        _dedupe_legend(ax)
+
+    fig, axs = plt.subplots(1, 2, figsize=(12, 4.5))
+    _sv_panel(axs[0], w, Gf, "C0", "G")
+    _nyquist(axs[0], art.Ts)
+    finish(axs[0], "gain (dB re 1 rad/V)", f"Design plant G: {vin} → angles (cf. Fig. 11)")
+    dbL = _sv_panel(axs[1], w, L, "C1", "G·Ky")
+    _mark_crossovers(axs[1], w, dbL, "L")
+    _nyquist(axs[1], art.Ts)
+    finish(axs[1], "gain (dB, rad/rad)", "Loop at the output L = −G·Ky")
     save(fig, "sv_open_loop.png")
 
     fig, ax = plt.subplots(figsize=(7, 4.5))
-    ax.semilogx(w, sv(T_ref), "C0", label="r → y achieved")
+    _sv_panel(ax, w, T_ref, "C0", "r → y")
     wm = art.weights.get("M") if isinstance(art.weights, dict) else None
     if wm:
         from trms_hil.design.weights import ReferenceModel, diag_ss
 
         Mss = diag_ss([ReferenceModel(**m).to_ss() for m in wm])
-        ax.semilogx(w, sv(freqresp(Mss, w)), "k--", label="reference model M")
-    ax.set(xlabel="ω (rad/s)", ylabel="dB", title="Reference response vs model (cf. Fig. 12)")
-    ax.grid(True, which="both", alpha=0.3)
-    _dedupe_legend(ax)
+        _sv_panel(ax, w, freqresp(Mss, w), "k", "M", ls="--")
+    _nyquist(ax, art.Ts)
+    finish(ax, "gain (dB, rad/rad)", "Reference response r → y vs model (cf. Fig. 12)")
     save(fig, "sv_reference.png")
 
-    fig, ax = plt.subplots(figsize=(7, 4.5))
-    ax.semilogx(w, sv(So), "C0", label="S (output sensitivity)")
-    ax.semilogx(w, sv(np.eye(2)[None] - So), "C2", label="T = I - S")
-    ax.semilogx(w, sv(KS), "C3", label="Ky·S")
+    fig, axs = plt.subplots(1, 2, figsize=(12, 4.5))
+    _sv_panel(axs[0], w, So, "C0", "S")
+    _sv_panel(axs[0], w, np.eye(2)[None] - So, "C2", "T")
     wp = art.weights.get("Wp") if isinstance(art.weights, dict) else None
     if wp:
         from trms_hil.design.weights import PerformanceWeight, diag_ss
 
         Wps = diag_ss([PerformanceWeight(**p).to_ss() for p in wp])
-        ax.semilogx(w, -sv(freqresp(Wps, w)), "k--", label="1/Wp")
-    ax.set(xlabel="ω (rad/s)", ylabel="dB", title="Closed loop (cf. Figs 13, 15)")
-    ax.grid(True, which="both", alpha=0.3)
-    _dedupe_legend(ax)
+        dbw = _sv_db(freqresp(Wps, w))
+        axs[0].semilogx(w, -dbw[:, 0], "k--", label="1/σ̄(Wp)")
+    axs[0].axhline(0.0, color="k", lw=0.6)
+    _nyquist(axs[0], art.Ts)
+    finish(axs[0], "gain (dB, rad/rad)", "Output sensitivity S and T = I − S (cf. Fig. 13)")
+    _sv_panel(axs[1], w, KS, "C3", "Ky·S")
+    _nyquist(axs[1], art.Ts)
+    finish(axs[1], "gain (dB re 1 V/rad)", f"Noise to control Ky·S: angle → {vin} (cf. Fig. 15)")
     save(fig, "sv_closed_loop.png")
 
     wn = art.weights.get("Wn") if isinstance(art.weights, dict) else None
@@ -238,25 +318,34 @@ def plot_artifact(art: Any, out_dir: str | Path) -> list[str]:
 
         Wns = diag_ss([NoiseWeight(**p).to_ss() for p in wn])
         fig, ax = plt.subplots(figsize=(7, 4.5))
-        ax.semilogx(w, sv(freqresp(Wns, w)), "C4", label="Wn")
-        ax.set(xlabel="ω (rad/s)", ylabel="dB", title="Noise weight (cf. Fig. 14)")
-        ax.grid(True, which="both", alpha=0.3)
-        _dedupe_legend(ax)
+        _sv_panel(ax, w, freqresp(Wns, w), "C4", "Wn")
+        _nyquist(ax, art.Ts)
+        finish(ax, "gain (dB re 1 rad)", "Noise weight Wn (cf. Fig. 14)")
         save(fig, "noise_weight.png")
 
-    fig, axs = plt.subplots(2, 2, figsize=(10, 6), sharex=True)
+    fig, axs = plt.subplots(2, 2, figsize=(12, 6.5), sharex="col")
     for axis, amp in ((0, 0.2), (1, 0.4)):
-        r = linear_step_response(art, 8.0, axis, amp)
-        axs[0, axis].plot(r.t_s, r.y[:, 0], label="pitch")
-        axs[0, axis].plot(r.t_s, r.y[:, 1], label="yaw")
-        axs[0, axis].axhline(amp, color="k", lw=0.5, ls=":")
-        axs[0, axis].set(title=f"{('pitch', 'yaw')[axis]} step {amp} rad (linear)", ylabel="rad")
-        axs[1, axis].plot(r.t_s, r.u[:, 0], label="u1/v1")
-        axs[1, axis].plot(r.t_s, r.u[:, 1], label="u2/v2")
-        axs[1, axis].set(xlabel="t (s)", ylabel="V")
-        for a in axs[:, axis]:
+        t, y, u = _runtime_step(art, axis, amp, 8.0)
+        name = ("pitch", "yaw")[axis]
+        top, bot = axs[0, axis], axs[1, axis]
+        top.plot(t, y[:, 0], "C0", label="pitch θ")
+        top.plot(t, y[:, 1], "C1", label="yaw φ")
+        top.axhline(amp, color="k", lw=0.8, ls="--", label="reference")
+        top.axhspan(amp * (1 - band), amp * (1 + band), color="C2", alpha=0.2,
+                    label=f"±{band:.0%} settling band")  # fmt: skip
+        ts = _settling_s(t, y[:, axis], amp, band)
+        if math.isfinite(ts):
+            top.axvline(ts, color="C2", lw=1.0, label=f"settled {ts:.3g} s")
+        top.set(title=f"{name} step {amp} rad, linear runtime loop (NDI, nominal plant)",
+                ylabel="angle (rad)")  # fmt: skip
+        bot.plot(t, u[:, 0], "C0", label="u1 applied (main rotor)")
+        bot.plot(t, u[:, 1], "C1", label="u2 applied (tail rotor)")
+        for v in (saturation_v, -saturation_v):
+            bot.axhline(v, color="r", lw=1.0, ls="--", label=f"±{saturation_v:g} V rails")
+        bot.set(xlabel="t (s)", ylabel="voltage (V)")
+        for a in (top, bot):
             a.grid(True, alpha=0.3)
-            a.legend(fontsize=8)
+            _dedupe_legend(a)
     save(fig, "step_linear.png")
     return files
 

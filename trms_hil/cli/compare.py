@@ -33,6 +33,16 @@ CONTROLLERS = (
     ("moi", "moi.json"),
 )
 
+#: each controller's own target, (settling pitch, settling yaw [s], overshoot [%]): the
+#: paper's Table 4 rows for loop shaping and mixed sensitivity, issue 10's rows for PID and
+#: the MOI controller (its must)
+TARGETS = {
+    "pid": (5.0, 5.0, 10.0),
+    "loop_shaping": (3.5, 4.0, 5.0),
+    "mixed_sensitivity": (3.2, 3.6, 5.0),
+    "moi": (2.0, 2.5, 2.0),
+}
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenario", default="default", metavar="NAME|FILE")
@@ -47,8 +57,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--workers", type=int, default=None,
                         help="LocalCluster workers for the box campaign (default in process)")  # fmt: skip
     parser.add_argument("--no-margins", action="store_true", help="skip the linear margins")
-    parser.add_argument("--limit", action="store_true",
-                        help="also settling as a multiple of the minimum-time bound (about 1 min)")  # fmt: skip
+    parser.add_argument("--no-limit", action="store_true",
+                        help="skip the minimum-time bound (about 1 min) and the multiples of it")  # fmt: skip
     parser.add_argument("--json", action="store_true", help="print one JSON object")
 
 
@@ -137,8 +147,10 @@ def run(args: argparse.Namespace) -> int:
     from trms_hil.telemetry.report import (
         ControllerResult,
         build_figures,
+        four_way_summary,
         robustness_figures,
         robustness_markdown,
+        summary_markdown,
         write_report,
     )
 
@@ -192,17 +204,22 @@ def run(args: argparse.Namespace) -> int:
                 box[label] = summary_json(res)
                 box_rows[label] = res.rows
     limit = None
-    if args.limit:
+    if not args.no_limit:
         from trms_hil.design.analysis import limit_report
 
         limit = limit_report(arts, scenario)
+    nominal = {n: ControllerResult.from_run(n, r) for n, r in runs.items()}
+    summary = four_way_summary(names, TARGETS, nominal=nominal, margins=margins, box=box or None,
+                               box_rows=box_rows, experimental=experimental, limit=limit)  # fmt: skip
     md = robustness_markdown(names, margins=margins, box=box or None, experimental=experimental,
                              experimental_name=exp_sc.name if exp_sc else "", limit=limit)  # fmt: skip
-    if md.strip():
-        with open(files.markdown, "a", encoding="utf-8") as fh:
-            fh.write("\n" + md)
+    tables = files.markdown.read_text(encoding="utf-8")
+    title, _, rest = tables.partition("\n")
+    files.markdown.write_text(f"{title}\n\n{summary_markdown(names, summary)}{rest}"
+                              + ("\n" + md if md.strip() else ""), encoding="utf-8")  # fmt: skip
     if not args.no_plots:
         extra_figs += robustness_figures(names, out, margins=margins, box_rows=box_rows)
+    report["summary"] = summary
     report["robustness"] = {
         "margins": margins,
         "box": box,

@@ -598,18 +598,18 @@ def robustness_markdown(
 
         row("γ", lambda m: _f(m.get("gamma")))
         for pt, lab in (("input", "input"), ("sensor", "sensors"), ("output", "angle-only output")):
-            row(f"simultaneous α, {lab}", lambda m, pt=pt: _f(m["sim_alpha"].get(pt), ".3f"))
+            row(f"simultaneous α, {lab}", lambda m, pt=pt: _f(m["sim_alpha"].get(pt)))
         for pt, lab in (("input", "input"), ("sensor", "sensors")):
-            row(f"weakest loop α, {lab}", lambda m, pt=pt: _f(m["loop_alpha"].get(pt), ".3f"))
+            row(f"weakest loop α, {lab}", lambda m, pt=pt: _f(m["loop_alpha"].get(pt)))
         row("GM u1 / u2 [dB]", lambda m: f"{_f(m['gm_db'][0], '.1f')} / {_f(m['gm_db'][1], '.1f')}")
         row("PM u1 / u2 [°]", lambda m: f"{_f(m['pm_deg'][0], '.1f')} / {_f(m['pm_deg'][1], '.1f')}")
         row("delay margin u1 / u2 / both [ms]",
-            lambda m: " / ".join(_f(x, ".0f") for x in m["delay_margin_ms"]))  # fmt: skip
+            lambda m: " / ".join(_f(x) for x in m["delay_margin_ms"]))  # fmt: skip
         row("Ms / Mt", lambda m: f"{_f(m['ms'], '.2f')} / {_f(m['mt'], '.2f')}")
         row("u1 / u2 rms at 0.1° noise [V]",
             lambda m: f"{_f(m['noise_u_rms_v'][0], '.3f')} / {_f(m['noise_u_rms_v'][1], '.3f')}")  # fmt: skip
         row("with 20 ms loop delay: simultaneous α input",
-            lambda m: _f(m.get("delay20", {}).get("sim_alpha", {}).get("input"), ".3f"))  # fmt: skip
+            lambda m: _f(m.get("delay20", {}).get("sim_alpha", {}).get("input")))  # fmt: skip
         for v in (6, 7):
             row(f"linear box ({v}-state): unstable corners / interior",
                 lambda m, v=v: "—" if str(v) not in m.get("box_linear", {}) else
@@ -632,10 +632,12 @@ def robustness_markdown(
                      ctl: dict[str, Any] = ctl) -> None:  # fmt: skip
                 rows.append([label] + [fn(ctl[n]) if n in ctl else "—" for n in names])
 
-            brow("stable (no divergence, no limit cycle)", lambda c: f"{c['fraction_stable']:.1%}")
+            brow("stable (no divergence, no limit cycle)",
+                 lambda c: f"{fmt_sig(100.0 * c['fraction_stable'])} %")  # fmt: skip
             brow("unstable plants (diverged / limit cycle)",
                  lambda c: f"{c['diverged']} / {c['limit_cycles']}")  # fmt: skip
-            brow("meeting the spec", lambda c: f"{c['fraction_meeting_spec']:.1%}")
+            brow("meeting the campaign spec (the MOI's)",
+                 lambda c: f"{fmt_sig(100.0 * c['fraction_meeting_spec'])} %")  # fmt: skip
             for key, lab in (("pitch.settling_time_s", "settling θ [s]"),
                              ("yaw.settling_time_s", "settling φ [s]"),
                              ("pitch.overshoot_pct", "overshoot θ [%]"),
@@ -753,3 +755,139 @@ def robustness_figures(
         plt.close(fig)
         files.append(p)
     return files
+
+
+# ------------------------------------------------------------------ four-way summary
+def _own_row_fraction(rows: Sequence[dict[str, Any]], name: str,
+                      target: tuple[float, float, float]) -> float | None:  # fmt: skip
+    """Fraction of a campaign's plants on which ``name`` is stable and its worst step meets
+    ``target`` = (settling pitch, settling yaw [s], overshoot [%])."""
+    rs = [r for r in rows if r["controller"] == name]
+    if not rs:
+        return None
+    ok = [float(r.get("stable", 0.0)) == 1.0
+          and float(r["pitch.settling_time_s"]) <= target[0]
+          and float(r["yaw.settling_time_s"]) <= target[1]
+          and float(r["pitch.overshoot_pct"]) <= target[2]
+          and float(r["yaw.overshoot_pct"]) <= target[2] for r in rs]  # fmt: skip
+    return float(np.mean(ok))
+
+
+def four_way_summary(
+    names: Sequence[str],
+    targets: Mapping[str, tuple[float, float, float]],
+    *,
+    nominal: Mapping[str, ControllerResult],
+    margins: Mapping[str, dict[str, Any]] | None = None,
+    box: Mapping[str, dict[str, Any]] | None = None,
+    box_rows: Mapping[str, Sequence[dict[str, Any]]] | None = None,
+    experimental: Mapping[str, ControllerResult] | None = None,
+    limit: dict[str, Any] | None = None,
+) -> dict[str, dict[str, Any]]:
+    """Per controller the headline figures of a comparison (JSON-ready, full floats):
+    its own target row, nominal settling/overshoot (mean and worst step of the service
+    run), settling as a multiple of the minimum-time bound, box fraction stable and meeting
+    its own row per campaign, simultaneous α at the input and the sensors, the delay
+    margin (both motors), noise-to-u, and the experimental scenario's settling/overshoot."""
+    lim = {r["controller"]: r for r in (limit or {}).get("controllers", [])}
+    out: dict[str, dict[str, Any]] = {}
+    for n in names:
+        t = targets.get(n)
+        s: dict[str, Any] = {"target": None if t is None else
+                             {"settling_s": [t[0], t[1]], "overshoot_pct": t[2]}}  # fmt: skip
+        r = nominal.get(n)
+        if r is not None:
+            for ax in ("pitch", "yaw"):
+                a = r.metrics.axis(ax)
+                w = a.worst()
+                s[f"nominal.{ax}.settling_time_s"] = _num(a.settling_time_s)
+                s[f"nominal.{ax}.settling_time_worst_s"] = _num(w.get("settling_time_s"))
+                s[f"nominal.{ax}.overshoot_pct"] = _num(w.get("overshoot_pct"))
+                s[f"nominal.{ax}.n_unsettled"] = a.n_unsettled
+        if n in lim:
+            for ax in ("pitch", "yaw"):
+                s[f"limit.{ax}.multiple"] = lim[n].get(f"{ax}.multiple")
+        for label, summ in (box or {}).items():
+            c = summ["controllers"].get(n)
+            if c is None:
+                continue
+            s[f"box.{label}.fraction_stable"] = c["fraction_stable"]
+            rows = (box_rows or {}).get(label)
+            s[f"box.{label}.fraction_meeting_own_target"] = (
+                None if rows is None or t is None else _own_row_fraction(rows, n, t))
+        m = (margins or {}).get(n)
+        if m is not None:
+            s["alpha_sim.input"] = m["sim_alpha"].get("input")
+            s["alpha_sim.sensor"] = m["sim_alpha"].get("sensor")
+            s["delay_margin_ms.both"] = m["delay_margin_ms"][2]
+            s["noise_u_rms_v"] = list(m["noise_u_rms_v"])
+        e = (experimental or {}).get(n)
+        if e is not None:
+            for ax in ("pitch", "yaw"):
+                a = e.metrics.axis(ax)
+                s[f"experimental.{ax}.settling_time_s"] = _num(a.settling_time_s)
+                s[f"experimental.{ax}.overshoot_pct"] = _num(a.overshoot_pct)
+                s[f"experimental.{ax}.n_unsettled"] = a.n_unsettled
+        out[n] = s
+    return out
+
+
+def summary_markdown(names: Sequence[str], summary: Mapping[str, dict[str, Any]]) -> str:
+    """The four-way summary table (Markdown, 3 significant digits, controllers in
+    ``names`` order)."""
+
+    def pair(s: dict[str, Any], a: str, b: str, flags: str | None = None) -> str:
+        if a not in s and b not in s:
+            return "—"
+        txt = f"{_f(s.get(a))} / {_f(s.get(b))}"
+        if flags:
+            nu = sum(int(s.get(flags.format(ax)) or 0) for ax in ("pitch", "yaw"))
+            txt += f" ({nu} not settled)" if nu else ""
+        return txt
+
+    def pct(x: Any) -> str:
+        return "—" if x is None else f"{fmt_sig(100.0 * float(x))} %"
+
+    rows: list[list[str]] = []
+
+    def row(label: str, fn: Any) -> None:
+        rows.append([label] + [fn(summary[n]) if n in summary else "—" for n in names])
+
+    row("target: settling θ / φ [s], overshoot [%]",
+        lambda s: "—" if s["target"] is None else
+        f"≤ {_f(s['target']['settling_s'][0])} / {_f(s['target']['settling_s'][1])}, "
+        f"≤ {_f(s['target']['overshoot_pct'])}")  # fmt: skip
+    row("nominal settling θ / φ, mean [s]",
+        lambda s: pair(s, "nominal.pitch.settling_time_s", "nominal.yaw.settling_time_s",
+                       "nominal.{}.n_unsettled"))  # fmt: skip
+    row("nominal settling θ / φ, worst step [s]",
+        lambda s: pair(s, "nominal.pitch.settling_time_worst_s", "nominal.yaw.settling_time_worst_s"))  # fmt: skip
+    row("nominal overshoot θ / φ, worst step [%]",
+        lambda s: pair(s, "nominal.pitch.overshoot_pct", "nominal.yaw.overshoot_pct"))
+    if any("limit.pitch.multiple" in summary[n] for n in summary):
+        row("× minimum-time bound θ / φ",
+            lambda s: pair(s, "limit.pitch.multiple", "limit.yaw.multiple"))  # fmt: skip
+    labels = sorted({k.split(".")[1] for n in summary for k in summary[n]
+                     if k.startswith("box.")}, reverse=True)  # fmt: skip
+    for lab in labels:
+        row(f"box {lab}: stable", lambda s, lab=lab: pct(s.get(f"box.{lab}.fraction_stable")))
+        row(f"box {lab}: meeting its target",
+            lambda s, lab=lab: pct(s.get(f"box.{lab}.fraction_meeting_own_target")))  # fmt: skip
+    row("simultaneous α input / sensors",
+        lambda s: pair(s, "alpha_sim.input", "alpha_sim.sensor"))  # fmt: skip
+    row("delay margin, both motors [ms]", lambda s: _f(s.get("delay_margin_ms.both")))
+    row("u1 / u2 rms at 0.1° noise [V]",
+        lambda s: "—" if "noise_u_rms_v" not in s else
+        f"{_f(s['noise_u_rms_v'][0])} / {_f(s['noise_u_rms_v'][1])}")  # fmt: skip
+    row("experimental settling θ / φ, mean [s]",
+        lambda s: pair(s, "experimental.pitch.settling_time_s", "experimental.yaw.settling_time_s",
+                       "experimental.{}.n_unsettled"))  # fmt: skip
+    row("experimental overshoot θ / φ, mean [%]",
+        lambda s: pair(s, "experimental.pitch.overshoot_pct", "experimental.yaw.overshoot_pct"))  # fmt: skip
+    head = ["## Summary: the four controllers side by side", "",
+            "Each controller against its own target (the paper's row for it; the issue's for "
+            "the MOI). Nominal: the service run on this scenario (lockstep). Box: the "
+            "campaigns below (stable = no divergence, no limit cycle; meeting its target = "
+            "stable and the worst step within the target). α, delay margin, noise: the linear "
+            "loop the runtime closes (tables below).", ""]  # fmt: skip
+    return "\n".join([*head, _md_table(["", *names], rows), ""]) + "\n"

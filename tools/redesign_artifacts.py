@@ -3,8 +3,8 @@
 
     python tools/redesign_artifacts.py [NAME ...] [--workers N] [--check]
 
-For each ``trms_hil/controllers/NAME.json`` (default: every shipped H∞ artifact whose
-matrices come from ``hinf_synthesize``: moi, mixsyn): read the spec it carries (the
+For each ``trms_hil/controllers/NAME.json`` (default: every shipped artifact designed
+from its spec: moi, mixsyn and the other baselines lsc, pid): read the spec it carries (the
 TOML beside it plus ``[optimum]``), design again at that optimum
 (``design.candidates.design_from_spec``, what ``trms-hil design --no-search`` does),
 evaluate it over the spec's whole evaluation (the engine, in process or on a
@@ -28,7 +28,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 CONTROLLERS = ROOT / "trms_hil" / "controllers"
-DEFAULT = ("moi", "mixsyn")
+DEFAULT = ("moi", "mixsyn", "lsc", "pid")
 
 
 def main() -> int:

@@ -218,7 +218,8 @@ def run(args: argparse.Namespace) -> int:
     files.markdown.write_text(f"{title}\n\n{summary_markdown(names, summary)}{rest}"
                               + ("\n" + md if md.strip() else ""), encoding="utf-8")  # fmt: skip
     if not args.no_plots:
-        extra_figs += robustness_figures(names, out, margins=margins, box_rows=box_rows)
+        extra_figs += robustness_figures(names, out, margins=margins, box_rows=box_rows,
+                                         targets=TARGETS)  # fmt: skip
     report["summary"] = summary
     report["robustness"] = {
         "margins": margins,

@@ -297,13 +297,16 @@ def plot_artifact(art: Any, out_dir: str | Path, saturation_v: float = 2.5,
     fig, axs = plt.subplots(1, 2, figsize=(12, 4.5))
     _sv_panel(axs[0], w, So, "C0", "S")
     _sv_panel(axs[0], w, np.eye(2)[None] - So, "C2", "T")
-    wp = art.weights.get("Wp") if isinstance(art.weights, dict) else None
+    wp = None
+    if isinstance(art.weights, dict):  # the MOI's Wp, or mixed sensitivity's W1 (the same form)
+        wp = art.weights.get("Wp") or (art.weights.get("W1") if art.kind == "hinf_mixsyn" else None)
     if wp:
         from trms_hil.design.weights import PerformanceWeight, diag_ss
 
         Wps = diag_ss([PerformanceWeight(**p).to_ss() for p in wp])
         dbw = _sv_db(freqresp(Wps, w))
-        axs[0].semilogx(w, -dbw[:, 0], "k--", label="1/σ̄(Wp)")
+        axs[0].semilogx(w, -dbw[:, 0], "k--",
+                        label="1/σ̄(W1)" if art.kind == "hinf_mixsyn" else "1/σ̄(Wp)")  # fmt: skip
     axs[0].axhline(0.0, color="k", lw=0.6)
     _nyquist(axs[0], art.Ts)
     finish(axs[0], "gain (dB, rad/rad)", "Output sensitivity S and T = I − S (cf. Fig. 13)")

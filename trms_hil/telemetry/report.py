@@ -687,10 +687,12 @@ def robustness_figures(
     margins: Mapping[str, dict[str, Any]] | None = None,
     box_rows: Mapping[str, Sequence[dict[str, Any]]] | None = None,
     spec: tuple[float, float, float] = (2.0, 2.5, 2.0),
+    targets: Mapping[str, tuple[float, float, float]] | None = None,
 ) -> list[Path]:
     """``fig_margins.png`` (disk margins, delay margins, noise-to-u side by side) and
     ``fig_box_<label>.png`` (per controller the distribution of the worst-step settling
-    and overshoot over the box plants as empirical CDFs, spec bounds marked)."""
+    and overshoot over the box plants as empirical CDFs, the campaign spec's bounds dashed
+    and, with ``targets``, each controller's own target dotted in its colour)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -699,27 +701,41 @@ def robustness_figures(
     out = Path(out_dir)
     files: list[Path] = []
     if margins:
-        fig, axs = plt.subplots(1, 3, figsize=(14, 4.2))
+        fig, axs = plt.subplots(1, 3, figsize=(15, 4.6))
         x = np.arange(len(names))
         width = 0.25
-        for k, (pt, lab) in enumerate((("input", "input"), ("sensor", "sensors"),
-                                       ("output", "angle-only out"))):  # fmt: skip
-            vals = [margins[n]["sim_alpha"].get(pt) or 0.0 for n in names]
-            axs[0].bar(x + (k - 1) * width, vals, width, label=lab, color=_COLORS[k])
+        ticks = [n.replace("_", "\n") for n in names]
+
+        def bars(ax: Any, vals: list[Any], k: int, off: float, lab: str,
+                 missing: str = "n/a") -> None:  # fmt: skip
+            """Bars; a missing value is marked with ``missing``."""
+            v = [float(x) if x is not None else 0.0 for x in vals]
+            ax.bar(x + off, v, width, label=lab, color=_COLORS[k])
+            for xi, raw in zip(x + off, vals):
+                if raw is None:
+                    ax.text(xi, 0.0, missing, ha="center", va="bottom", fontsize=7, rotation=90)
+
+        for k, (pt, lab) in enumerate((("input", "input (motors)"), ("sensor", "sensors"),
+                                       ("output", "angle-only output"))):  # fmt: skip
+            bars(axs[0], [margins[n]["sim_alpha"].get(pt) for n in names], k,
+                 (k - 1) * width, lab)  # fmt: skip
         axs[0].axhline(0.5, color="k", ls="--", lw=1, label="MOI must 0.5")
         axs[0].axhline(0.4, color="grey", ls=":", lw=1, label="baselines 0.4")
-        axs[0].set(title="simultaneous disk margin α", ylabel="α", xticks=x, xticklabels=names)
+        axs[0].set(title="simultaneous disk margin α (runtime loop)", ylabel="α (–)",
+                   xticks=x, xticklabels=ticks)  # fmt: skip
         for k, lab in enumerate(("u1", "u2", "both")):
-            vals = [(margins[n]["delay_margin_ms"][k] or 0.0) for n in names]
-            axs[1].bar(x + (k - 1) * width, vals, width, label=lab, color=_COLORS[k])
-        axs[1].axhline(60, color="k", ls="--", lw=1, label="must 60 ms")
-        axs[1].set(title="delay margin", ylabel="ms", xticks=x, xticklabels=names)
+            bars(axs[1], [margins[n]["delay_margin_ms"][k] for n in names], k,
+                 (k - 1) * width, lab, missing="> 1 s")  # fmt: skip
+        axs[1].axhline(60, color="k", ls="--", lw=1, label="MOI must 60 ms")
+        axs[1].set(title="delay margin (extra loop delay)", ylabel="delay (ms)", xticks=x,
+                   xticklabels=ticks)  # fmt: skip
         for k, lab in enumerate(("u1", "u2")):
-            vals = [margins[n]["noise_u_rms_v"][k] or 0.0 for n in names]
-            axs[2].bar(x + (k - 0.5) * width, vals, width, label=lab, color=_COLORS[k])
-        axs[2].axhline(0.25, color=_COLORS[0], ls="--", lw=1, label="u1 must 0.25 V")
-        axs[2].axhline(0.15, color=_COLORS[1], ls="--", lw=1, label="u2 must 0.15 V")
-        axs[2].set(title="u rms at 0.1° sensor noise", ylabel="V", xticks=x, xticklabels=names)
+            bars(axs[2], [margins[n]["noise_u_rms_v"][k] for n in names], k,
+                 (k - 0.5) * width, lab)  # fmt: skip
+        axs[2].axhline(0.25, color=_COLORS[0], ls="--", lw=1, label="MOI must u1 0.25 V")
+        axs[2].axhline(0.15, color=_COLORS[1], ls="--", lw=1, label="MOI must u2 0.15 V")
+        axs[2].set(title="u rms at 0.1° white sensor noise", ylabel="voltage rms (V)",
+                   xticks=x, xticklabels=ticks)  # fmt: skip
         for a in axs:
             a.legend(fontsize=7)
             a.grid(axis="y", alpha=0.3)
@@ -734,21 +750,26 @@ def robustness_figures(
                   ("yaw.settling_time_s", spec[1], "worst φ settling [s]", 10.0),
                   ("pitch.overshoot_pct", spec[2], "worst θ overshoot [%]", 20.0),
                   ("yaw.overshoot_pct", spec[2], "worst φ overshoot [%]", 20.0))  # fmt: skip
-        for a, (key, bound, lab, cap) in zip(axs, panels):
+        for j, (a, (key, bound, lab, cap)) in enumerate(zip(axs, panels)):
             for k, n in enumerate(names):
                 v = np.array([float(r.get(key, math.inf)) for r in rows if r["controller"] == n])
                 if v.size == 0:
                     continue
                 v = np.sort(np.where(np.isfinite(v), np.minimum(v, cap), cap))
-                frac = np.mean(v <= bound)
+                own = (targets or {}).get(n)
+                b = bound if own is None else own[min(j, 2)]
+                frac = np.mean(v <= b)
                 a.step(v, np.arange(1, v.size + 1) / v.size, where="post", color=_COLORS[k],
-                       label=f"{n} ({frac:.0%} <= {bound:g})")  # fmt: skip
+                       label=f"{n} ({fmt_sig(100.0 * frac)} % <= {b:g})")  # fmt: skip
+                if own is not None:
+                    a.axvline(b, color=_COLORS[k], ls=":", lw=1.2)
             a.axvline(bound, color="k", ls="--", lw=1)
             a.set(xlabel=f"{lab} (capped at {cap:g})", ylabel="fraction of box plants",
                   xlim=(0, cap), ylim=(0, 1.02))  # fmt: skip
             a.grid(alpha=0.3)
             a.legend(fontsize=7, loc="lower right")
-        fig.suptitle(f"box campaign {label}: empirical CDF over the plants")
+        fig.suptitle(f"box campaign {label}: empirical CDF over the plants (dashed: the "
+                     "campaign spec; dotted: each controller's own target)")  # fmt: skip
         fig.tight_layout()
         p = out / f"fig_box_{''.join(ch if ch.isalnum() else '_' for ch in label)}.png"
         fig.savefig(p, dpi=90)

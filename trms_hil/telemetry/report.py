@@ -758,7 +758,7 @@ def robustness_figures(
                 v = np.sort(np.where(np.isfinite(v), np.minimum(v, cap), cap))
                 own = (targets or {}).get(n)
                 b = bound if own is None else own[min(j, 2)]
-                frac = np.mean(v <= b)
+                frac = float(np.mean(v <= b))
                 a.step(v, np.arange(1, v.size + 1) / v.size, where="post", color=_COLORS[k],
                        label=f"{n} ({fmt_sig(100.0 * frac)} % <= {b:g})")  # fmt: skip
                 if own is not None:

@@ -21,7 +21,14 @@ from design_specs import SMALL
 from trms_hil.control.artifact import load_artifact
 from trms_hil.core.errors import ConfigError
 from trms_hil.design.candidates import design_from_spec
-from trms_hil.design.moi import inequality_results, load_spec, objective_of, parse_spec, run_moi
+from trms_hil.design.moi import (
+    AIM_OFFSET,
+    inequality_results,
+    load_spec,
+    objective_of,
+    parse_spec,
+    run_moi,
+)
 
 CONTROLLERS = Path(__file__).resolve().parents[2] / "trms_hil" / "controllers"
 KINDS = {"moi": "hinf_moi", "lsc": "hinf_lsc", "mixsyn": "hinf_mixsyn", "pid": "pid"}
@@ -104,6 +111,30 @@ def test_objective_is_worst_normalized_violation() -> None:
     assert objective_of(spec, vals) >= 10
 
 
+def test_aims_make_the_objective_lexicographic(tmp_path: Path) -> None:
+    """With aims, any design meeting every must beats every one that misses a must, even
+    one without aim values (screened out after stage 1); the history streams every row."""
+    data = copy.deepcopy(SMALL)
+    data["inequality"] = [*data["inequality"][:2],
+                          {"metric": "linear.yaw.settling_time_s", "bound": 1.0, "priority": "aim"}]  # fmt: skip
+    spec = parse_spec(data)
+    assert [q.priority for q in spec.inequalities] == ["must", "must", "aim"]
+    meets = {"gamma": 0.5, "linear.pitch.settling_time_s": 1.0, "linear.yaw.settling_time_s": 30.0}
+    misses = {"gamma": 1.2, "linear.pitch.settling_time_s": 1.0}  # no aim value
+    assert objective_of(spec, meets) == pytest.approx(30.0)
+    assert objective_of(spec, misses) == pytest.approx(AIM_OFFSET + 1.2)
+    assert objective_of(spec, meets) < objective_of(spec, misses)
+    res = inequality_results(spec, meets)
+    assert [q.priority for q in res] == ["must", "must", "aim"]
+    with pytest.raises(ConfigError, match="priority"):
+        parse_spec({**copy.deepcopy(SMALL), "inequality": [{"metric": "gamma", "bound": 1.0,
+                                                             "priority": "nice"}]})  # fmt: skip
+    rows: list[dict] = []
+    out = run_moi(spec, max_evaluations=4, record=rows.append)
+    assert len(rows) == 4 == len(out.evaluated)
+    assert [r["objective"] for r in rows] == [r["objective"] for r in out.evaluated]
+
+
 @pytest.mark.parametrize(
     ("patch", "match"),
     [
@@ -145,3 +176,23 @@ def test_artifact_json_has_documented_key_order() -> None:
     keys = list(data)
     assert keys[:9] == ["schema", "kind", "Ts", "A", "B", "C", "D", "design_plant", "gamma"]
     assert data["plant_hash"] and data["versions"]["slycot"]
+
+
+def test_campaign_spec_per_plant_matches_the_engine_campaign_score() -> None:
+    """evaluate.meets_spec / spec_violation against engine.campaign.score (the campaign's
+    own verdict), plus the unsettled-step rule the campaign does not have."""
+    from sim.scenario import load_scenario
+    from trms_hil.design.evaluate import meets_spec, spec_violation
+    from trms_hil.engine.campaign import CampaignSpec, score
+
+    cs = CampaignSpec(load_scenario("default"))
+    base = {"stable": 1.0, "pitch.settling_time_s": 1.9, "yaw.settling_time_s": 2.4,
+            "pitch.overshoot_pct": 1.0, "yaw.overshoot_pct": 1.5,
+            "pitch.n_unsettled": 0.0, "yaw.n_unsettled": 0.0}  # fmt: skip
+    for patch in ({}, {"yaw.settling_time_s": 2.6}, {"pitch.overshoot_pct": 3.0},
+                  {"stable": 0.0}, {"pitch.settling_time_s": 2.0}):  # fmt: skip
+        v = {**base, **patch}
+        assert meets_spec(v) == (score(v, cs) <= 1.0), patch
+        ref = score(v, cs)
+        assert spec_violation(v) == (pytest.approx(ref) if math.isfinite(ref) else 100.0)
+    assert not meets_spec({**base, "yaw.n_unsettled": 1.0})

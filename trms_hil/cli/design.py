@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from typing import Any
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -84,24 +85,30 @@ def run(args: argparse.Namespace) -> int:
         def progress(done: int, total: int, best: float) -> None:
             print(f"MOI: {done}/{total} evaluations, best worst-ratio {best:.3f}", file=sys.stderr)
 
-    try:
-        res = run_moi(spec, workers=args.workers, progress=progress,
-                      max_evaluations=args.max_evaluations, scheduler=args.scheduler)  # fmt: skip
-    finally:
-        if prog_ctx is not None:
-            prog_ctx.stop()
-    save_artifact(res.artifact, args.out)
-    if args.history:
+    hist = open(args.history, "w", encoding="utf-8") if args.history else None
+    record = None
+    if hist is not None:
         import math
 
         def clean(v: object) -> object:
             return v if not isinstance(v, float) or math.isfinite(v) else None
 
-        with open(args.history, "w", encoding="utf-8") as fh:
-            for rec in res.evaluated:
-                row = {**rec, "objective": clean(float(rec["objective"])),
-                       "values": {k: clean(float(x)) for k, x in rec["values"].items()}}  # fmt: skip
-                fh.write(json.dumps(row, allow_nan=False) + "\n")
+        def record(rec: dict[str, Any]) -> None:  # one line per candidate, as it is done
+            row = {**rec, "objective": clean(float(rec["objective"])),
+                   "values": {k: clean(float(x)) for k, x in rec["values"].items()}}  # fmt: skip
+            hist.write(json.dumps(row, allow_nan=False) + "\n")
+            hist.flush()
+
+    try:
+        res = run_moi(spec, workers=args.workers, progress=progress,
+                      max_evaluations=args.max_evaluations, scheduler=args.scheduler,
+                      record=record)  # fmt: skip
+    finally:
+        if prog_ctx is not None:
+            prog_ctx.stop()
+        if hist is not None:
+            hist.close()
+    save_artifact(res.artifact, args.out)
     if not args.quiet:
         print_report(res)
     if args.json:

@@ -77,14 +77,15 @@ def objective_of(spec: MOISpec, values: dict[str, float]) -> float:
     """
     musts = 0.0
     aims = 0.0
-    has_aims = False
+    # a spec with aims is lexicographic even for a candidate without aim values (one the
+    # linear screen kept from stage 2): it misses a must and scores AIM_OFFSET + its ratio
+    has_aims = any(q.priority == "aim" for q in spec.inequalities)
     for q in spec.inequalities:
         if q.metric not in values:
             continue
         v = values[q.metric]
         r = v / q.bound if math.isfinite(v) else PENALTY / 10
         if q.priority == "aim":
-            has_aims = True
             aims = max(aims, r)
         else:
             musts = max(musts, r)
@@ -290,6 +291,7 @@ def run_moi(
     *,
     scheduler: str | None = None,
     executor: Any = None,
+    record: Callable[[dict[str, Any]], None] | None = None,
 ) -> MOIResult:
     """Search the weights for a point satisfying every inequality (minimax).
 
@@ -308,6 +310,9 @@ def run_moi(
         A dask scheduler address (default: the spec's ``search.scheduler``).
     executor : trms_hil.engine.dist.Executor, optional
         An open executor (overrides ``workers`` and ``scheduler``).
+    record : callable, optional
+        ``record(row)`` for every evaluated candidate as soon as its batch is done (the
+        rows of ``MOIResult.evaluated``: point, objective, stage, error, values).
 
     Returns
     -------
@@ -319,12 +324,13 @@ def run_moi(
     nw = int(workers if workers is not None else spec.search.workers)
     addr = scheduler if scheduler is not None else (spec.search.scheduler or None)
     if executor is not None:
-        return _run(spec, executor, progress, max_evaluations)
+        return _run(spec, executor, progress, max_evaluations, record)
     with open_executor(nw if nw > 1 else None, addr) as ex:
-        return _run(spec, ex, progress, max_evaluations)
+        return _run(spec, ex, progress, max_evaluations, record)
 
 
-def _run(spec: MOISpec, ex: Any, progress: Any, max_evaluations: int | None) -> MOIResult:
+def _run(spec: MOISpec, ex: Any, progress: Any, max_evaluations: int | None,
+         record: Any = None) -> MOIResult:  # fmt: skip
     t0 = time.perf_counter()
     budget = int(max_evaluations if max_evaluations is not None else spec.search.max_evaluations)
     budget = max(1, budget)
@@ -350,8 +356,11 @@ def _run(spec: MOISpec, ex: Any, progress: Any, max_evaluations: int | None) -> 
         rows = us[:left]
         res = evaluate_points(spec, [point(u) for u in rows], ev)
         for r in res:
-            evaluated.append({"point": r.point, "objective": r.objective, "stage": r.stage,
-                              "error": r.error, "values": r.values})  # fmt: skip
+            row = {"point": r.point, "objective": r.objective, "stage": r.stage,
+                   "error": r.error, "values": r.values}  # fmt: skip
+            evaluated.append(row)
+            if record is not None:
+                record(row)
         fs = np.array([r.objective for r in res], dtype=float)
         for u, f in zip(rows, fs):
             if f < state["best_f"]:

@@ -275,7 +275,8 @@ def inequality_results(
         v = values.get(q.metric, math.inf)
         out.append(
             InequalityResult(
-                q.label, q.metric, q.bound, v, r, r <= 1.0, r >= bind_ratio or r == worst,
+                q.label, q.metric, q.bound, float(v), float(r), bool(r <= 1.0),
+                bool(r >= bind_ratio or r == worst),
                 q.priority,
             )
         )  # fmt: skip

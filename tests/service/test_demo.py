@@ -297,6 +297,7 @@ def test_demo_with_the_shipped_moi_controller_meets_its_spec(tmp_path):
         for i in spec
         if i["metric"].startswith("nonlinear.")
         and i["metric"].rsplit(".", 1)[1] in ("settling_time_s", "overshoot_pct", "rise_time_s")
+        and i.get("priority", "must") == "must"  # aims (issue 10's 1.4/1.5 s) are not promises
     }
     assert len(bounds) >= 4
     out = tmp_path / "run"

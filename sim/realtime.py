@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import dataclasses
 import os
 import resource
 from dataclasses import asdict, dataclass
@@ -50,6 +51,9 @@ class Privileges:
     mlock_asked : bool
     mlock_error : str
         Why locking was refused.
+    helper_threads : tuple of int
+        Native ids of the process's other Python threads raised to SCHED_FIFO 1 by
+        :meth:`raise_helpers` (they take the GIL: see there).
     """
 
     sched_fifo: bool = False
@@ -58,6 +62,7 @@ class Privileges:
     mlockall: bool = False
     mlock_asked: bool = False
     mlock_error: str = ""
+    helper_threads: tuple[int, ...] = ()
 
     def to_json(self) -> dict[str, object]:
         """JSON-ready dict."""
@@ -77,10 +82,37 @@ class Privileges:
             lock = "memory locked (mlockall, on fault)"
         else:
             lock = f"memory not locked ({self.mlock_error})"
-        return f"{fifo}; {lock}"
+        helpers = f"; {len(self.helper_threads)} helper threads at SCHED_FIFO 1" if self.helper_threads else ""
+        return f"{fifo}{helpers}; {lock}"
+
+    def raise_helpers(self, native_ids: list[int]) -> Privileges:
+        """Raise the process's other Python threads to SCHED_FIFO 1 (only when this
+        thread got SCHED_FIFO); returns the updated record.
+
+        Why: a Python thread holds the GIL while it runs, and a SCHED_OTHER thread
+        holding it can be preempted by any other process's thread; the SCHED_FIFO loop
+        thread then waits for the GIL for as long (a priority inversion: tens of ms on a
+        loaded machine). At SCHED_FIFO 1 the helpers still yield the CPU to the loop
+        thread and to nothing of normal priority.
+        """
+        if not self.sched_fifo:
+            return self
+        raised = []
+        for tid in native_ids:
+            try:
+                os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(1))
+                raised.append(tid)
+            except OSError:  # gone meanwhile, or refused: it stays as it is
+                pass
+        return dataclasses.replace(self, helper_threads=tuple(raised))
 
     def release(self) -> None:
         """Back to SCHED_OTHER and unlocked memory (what was granted only)."""
+        for tid in self.helper_threads:
+            try:
+                os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
+            except OSError:
+                pass
         if self.sched_fifo:
             try:
                 os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))

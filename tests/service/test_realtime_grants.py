@@ -123,3 +123,23 @@ def test_the_status_text() -> None:
         "FAILSAFE SENSOR_TIMEOUT  t   12.35 s  late  0.08 ms (max 3.1, 2 overruns)  "
         "pitch +0.198 yaw -0.402 rad  rx 1234 tx 1235 bad 1 dropped 3"
     )
+
+
+def test_helper_threads_follow_the_loop_thread_and_are_released() -> None:
+    """In a child process: the main thread asks for SCHED_FIFO; a helper thread is raised
+    to SCHED_FIFO 1 only if that was granted, and back to SCHED_OTHER on release."""
+    code = (
+        "import os, threading, json, sim.realtime as r\n"
+        "ev = threading.Event(); t = threading.Thread(target=ev.wait); t.start()\n"
+        "p = r.acquire(50, False).raise_helpers([t.native_id])\n"
+        "during = os.sched_getscheduler(t.native_id)\n"
+        "p.release(); after = os.sched_getscheduler(t.native_id); ev.set(); t.join()\n"
+        "print(json.dumps([p.sched_fifo, list(p.helper_threads) == [t.native_id], during,"
+        " after, os.sched_getscheduler(0)]))\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          cwd=ROOT, timeout=60)  # fmt: skip
+    granted, raised, during, after, main = json.loads(proc.stdout)
+    assert raised == granted
+    assert during == (os.SCHED_FIFO if granted else os.SCHED_OTHER)
+    assert after == main == os.SCHED_OTHER

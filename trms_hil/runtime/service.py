@@ -42,6 +42,8 @@ from trms_hil.runtime.state import SafetyLimits, State, max_timeout_periods
 from trms_hil.telemetry.rundir import RunDir, RunDirError
 
 PACINGS = ("realtime", "lockstep")
+#: The interpreter's GIL switch interval during real-time runs (see run_service).
+REALTIME_SWITCH_INTERVAL_S = 5e-5
 
 # ------------------------------------------------------------------ configuration
 # Every field has its unit, default and bounds in its spec (sim.validate, the one
@@ -359,8 +361,15 @@ def run_service(
     gc.collect()
     gc.freeze()
     privileges: Privileges | None = None
+    switch_interval = sys.getswitchinterval()
     if not lockstep:
         privileges = acquire(config.loop.rt_priority, config.loop.lock_memory)
+        me = threading.current_thread()
+        privileges = privileges.raise_helpers(
+            [t.native_id for t in threading.enumerate() if t is not me and t.native_id])
+        # a thread that wants the GIL gets it within this much of the holder's running
+        # (default 5 ms: a 1 kHz loop woken while the writer converts a batch was late)
+        sys.setswitchinterval(REALTIME_SWITCH_INTERVAL_S)
     wall0 = time.perf_counter()
     t_sim = 0.0
     exit_reason = "duration reached"
@@ -417,6 +426,7 @@ def run_service(
             pass
         if privileges is not None:
             privileges.release()
+            sys.setswitchinterval(switch_interval)
         if line is not None:
             line.stop()
         for sig, h in old_handlers.items():

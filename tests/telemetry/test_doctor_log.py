@@ -29,6 +29,7 @@ from firmware_iface.mavlink.codec import MAV, MavlinkCodec
 from trms_hil.cli import main
 from trms_hil.cli.doctor import (
     check_port,
+    kernel_info,
     lateness_stats,
     probe_lateness,
     recommend,
@@ -64,16 +65,40 @@ def test_probe_measures_lateness_and_skips_missed_deadlines():
 
 
 def test_recommendations_follow_the_stated_formulas():
-    # 100 Hz, 3 ms worst stall: ceil((6 + 20) / 10) = 3 periods (the floor), 0.1 s floor
+    # 100 Hz, 3 ms worst stall: ceil(0.3) + 2 = 3 periods (the floor), 0.1 s floor
     r = recommend(100.0, 0.003)
     assert r["sensor_timeout_periods"] == 3 and r["command_timeout_s"] == 0.1
-    # 100 Hz, 75 ms stall (the issue's worst): ceil((150 + 20) / 10) = 17 periods,
-    # command timeout 2 * (10 + 75) ms = 0.17 s
+    # 100 Hz, 75 ms stall (the issue's worst): ceil(7.5) + 2 = 10 periods (a virtual rig
+    # stalled with the host is silent that long; the service's own lateness is an
+    # overrun), command timeout 2 * (10 + 75) ms = 0.17 s
     r = recommend(100.0, 0.075)
-    assert r["sensor_timeout_periods"] == 17 and r["command_timeout_s"] == pytest.approx(0.17)
-    # 1 kHz, 2.5 ms: ceil((5 + 2) / 1) = 7 periods; command 2 * 3.5 ms = 7 ms -> 0.1 floor
+    assert r["sensor_timeout_periods"] == 10 and r["command_timeout_s"] == pytest.approx(0.17)
+    # 1 kHz, 2.5 ms: ceil(2.5) + 2 = 5 periods; command 2 * 3.5 ms = 7 ms -> 0.1 floor
     r = recommend(1000.0, 0.0025)
-    assert r["sensor_timeout_periods"] == 7 and r["command_timeout_s"] == 0.1
+    assert r["sensor_timeout_periods"] == 5 and r["command_timeout_s"] == 0.1
+    # never more than 1 s of periods (the service's bound)
+    assert recommend(100.0, 5.0)["sensor_timeout_periods"] == 100
+
+
+def test_kernel_preemption_model_from_a_proc_tree(tmp_path: Path):
+    """A fake /proc tree (the probe reads the kernel's version string and RT budget)."""
+    (tmp_path / "sys" / "kernel").mkdir(parents=True)
+    (tmp_path / "sys/kernel/version").write_text("#1 SMP PREEMPT_RT Debian 6.1.0-rt\n")
+    (tmp_path / "sys/kernel/sched_rt_runtime_us").write_text("950000\n")
+    (tmp_path / "sys/kernel/sched_rt_period_us").write_text("1000000\n")
+    k = kernel_info(tmp_path)
+    assert (k["preempt"], k["rt_runtime_us"], k["rt_period_us"]) == ("PREEMPT_RT", 950000, 1000000)
+    (tmp_path / "sys/kernel/version").write_text("#1 SMP PREEMPT_DYNAMIC Debian\n")
+    assert kernel_info(tmp_path)["preempt"] == "PREEMPT_DYNAMIC"
+    (tmp_path / "sys/kernel/version").write_text("#1 SMP Debian\n")
+    assert kernel_info(tmp_path)["preempt"] == "none"
+
+
+def test_a_held_port_names_its_holder():
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        busy = check_port(s.getsockname()[1], "udp")
+    assert busy["free"] is False and busy["holder"].endswith(f"(pid {os.getpid()})")
 
 
 @pytest.mark.parametrize("proto", ["udp", "tcp"])

@@ -5,21 +5,23 @@ Checks, in this order:
 - **scheduling latency**: a short cyclictest-like probe. A thread sleeps to absolute
   deadlines at 100 Hz and 1 kHz for ``--duration`` seconds each and records how late it
   wakes (p50, p99, p99.9, max, in µs); again under SCHED_FIFO when that is permitted;
-- **real-time privileges**: whether SCHED_FIFO (``sched_setscheduler``) and ``mlockall``
-  are permitted for this user (tried in a child process, undone at once), and the
-  RLIMIT_RTPRIO / RLIMIT_MEMLOCK limits;
+- **real-time privileges**: whether SCHED_FIFO and locked memory are granted to this user
+  (:func:`sim.realtime.acquire`, what the service and the virtual rig ask for, tried in a
+  child process and undone there at once), with RLIMIT_RTPRIO / RLIMIT_MEMLOCK;
+- **kernel**: the preemption model (PREEMPT_RT, PREEMPT, PREEMPT_DYNAMIC, none), the
+  real-time throttling budget, the number of CPUs;
 - **ports** on 127.0.0.1: UDP 14550 (ground station), UDP 14560 (the rig link of the
   examples), TCP 9876 (Rerun gRPC), TCP 9090 (Rerun web viewer): free, or held by another
-  program;
+  program (named, with its pid, when /proc says which);
 - **display**: ``DISPLAY`` / ``WAYLAND_DISPLAY`` (``--viewer spawn`` needs one; else
   ``--viewer web``);
-- **SocketCAN**: CAN interfaces in ``/sys/class/net`` (type 280: can0, vcan0 ...) and
-  whether they are up;
+- **SocketCAN**: whether the kernel has CAN sockets and python-can is installed, the CAN
+  interfaces in ``/sys/class/net`` (type 280: can0, vcan0 ...) and whether they are up;
 - **Rerun viewer**: the binary ``--viewer spawn|web`` would start, and its version.
 
 Then it recommends, for ``--rate``, the service's ``[safety] sensor_timeout_periods``
-and the rig's ``command_timeout_s`` from the worst lateness measured (formulas in
-``docs/telemetry.md``).
+and the rig's ``command_timeout_s`` from the worst lateness measured under the policy
+the service will get (formulas in :func:`recommend` and ``docs/service.md``).
 
 Exit codes: 0 nothing to report; 1 findings (listed: latency too high for the rate,
 a port held, no display, no viewer ...); 2 bad input (e.g. ``--rate 0``).
@@ -141,22 +143,15 @@ def _probe_in_thread(rate_hz: float, duration_s: float, fifo_priority: int | Non
 
 # ----------------------------------------------------------------------------- privileges
 _PRIV_SCRIPT = r"""
-import ctypes, json, os, resource
-out = {}
-try:
-    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))
-    out["sched_fifo"] = True
-    os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-except (PermissionError, OSError, AttributeError) as exc:
-    out["sched_fifo"] = False
-    out["sched_fifo_error"] = str(exc)
-libc = ctypes.CDLL(None, use_errno=True)
-if libc.mlockall(3) == 0:
-    out["mlockall"] = True
-    libc.munlockall()
-else:
-    out["mlockall"] = False
-    out["mlockall_error"] = os.strerror(ctypes.get_errno())
+import json, resource
+from sim.realtime import acquire
+p = acquire()
+p.release()
+out = {"sched_fifo": p.sched_fifo, "mlockall": p.mlockall, "text": p.describe()}
+if p.sched_error:
+    out["sched_fifo_error"] = p.sched_error
+if p.mlock_error:
+    out["mlockall_error"] = p.mlock_error
 def lim(r):
     soft, hard = resource.getrlimit(r)
     return None if soft == resource.RLIM_INFINITY else soft
@@ -167,7 +162,8 @@ print(json.dumps(out))
 
 
 def check_privileges() -> dict[str, Any]:
-    """SCHED_FIFO and mlockall tried in a child process (undone there at once)."""
+    """SCHED_FIFO and locked memory asked for as the service does (:mod:`sim.realtime`),
+    in a child process (undone there at once)."""
     try:
         proc = subprocess.run([sys.executable, "-c", _PRIV_SCRIPT], capture_output=True,
                               text=True, timeout=20)  # fmt: skip
@@ -177,18 +173,88 @@ def check_privileges() -> dict[str, Any]:
     return value
 
 
+# ----------------------------------------------------------------------------- kernel
+def kernel_info(proc: str | os.PathLike[str] = "/proc") -> dict[str, Any]:
+    """Preemption model (from the kernel's version string), the real-time throttling
+    budget (``sched_rt_runtime_us`` of ``sched_rt_period_us``) and the CPU count."""
+    root = Path(proc)
+
+    def read(name: str) -> str:
+        try:
+            return (root / name).read_text().strip()
+        except OSError:
+            return ""
+
+    version = read("sys/kernel/version") or os.uname().version
+    words = version.replace("_", " ").split()
+    if "PREEMPT RT" in " ".join(words):
+        preempt = "PREEMPT_RT"
+    elif "PREEMPT DYNAMIC" in " ".join(words):
+        preempt = "PREEMPT_DYNAMIC"
+    elif "PREEMPT" in words:
+        preempt = "PREEMPT"
+    else:
+        preempt = "none"
+    rt_runtime, rt_period = read("sys/kernel/sched_rt_runtime_us"), read("sys/kernel/sched_rt_period_us")
+    return {"release": os.uname().release, "preempt": preempt,
+            "rt_runtime_us": int(rt_runtime) if rt_runtime.lstrip("-").isdigit() else None,
+            "rt_period_us": int(rt_period) if rt_period.isdigit() else None,
+            "cpus": os.cpu_count()}  # fmt: skip
+
+
 # ----------------------------------------------------------------------------- ports
 def check_port(port: int, proto: str, host: str = "127.0.0.1") -> dict[str, Any]:
-    """Whether ``port`` can be bound on ``host`` (free) or is held by another program."""
+    """Whether ``port`` can be bound on ``host`` (free) or is held by another program
+    (with ``holder``, "NAME (pid N)", when :func:`port_holder` finds it)."""
     kind = socket.SOCK_DGRAM if proto == "udp" else socket.SOCK_STREAM
     s = socket.socket(socket.AF_INET, kind)
     try:
         s.bind((host, port))
     except OSError as exc:
-        return {"port": port, "proto": proto, "free": False, "error": exc.strerror or str(exc)}
+        out = {"port": port, "proto": proto, "free": False, "error": exc.strerror or str(exc)}
+        holder = port_holder(port, proto)
+        if holder:
+            out["holder"] = holder
+        return out
     finally:
         s.close()
     return {"port": port, "proto": proto, "free": True}
+
+
+def port_holder(port: int, proto: str, proc: str | os.PathLike[str] = "/proc") -> str:
+    """The program holding local ``port`` ("NAME (pid N)"), from ``/proc/net/{udp,tcp}[6]``
+    (the socket's inode) and ``/proc/PID/fd`` (who has it open); "" if not found (another
+    user's process, another network namespace)."""
+    root = Path(proc)
+    inodes = set()
+    for table in (proto, proto + "6"):
+        try:
+            lines = (root / "net" / table).read_text().splitlines()[1:]
+        except OSError:
+            continue
+        for line in lines:
+            f = line.split()
+            if len(f) > 9 and int(f[1].rsplit(":", 1)[1], 16) == port and f[9] != "0":
+                inodes.add(f"socket:[{f[9]}]")
+    if not inodes:
+        return ""
+    try:
+        pids = [d for d in os.listdir(root) if d.isdigit()]
+    except OSError:
+        return ""
+    for pid in pids:
+        try:
+            fds = os.listdir(root / pid / "fd")
+        except OSError:
+            continue
+        for fd in fds:
+            try:
+                if os.readlink(root / pid / "fd" / fd) in inodes:
+                    name = (root / pid / "comm").read_text().strip()
+                    return f"{name} (pid {pid})"
+            except OSError:
+                continue
+    return ""
 
 
 # ----------------------------------------------------------------------------- CAN, viewer
@@ -215,6 +281,23 @@ def socketcan_interfaces(sys_class_net: str | os.PathLike[str] = "/sys/class/net
     return out
 
 
+def socketcan_support() -> dict[str, Any]:
+    """Whether this kernel has CAN sockets (``socket(AF_CAN, SOCK_RAW, CAN_RAW)``) and
+    python-can is installed (``can:socketcan:IFACE`` needs both)."""
+    import importlib.util
+
+    kernel, error = False, ""
+    try:
+        socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW).close()
+        kernel = True
+    except (OSError, AttributeError) as exc:
+        error = getattr(exc, "strerror", None) or str(exc)
+    out: dict[str, Any] = {"kernel": kernel, "python_can": importlib.util.find_spec("can") is not None}
+    if error:
+        out["error"] = error
+    return out
+
+
 def check_viewer(timeout_s: float = 10.0) -> dict[str, Any]:
     """The Rerun viewer binary ``--viewer spawn|web`` would start, and its version."""
     from trms_hil.telemetry.rerun_sink import rerun_executable
@@ -235,16 +318,23 @@ def check_viewer(timeout_s: float = 10.0) -> dict[str, Any]:
 
 # ----------------------------------------------------------------------------- advice
 def recommend(rate_hz: float, worst_late_s: float) -> dict[str, Any]:
-    """Timeouts for ``rate_hz`` given the worst wake-up lateness measured.
+    """Timeouts for ``rate_hz`` given the worst wake-up lateness L measured, T the period.
 
-    sensor_timeout_periods = max(3, ceil((2·late + 2·period) / period)): the rig must be
-    silent for longer than twice the worst host stall plus two periods before the service
-    fails safe. command_timeout_s (rig) = max(0.1, 2·(period + late)) rounded up to 10 ms:
-    the rig waits for twice the longest cycle the host can take.
+    sensor_timeout_periods = max(3, ceil(L/T) + 2), at most 1 s of periods: the service's
+    own lateness does not count against the rig (a late cycle drains the link first and
+    counts one period; docs/service.md), but a virtual rig on this host stalls as long as
+    the host does and then sends what it owed, late: the service sees ceil(L/T) cycles
+    without a frame, and two more periods are margin. (A rig with its own CPU does not
+    stall with the host: 3 is enough for it.) command_timeout_s (rig) = max(0.1,
+    2·(T + L)) rounded up to 10 ms: it is what guards a stalled service, and must not
+    cut the motors for the longest cycle the host can take, twice over.
     """
+    from trms_hil.runtime.state import max_timeout_periods
+
     period = 1.0 / rate_hz
     late = worst_late_s if math.isfinite(worst_late_s) else 0.0
-    periods = max(3, math.ceil((2 * late + 2 * period) / period - 1e-9))
+    top = max_timeout_periods(period)
+    periods = min(top, max(3, math.ceil(late / period - 1e-9) + 2))
     cmd = max(0.1, math.ceil(2 * (period + late) * 100 - 1e-9) / 100)
     return {
         "rate_hz": rate_hz,
@@ -278,21 +368,28 @@ def run(args: argparse.Namespace) -> int:
             latency.append(lateness_stats(late, rate, "SCHED_FIFO 50"))
     nearest = min(PROBE_RATES_HZ, key=lambda r: abs(math.log(r / args.rate)))
     worst = max((lt.max_us for lt in latency if lt.rate_hz == nearest), default=math.nan) * 1e-6
-    # the service runs with the normal policy today: recommend from SCHED_OTHER's worst
-    basis = next(lt for lt in latency if lt.rate_hz == nearest and lt.policy == "SCHED_OTHER")
+    # the service asks for SCHED_FIFO: recommend from the policy it will get
+    at_rate = [lt for lt in latency if lt.rate_hz == nearest]
+    basis = next((lt for lt in at_rate if lt.policy.startswith("SCHED_FIFO")), at_rate[0])
     rec = recommend(args.rate, basis.max_us * 1e-6)
     ports = [{**check_port(p, proto), "use": use} for p, proto, use in PORTS]
     display = {k: os.environ.get(k) for k in ("DISPLAY", "WAYLAND_DISPLAY")}
     cans = socketcan_interfaces()
     viewer = check_viewer()
+    kernel = kernel_info()
+    can_support = socketcan_support()
     findings = _findings(args.rate, latency, nearest, priv, ports, display, cans, viewer)
+    if kernel["cpus"] is not None and kernel["cpus"] < 2:
+        findings.append("one CPU: the service and a virtual rig share it (expect overruns)")
     report = {
         "rate_hz": args.rate,
         "latency": [lt.to_json() for lt in latency],
         "privileges": priv,
+        "kernel": kernel,
         "ports": ports,
         "display": display,
         "socketcan": cans,
+        "socketcan_support": can_support,
         "viewer": viewer,
         "recommended": {
             **rec,
@@ -328,8 +425,9 @@ def _findings(rate: float, latency: list[Lateness], nearest: float, priv: dict, 
         out.append("mlockall not permitted (RLIMIT_MEMLOCK): page faults can stall the loop")
     for p in ports:
         if not p["free"]:
-            out.append(f"port {p['proto'].upper()} 127.0.0.1:{p['port']} is held by another "
-                       f"program ({p['use']})")  # fmt: skip
+            who = f" by {p['holder']}" if p.get("holder") else " by another program"
+            out.append(f"port {p['proto'].upper()} 127.0.0.1:{p['port']} is held{who} "
+                       f"({p['use']})")  # fmt: skip
     if not (display.get("DISPLAY") or display.get("WAYLAND_DISPLAY")):
         out.append("no DISPLAY: --viewer spawn cannot open a window here; use --viewer web")
     if not viewer.get("found"):
@@ -350,18 +448,25 @@ def _print(r: dict[str, Any]) -> None:
               f"{lt['p50_us']:>8.0f} {lt['p99_us']:>8.0f} {lt['p999_us']:>8.0f} "
               f"{lt['max_us']:>9.0f} {lt['over_period']:>7}")  # fmt: skip
     pv = r["privileges"]
-    print(f"  SCHED_FIFO {'permitted' if pv.get('sched_fifo') else 'not permitted'}, "
-          f"mlockall {'permitted' if pv.get('mlockall') else 'not permitted'} "
+    print(f"  real-time privileges (what the service asks for): {pv.get('text', '?')} "
           f"(RLIMIT_RTPRIO {pv.get('rlimit_rtprio', '?')}, RLIMIT_MEMLOCK "
           f"{pv.get('rlimit_memlock_bytes', '?')})")  # fmt: skip
+    k = r["kernel"]
+    budget = (f"{k['rt_runtime_us'] / k['rt_period_us']:.0%} of each period"
+              if k.get("rt_runtime_us") and k.get("rt_period_us") and k["rt_runtime_us"] > 0
+              else "unlimited")  # fmt: skip
+    print(f"  kernel {k['release']}: preemption {k['preempt']}, real-time throttling "
+          f"{budget}, {k['cpus']} CPUs")  # fmt: skip
     for p in r["ports"]:
-        state = "free" if p["free"] else f"HELD ({p.get('error')})"
+        state = "free" if p["free"] else f"HELD ({p.get('holder') or p.get('error')})"
         print(f"  port {p['proto']} 127.0.0.1:{p['port']:<5} {state:<28} {p['use']}")
     d = r["display"]
     print(f"  display: DISPLAY={d.get('DISPLAY') or '-'} WAYLAND_DISPLAY="
           f"{d.get('WAYLAND_DISPLAY') or '-'}")  # fmt: skip
     cans = ", ".join(f"{c['name']} ({c['operstate']})" for c in r["socketcan"]) or "none"
-    print(f"  SocketCAN interfaces: {cans}")
+    cs = r["socketcan_support"]
+    print(f"  SocketCAN interfaces: {cans} (kernel CAN sockets {'yes' if cs['kernel'] else 'no'}, "
+          f"python-can {'installed' if cs['python_can'] else 'missing'})")  # fmt: skip
     v = r["viewer"]
     print(f"  Rerun viewer: {v['path']} "
           f"{v.get('version', '') if v.get('runs') else '(not usable)'}")  # fmt: skip

@@ -432,7 +432,9 @@ class RigCore:
             self.stats.saturated_samples += 1
         substeps = max(1, math.ceil(dt / self._h_max - 1e-9))
         x = self.plant.step(self.x, pin.u_v, dt, substeps, pin.torque_nm)
-        if not all(math.isfinite(v) for v in x):
+        # a NaN or inf anywhere makes the sum non-finite (a state this far out of range
+        # to overflow it is a fault as well)
+        if not math.isfinite(sum(x)):
             self._set_fault()
             x = self.plant.x0()
         self.x = x
@@ -512,20 +514,16 @@ class RigCore:
             self._was_dropout = True
             self.stats.withheld_frames += 1
             return None
-        values = []
-        bad = False
-        for v, lim in (
-            (m.pitch_rad, ANGLE_MAX_RAD),
-            (m.yaw_rad, ANGLE_MAX_RAD),
-            (m.pitch_rate_rad_s, RATE_MAX_RAD_S),
-            (m.yaw_rate_rad_s, RATE_MAX_RAD_S),
-            (m.main_rotor_rad_s, ROTOR_MAX_RAD_S),
-            (m.tail_rotor_rad_s, ROTOR_MAX_RAD_S),
-        ):
-            c, out = _clamp(v, lim)
-            values.append(c)
-            bad = bad or out
-        if bad:  # beyond what the wire (and the rig's sensors) can report: latched fault
+        # plain floats on the wire side (the sensor model hands numpy scalars)
+        values = [float(m.pitch_rad), float(m.yaw_rad), float(m.pitch_rate_rad_s),
+                  float(m.yaw_rate_rad_s), float(m.main_rotor_rad_s), float(m.tail_rotor_rad_s)]  # fmt: skip
+        a, r, w = ANGLE_MAX_RAD, RATE_MAX_RAD_S, ROTOR_MAX_RAD_S
+        if not (-a <= values[0] <= a and -a <= values[1] <= a and -r <= values[2] <= r
+                and -r <= values[3] <= r and -w <= values[4] <= w and -w <= values[5] <= w):  # fmt: skip
+            # beyond what the wire (and the rig's sensors) can report, or NaN: clamped,
+            # and a latched fault
+            for i, lim in enumerate((a, a, r, r, w, w)):
+                values[i] = _clamp(values[i], lim)[0]
             self._set_fault()
         if self.faults:
             self._stuck_values(t_s, values)

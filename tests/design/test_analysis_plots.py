@@ -40,6 +40,8 @@ def test_runtime_step_matches_the_design_loop() -> None:
     for axis, amp in ((0, 0.2), (1, 0.4)):
         _t, y, u = A._runtime_step(art, axis, amp, 4.0)
         ref = linear_step_response(art, 4.0, axis, amp)
-        np.testing.assert_allclose(y, ref.y, atol=2e-3 * amp)
+        # 0.5 % of the step: the 2-DOF MOI (issue 10) drives the NDI's gravity term along the
+        # feedforward trajectory, whose sampling moves the pitch step by up to 0.38 %
+        np.testing.assert_allclose(y, ref.y, atol=5e-3 * amp)
         assert abs(y[-1, axis] - amp) < 0.02 * amp
         assert u.shape == (400, 2) and np.max(np.abs(u)) > 0

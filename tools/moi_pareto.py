@@ -158,6 +158,25 @@ def plot(points: list[dict[str, float]], shipped: dict[str, float] | None, png: 
     fig.savefig(png, dpi=90)
 
 
+def _marker(path: str) -> dict[str, float]:
+    """α (min of input and sensors) and nominal settling of an artifact, measured as the
+    points are; the box p90 violation from its ``achieved`` block (NaN if none)."""
+    from sim.scenario import load_scenario
+    from trms_hil.control.artifact import load_artifact
+    from trms_hil.design.margins import robustness
+    from trms_hil.engine.evaluate import evaluate_loops
+
+    art = load_artifact(path)
+    rob = robustness(art, delay_margins=False)
+    sc = load_scenario("default")
+    (rec,) = evaluate_loops([art], sc, [sc.plant_params()])
+    p90 = (art.achieved or {}).get("values", {}).get("perturbed.violation_p90")
+    return {"alpha": min(rob.simultaneous_at("input").alpha, rob.simultaneous_at("sensor").alpha),
+            "pitch_settling_s": rec.values["pitch.settling_time_s"],
+            "yaw_settling_s": rec.values["yaw.settling_time_s"],
+            "box_violation_p90": float(p90) if p90 is not None else math.nan}  # fmt: skip
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--spec")
@@ -178,36 +197,8 @@ def main() -> int:
         pts = _points(args.spec, args.history)
     else:
         ap.error("--spec and --history, or --from-csv")
-    shipped = None
-    if args.shipped:
-        from sim.scenario import load_scenario
-        from trms_hil.control.artifact import load_artifact
-        from trms_hil.design.margins import robustness
-        from trms_hil.engine.evaluate import evaluate_loops
-
-        art = load_artifact(args.shipped)
-        rob = robustness(art, delay_margins=False)
-        sc = load_scenario("default")
-        (rec,) = evaluate_loops([art], sc, [sc.plant_params()])
-        shipped = {"alpha": min(rob.simultaneous_at("input").alpha, rob.simultaneous_at("sensor").alpha),
-                   "pitch_settling_s": rec.values["pitch.settling_time_s"],
-                   "yaw_settling_s": rec.values["yaw.settling_time_s"],
-                   "box_violation_p90": float(art.achieved.get("values", {}).get(
-                       "perturbed.violation_p90") or math.nan)}  # fmt: skip
-    previous = None
-    if args.previous:
-        from sim.scenario import load_scenario
-        from trms_hil.control.artifact import load_artifact
-        from trms_hil.design.margins import robustness
-        from trms_hil.engine.evaluate import evaluate_loops
-
-        art = load_artifact(args.previous)
-        rob = robustness(art, delay_margins=False)
-        sc = load_scenario("default")
-        (rec,) = evaluate_loops([art], sc, [sc.plant_params()])
-        previous = {"alpha": min(rob.simultaneous_at("input").alpha, rob.simultaneous_at("sensor").alpha),
-                    "pitch_settling_s": rec.values["pitch.settling_time_s"],
-                    "yaw_settling_s": rec.values["yaw.settling_time_s"]}  # fmt: skip
+    shipped = _marker(args.shipped) if args.shipped else None
+    previous = _marker(args.previous) if args.previous else None
     if not args.from_csv:
         Path(args.csv).parent.mkdir(parents=True, exist_ok=True)
         with open(args.csv, "w", newline="", encoding="utf-8") as fh:

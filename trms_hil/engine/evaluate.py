@@ -21,9 +21,12 @@ named floats computed from its cycles by the providers of :data:`LOOP_METRICS`, 
 ``stability``  ``failsafe_reason`` (code), ``diverged`` (1 if the loop latched FAILSAFE
              on a non-finite value, a rate, rotor or angle limit or a rig fault: what an
              unstable loop does), ``limit_cycle`` (1 if, in the last 30 % of any reference
-             segment of at least 3 s, a measured angle oscillates: peak-to-peak above
-             ``max(4 encoder counts, 1 % of the largest step)`` with at least 4 crossings
-             of its mean with that hysteresis), ``stable`` (neither).
+             segment of at least 3 s, a measured angle oscillates: averaged over 0.1 s
+             (:data:`LIMIT_CYCLE_SMOOTH_S`, so that sensor noise is not an oscillation
+             while anything slower than ~5 Hz passes), its peak-to-peak is above
+             ``max(4 encoder counts, 1 % of the largest step, 10 sigma of the averaged
+             sensor noise)`` and it crosses its mean at least 4 times with a hysteresis of
+             a quarter of that peak-to-peak), ``stable`` (neither).
 
 A new figure is a provider registered under a name: ``LOOP_METRICS.register(name, fn,
 names=...)`` with ``fn(trace) -> dict``; every consumer (campaign tables, the MOI's
@@ -196,14 +199,30 @@ def _u_noise(tr: LoopTrace) -> dict[str, float]:
     return {"pitch.u_noise_v": n1, "yaw.u_noise_v": n2}
 
 
+#: The moving-average window of the limit-cycle check [s] (see the module docstring).
+LIMIT_CYCLE_SMOOTH_S = 0.1
+
+
+def _moving_average(y: FloatArray, w: int) -> FloatArray:
+    """Column-wise mean over ``w`` consecutive samples (``len(y) - w + 1`` rows)."""
+    if w <= 1 or len(y) < w:
+        return y
+    c = np.cumsum(np.vstack([np.zeros((1, y.shape[1])), y]), axis=0)
+    return (c[w:] - c[:-w]) / w
+
+
 def limit_cycle(tr: LoopTrace) -> bool:
     """Sustained oscillation of a measured angle (see the module docstring)."""
     change = np.flatnonzero(np.any(np.abs(np.diff(tr.ref, axis=0)) > 0, axis=1)) + 1
     bounds = [0, *change.tolist(), len(tr.t_s)]
     steps = np.abs(np.diff(tr.ref, axis=0))
     big = float(steps.max()) if steps.size else 0.0
-    res = tr.scenario.sensors.encoder_resolution_rad
-    thr = max(4.0 * res, 0.01 * big, 1e-4)
+    sensors = tr.scenario.sensors
+    res = sensors.encoder_resolution_rad
+    period_s = float(np.median(np.diff(tr.t_s))) if len(tr.t_s) > 1 else 1.0
+    w = max(1, round(LIMIT_CYCLE_SMOOTH_S / period_s)) if period_s > 0 else 1
+    noise = max(sensors.noise_std_rad) / math.sqrt(w)
+    thr = max(4.0 * res, 0.01 * big, 10.0 * noise, 1e-4)
     for a, b in itertools.pairwise(bounds):
         if b - a < 2 or tr.t_s[b - 1] - tr.t_s[a] < 3.0:
             continue
@@ -213,6 +232,7 @@ def limit_cycle(tr: LoopTrace) -> bool:
         ys = tr.y[lo:b]
         if not np.isfinite(ys).all():
             return True
+        ys = _moving_average(ys, w)
         ptps = np.ptp(ys, axis=0)
         for i in (0, 1):
             ptp = float(ptps[i])

@@ -62,3 +62,21 @@ def test_linear_lp_is_a_certificate_on_the_linearization() -> None:
 def test_bad_axis() -> None:
     with pytest.raises(ValueError, match="axis"):
         L.minimum_time_settling("roll")
+
+
+def test_yaw_bound_with_pitch_held() -> None:
+    """Yaw 0.4 rad with pitch within the spec's 0.02 rad coupling limit: 0.97 s (issue 10's
+    figure, reproduced); the input is admissible, the nonlinear re-simulation settles at
+    the same instant, pitch never leaves its band, and the LP on the linearization needs
+    longer (1.02 s) than the nonlinear rotors."""
+    r = L.minimum_time_settling("yaw", 0.4, 2.5, other_band_rad=0.02)
+    assert r.settling_time_s == pytest.approx(0.97, abs=1e-9)
+    assert r.verified_settling_time_s == pytest.approx(r.settling_time_s, abs=1e-9)
+    assert r.linear_settling_time_s == pytest.approx(1.02, abs=1e-9)
+    assert np.max(np.abs(r.u)) <= 2.5 + 1e-12
+    assert np.max(np.abs(r.x[:, 0])) <= 0.02 + 1e-9
+    plant = Plant(TRMSParams(), 6)
+    x = [0.0] * 6
+    for k in range(len(r.u)):
+        x = plant.step(x, tuple(r.u[k]), 0.01, 4)
+    np.testing.assert_allclose(x, r.x[-1], atol=1e-12)

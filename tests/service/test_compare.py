@@ -67,3 +67,4 @@ def test_compare_writes_tables_and_figures(tmp_path, short_scenario):
         assert s["box.7-state.fraction_meeting_own_target"] == pytest.approx(ok / len(mine))
         assert 0 < s["alpha_sim.input"] < 2 and s["delay_margin_ms.both"] > 0
         assert "experimental.pitch.settling_time_s" in s
+        assert "experimental_true.pitch.settling_time_s" in s

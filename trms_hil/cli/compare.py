@@ -137,6 +137,31 @@ def margins_of(art: Any) -> dict[str, Any]:
     return out
 
 
+def experimental_true_angles(arts: dict[str, Any], scenario: Any) -> dict[str, Any]:
+    """Table 5 metrics of the *true* angles of each controller on ``scenario`` (the engine,
+    the scenario's own perturbed plant and noise seed). With the paper's 0.1° noise the
+    measured angle leaves a 0.2 rad step's 2 % band (2.3σ) every few dozen samples, so the
+    service run's settling, measured on what the rig reports, says "not settled"; the true
+    angle says whether the plant settled."""
+    import numpy as np
+
+    from trms_hil.engine.batch import simulate_batch
+    from trms_hil.metrics import compute_metrics
+
+    names = list(arts)
+    p = scenario.plant_params()
+    b = simulate_batch([arts[n] for n in names], scenario, [p] * len(names),
+                       controller_index=list(range(len(names))))  # fmt: skip
+    out = {}
+    for i, n in enumerate(names):
+        run = np.flatnonzero(b.state[i] == 2)
+        k = int(run[0]) if run.size else 0
+        out[n] = compute_metrics(b.t_s[k:], b.ref[k:, 0], b.y_true[i, k:, 0], b.ref[k:, 1],
+                                 b.y_true[i, k:, 1], b.u[i, k:, 0], b.u[i, k:, 1],
+                                 state=b.state[i, k:], end_s=scenario.duration_s)  # fmt: skip
+    return out
+
+
 def run(args: argparse.Namespace) -> int:
     import dataclasses
 
@@ -187,6 +212,7 @@ def run(args: argparse.Namespace) -> int:
     from trms_hil.control.artifact import load_artifact
 
     arts = {n: load_artifact(p) for n, p in available}
+    exp_true = None if exp_sc is None else experimental_true_angles(arts, exp_sc)
     margins = None if args.no_margins else {n: margins_of(a) for n, a in arts.items()}
     box: dict[str, Any] = {}
     box_rows: dict[str, Any] = {}
@@ -210,7 +236,8 @@ def run(args: argparse.Namespace) -> int:
         limit = limit_report(arts, scenario)
     nominal = {n: ControllerResult.from_run(n, r) for n, r in runs.items()}
     summary = four_way_summary(names, TARGETS, nominal=nominal, margins=margins, box=box or None,
-                               box_rows=box_rows, experimental=experimental, limit=limit)  # fmt: skip
+                               box_rows=box_rows, experimental=experimental, limit=limit,
+                               experimental_true=exp_true)  # fmt: skip
     md = robustness_markdown(names, margins=margins, box=box or None, experimental=experimental,
                              experimental_name=exp_sc.name if exp_sc else "", limit=limit)  # fmt: skip
     tables = files.markdown.read_text(encoding="utf-8")
@@ -226,6 +253,7 @@ def run(args: argparse.Namespace) -> int:
         "box": box,
         "experimental": {n: r.metrics.to_json() for n, r in (experimental or {}).items()},
         "experimental_failsafes": exp_failsafes,
+        "experimental_true_angles": {n: m.to_json() for n, m in (exp_true or {}).items()},
         "limit": limit,
     }
     report = _clean(report)

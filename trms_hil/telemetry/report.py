@@ -804,6 +804,7 @@ def four_way_summary(
     box_rows: Mapping[str, Sequence[dict[str, Any]]] | None = None,
     experimental: Mapping[str, ControllerResult] | None = None,
     limit: dict[str, Any] | None = None,
+    experimental_true: Mapping[str, RunMetrics] | None = None,
 ) -> dict[str, dict[str, Any]]:
     """Per controller the headline figures of a comparison (JSON-ready, full floats):
     its own target row, nominal settling/overshoot (mean and worst step of the service
@@ -849,6 +850,13 @@ def four_way_summary(
                 s[f"experimental.{ax}.settling_time_s"] = _num(a.settling_time_s)
                 s[f"experimental.{ax}.overshoot_pct"] = _num(a.overshoot_pct)
                 s[f"experimental.{ax}.n_unsettled"] = a.n_unsettled
+        et = (experimental_true or {}).get(n)
+        if et is not None:
+            for ax in ("pitch", "yaw"):
+                a = et.axis(ax)
+                s[f"experimental_true.{ax}.settling_time_s"] = _num(a.settling_time_s)
+                s[f"experimental_true.{ax}.overshoot_pct"] = _num(a.overshoot_pct)
+                s[f"experimental_true.{ax}.n_unsettled"] = a.n_unsettled
         out[n] = s
     return out
 
@@ -905,10 +913,20 @@ def summary_markdown(names: Sequence[str], summary: Mapping[str, dict[str, Any]]
                        "experimental.{}.n_unsettled"))  # fmt: skip
     row("experimental overshoot θ / φ, mean [%]",
         lambda s: pair(s, "experimental.pitch.overshoot_pct", "experimental.yaw.overshoot_pct"))  # fmt: skip
+    if any("experimental_true.pitch.settling_time_s" in summary[n] for n in summary):
+        row("experimental, true angles: settling θ / φ, mean [s]",
+            lambda s: pair(s, "experimental_true.pitch.settling_time_s",
+                           "experimental_true.yaw.settling_time_s", "experimental_true.{}.n_unsettled"))  # fmt: skip
+        row("experimental, true angles: overshoot θ / φ, mean [%]",
+            lambda s: pair(s, "experimental_true.pitch.overshoot_pct",
+                           "experimental_true.yaw.overshoot_pct"))  # fmt: skip
     head = ["## Summary: the four controllers side by side", "",
             "Each controller against its own target (the paper's row for it; the issue's for "
             "the MOI). Nominal: the service run on this scenario (lockstep). Box: the "
             "campaigns below (stable = no divergence, no limit cycle; meeting its target = "
             "stable and the worst step within the target). α, delay margin, noise: the linear "
-            "loop the runtime closes (tables below).", ""]  # fmt: skip
+            "loop the runtime closes (tables below). Experimental: the service run, measured "
+            "on the reported (noisy) angles as Table 5 would be, and the same scenario on the "
+            "engine measured on the true angles (0.1° noise is 2.3σ of a 0.2 rad step's 2 % "
+            "band, so the reported angle rarely stays in it).", ""]  # fmt: skip
     return "\n".join([*head, _md_table(["", *names], rows), ""]) + "\n"

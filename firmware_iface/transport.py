@@ -692,8 +692,10 @@ def open_can_bus(interface: str | LinkUrl, channel: str | None = None, **kw: Any
 
     Raises
     ------
+    LinkUrlError
+        If python-can does not know the interface.
     TransportError
-        If python-can does not know the interface or cannot open the channel.
+        If it cannot open the channel.
     """
     import can
 
@@ -704,8 +706,8 @@ def open_can_bus(interface: str | LinkUrl, channel: str | None = None, **kw: Any
         interface, channel = u.transport, u.device
         if u.baudrate:
             kw.setdefault("bitrate", u.baudrate)
-    if interface not in can.VALID_INTERFACES:
-        raise TransportError(
+    if interface not in can.VALID_INTERFACES:  # a bad URL (exit 2), not an unreachable bus
+        raise LinkUrlError(
             f"CAN interface {interface!r} unknown to python-can "
             f"(e.g. virtual, slcan, udp_multicast, socketcan)"
         )

@@ -83,6 +83,8 @@ class CanLink(Link):
         try:
             self.codec = CanCodec(self.node_id, peer_node=peer)
             self.bus = open_can_bus(parsed, **(bus_options or {}))
+        except LinkUrlError:  # bad input (exit 2), not an unreachable link
+            raise
         except WireError as exc:
             raise LinkError(f"{url}: {exc}") from None
         self.channel = parsed.device or "can0"

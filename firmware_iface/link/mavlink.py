@@ -129,6 +129,8 @@ class MavlinkLink(Link):
             )
             kw = {"drop_without_peer": True, "auto_peer": False} if parsed.transport == "udpin" else {}
             self.endpoint = open_endpoint(parsed, **kw)
+        except LinkUrlError:  # bad input (exit 2), not an unreachable link
+            raise
         except WireError as exc:
             raise LinkError(f"{url}: {exc}") from None
         self._udpin = isinstance(self.endpoint, UdpInEndpoint)

@@ -54,6 +54,10 @@ CASES: list[tuple[list[str], int, str]] = [
       "--out", "{NEW}"], U, "cannot bind (Address already in use)"),
     (["serve", "--link", UDPIN0, "--controller", A, "--gcs", "mavlink:udpin:127.0.0.1:{BUSY}",
       "--out", "{NEW}"], U, "cannot bind (Address already in use)"),
+    (["serve", "--link", UDPIN0, "--controller", A, "--gcs", "mavlink:bogus", "--out", "{NEW}"],
+     B, "link URL 'mavlink:bogus'"),
+    (["serve", "--link", "can:bogus:x", "--controller", A, "--gcs", "", "--out", "{NEW}"], B,
+     "CAN interface 'bogus' unknown to python-can"),
     (["serve", "--link", UDPIN0, "--controller", "/nonexistent.json"], B, "not found"),
     (["serve", "--link", UDPIN0, "--controller", A, "--out", "{FILE}"], B,
      "exists and is not a directory"),
@@ -61,6 +65,7 @@ CASES: list[tuple[list[str], int, str]] = [
     # sim
     (["sim", "--link", "mavlink:bogus"], B, "link URL 'mavlink:bogus'"),
     (["sim", "--link", "mavlink:udpin:127.0.0.1:99999"], B, "port 99999 not in 0..65535"),
+    (["sim", "--link", "can:bogus:x"], B, "CAN interface 'bogus' unknown to python-can"),
     (["sim", "--link", "mavlink:udpin:127.0.0.1:{BUSY}"], U, "cannot bind (Address already in use)"),
     (["sim", "--link", "mavlink:udpout:127.0.0.1:9", "--duration", "-1"], B, "duration_s"),
     (["sim", "--link", "mavlink:udpout:127.0.0.1:9", "--fault", "bogus"], B, "unknown kind"),

@@ -70,6 +70,18 @@ class Console:
         tail = "\n".join(self.lines[-25:])
         raise AssertionError(f"MAVProxy never printed /{pattern}/ within {timeout_s} s:\n{tail}")
 
+    def until(self, command: str, pattern: str, timeout_s: float = 8.0) -> re.Match[str]:
+        """Type ``command`` until its answer matches (MAVProxy reads the heartbeat at 1 Hz,
+        and announces a mode change at most every 2 s: its ``Mode X`` lines can skip one)."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            self.type(command)
+            try:
+                return self.expect(pattern, min(1.0, max(0.1, deadline - time.monotonic())))
+            except AssertionError:
+                if time.monotonic() >= deadline:
+                    raise
+
     def type(self, command: str) -> None:
         while True:  # what has arrived so far belongs to before the command
             try:
@@ -120,15 +132,15 @@ def test_mavproxy_detects_lists_params_arms_disarms_and_sees_named_values(tmp_pa
         con.expect(r"LIM_PITCH_RAD\s+1(\.0+)?\b")
         con.type("disarm")
         con.expect(r"Got COMMAND_ACK: COMPONENT_ARM_DISARM: ACCEPTED")
-        con.expect(r"Mode DISARMED")
+        con.until("trms", r"trms: mode DISARMED,")  # the heartbeat, as MAVProxy names it
         con.type("arm throttle")
         con.expect(r"Got COMMAND_ACK: COMPONENT_ARM_DISARM: IN_PROGRESS")
         con.expect(r"Got COMMAND_ACK: COMPONENT_ARM_DISARM: ACCEPTED")
-        con.expect(r"Mode (ARMED|RUNNING|FAILSAFE)\b")  # armed again (FAILSAFE: see below)
+        con.until("trms", r"trms: mode (ARMED|RUNNING|FAILSAFE),")  # armed again
         con.type("status NAMED_VALUE_FLOAT")  # MAVProxy's own message store
         con.expect(r"NAMED_VALUE_FLOAT \{time_boot_ms : \d+, name : [A-Z0-9_]+, value : ")
         con.type("trms")  # the module: every named value and the state by name
-        m = con.expect(r"trms: state (\w+), failsafe reason (\w+); (.*)")
+        m = con.expect(r"trms: mode \w+, state (\w+), failsafe reason (\w+); (.*)")
         assert m.group(1) in ("DISARMED", "ARMED", "RUNNING", "FAILSAFE"), m.group(0)
         names = dict(kv.split("=") for kv in m.group(3).split())
         assert set(names) == {"REF_PITCH", "REF_YAW", "U1_V", "U2_V", "STATE", "FS_REASON"}

@@ -179,7 +179,8 @@ def test_serial_missing_device_gives_clear_error() -> None:
 
 # ------------------------------------------------------------------ CAN buses
 def test_unknown_can_interface_rejected() -> None:
-    with pytest.raises(TransportError, match="unknown to python-can"):
+    """A bad URL (exit 2 in every command), not an unreachable bus (exit 3)."""
+    with pytest.raises(LinkUrlError, match="unknown to python-can"):
         open_can_bus("nosuchbus", "x")
 
 

@@ -38,7 +38,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from firmware_iface.errors import WireError
+from firmware_iface.errors import LinkUrlError, WireError
 from firmware_iface.frames import ARM_DISARM_COMMAND, ArmCommand
 from firmware_iface.link import ReadBudget
 from firmware_iface.mavlink.codec import MAV, MavlinkCodec
@@ -156,6 +156,8 @@ class GroundStation:
             parsed = parse_link_url(url)
             kw = {"auto_peer": False, "drop_without_peer": True} if parsed.transport == "udpin" else {}
             self.endpoint = open_endpoint(parsed, **kw)
+        except LinkUrlError as exc:  # a malformed URL is bad input (exit 2) everywhere
+            raise LinkUrlError(f"ground station: {exc}") from None
         except WireError as exc:
             raise LinkError(f"ground station {url}: {exc}") from None
         self.url = url

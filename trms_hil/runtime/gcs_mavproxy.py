@@ -8,7 +8,7 @@ pymavlink names a heartbeat's ``custom_mode`` only for the vehicle types it know
 state (:data:`trms_hil.runtime.gcs.MODE_NAMES`), so MAVProxy shows ``Mode(2)``. Loading
 this module registers the names: the prompt, ``status`` and the mode announcements then say
 ``RUNNING``, ``FAILSAFE``... It also keeps the last NAMED_VALUE_FLOAT of each name and
-prints them with the ``trms`` command (graph them with ``graph
+prints them, with the mode MAVProxy read from the last heartbeat, with the ``trms`` command (graph them with ``graph
 NAMED_VALUE_FLOAT[REF_PITCH].value ATTITUDE.pitch``). See docs/ground-station.md.
 
 Nothing here runs in the service; it is imported by MAVProxy only (MAVProxy is a test
@@ -51,13 +51,15 @@ class TrmsModule(mp_module.MPModule):  # type: ignore[misc]
     def cmd_trms(self, args: list[str]) -> None:
         v = self.values
         if not v:
-            print("trms: no NAMED_VALUE_FLOAT from the service yet")
+            print(f"trms: mode {self.mpstate.status.flightmode}, no NAMED_VALUE_FLOAT from the "
+                  "service yet")  # fmt: skip
             return
         state = MODE_NAMES.get(int(v.get("STATE", -1)), "?")
         reason = int(v.get("FS_REASON", 0))
         why = FailsafeReason(reason).name if reason in FailsafeReason._value2member_map_ else str(reason)
         values = " ".join(f"{k}={x:.4g}" for k, x in sorted(v.items()))
-        print(f"trms: state {state}, failsafe reason {why}; {values}")
+        mode = self.mpstate.status.flightmode  # MAVProxy's own reading of the heartbeat
+        print(f"trms: mode {mode}, state {state}, failsafe reason {why}; {values}")
 
 
 def init(mpstate: Any) -> TrmsModule:

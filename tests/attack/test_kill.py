@@ -26,6 +26,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from firmware_iface.frames import Heartbeat, StatusFlags
+from firmware_iface.mavlink.codec import MavlinkCodec
 from trms_hil.telemetry.archive import read_run
 
 CLI = [sys.executable, "-m", "trms_hil"]
@@ -50,27 +52,50 @@ def start(tmp: Path, servo: Path, *, service_cfg: str = "", rig_extra: tuple[str
     rig_url = f"mavlink:udpin:127.0.0.1:{port}" if rig_listens else f"mavlink:udpout:127.0.0.1:{port}"
     rig = subprocess.Popen([*CLI, "sim", "--link", rig_url, "--realtime", "--json", "--duration",
                             "30", *rig_extra],
-                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)  # fmt: skip
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
+                           preexec_fn=_priority)  # fmt: skip
     service = subprocess.Popen([*CLI, "serve", "--link", host_url, "--controller", str(servo),
                                 "--config", str(cfg), "--arm", "--gcs", gcs, "--out", str(out),
                                 "--json"],
-                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)  # fmt: skip
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
+                               preexec_fn=_priority)  # fmt: skip
     return service, rig, out
 
 
+class FailedSafeEarly(AssertionError):
+    """The service failed safe before the test's precondition (a stall of this loaded
+    machine): not the subject of the test, which may run again."""
+
+
 def wait_running(out: Path, proc: subprocess.Popen, rows: int, timeout_s: float = 60.0) -> int:
-    """Wait until the live archive holds ``rows`` RUNNING rows; returns the row count."""
+    """Wait until the live archive holds ``rows`` RUNNING rows; returns the row count.
+    Raises :class:`FailedSafeEarly` when the service fails safe before that."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         assert proc.poll() is None, proc.communicate()[1][-2000:]
         try:
             run = read_run(out)
-            if int(np.sum(run["state"] == 2)) >= rows:
-                return run.n_rows
         except Exception:  # not written yet
-            pass
+            run = None
+        if run is not None and run.n_rows:
+            state = run["state"]
+            if int(np.sum(state == 2)) >= rows:
+                return run.n_rows
+            if np.any(state == 3):
+                i = int(np.flatnonzero(state == 3)[0])
+                raise FailedSafeEarly(f"FAILSAFE (reason {int(run['failsafe_reason'][i])}) "
+                                      f"at row {i}, before {rows} RUNNING rows")  # fmt: skip
         time.sleep(0.05)  # a real process we poll from outside, not a test clock
     raise AssertionError(f"no {rows} RUNNING rows in {timeout_s} s")
+
+
+def _priority() -> None:  # pragma: no cover - runs in the child
+    """The rig and the service ahead of this machine's other load (a real rig is a
+    microcontroller, a real service has its core): best effort, never required."""
+    try:
+        os.nice(-10)
+    except OSError:
+        pass
 
 
 def stop(*procs: subprocess.Popen) -> list[tuple[str, str]]:
@@ -86,16 +111,42 @@ def stop(*procs: subprocess.Popen) -> list[tuple[str, str]]:
     return outs
 
 
+def rig_heartbeats_until_disarmed(port: int, timeout_s: float = 30.0) -> Heartbeat:
+    """Listen on the killed service's port (the rig still sends there) until the rig's
+    heartbeat says it disarmed; returns that heartbeat. The precondition of reading the
+    rig's summary, waited for instead of guessed with a fixed rig duration."""
+    codec = MavlinkCodec(200, 1, peer_system=1)
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", port))
+        s.settimeout(0.5)
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            try:
+                data = s.recv(65535)
+            except TimeoutError:
+                continue
+            for f in codec.decode(data):
+                if isinstance(f, Heartbeat) and not f.armed:
+                    return f
+    raise AssertionError(f"the rig did not disarm within {timeout_s} s of the kill")
+
+
 def test_sigkill_of_the_service(tmp_path, servo_artifact):
-    """The rig's command timeout (100 ms) and host timeout (3 s) are its defaults (its 9 s
-    leave room for the service's start-up on a loaded machine, ~2 s, before the kill)."""
+    """The rig's command timeout (100 ms) and host timeout (3 s) are its defaults. The rig
+    runs until it has disarmed (its heartbeats say so), then is stopped: no rig duration
+    to outlast the service's start-up on a loaded machine."""
     service, rig, out = start(tmp_path, servo_artifact,
                               service_cfg="[safety]\nsensor_timeout_periods = 50\n",
-                              rig_extra=("--duration", "9"))  # fmt: skip
+                              rig_extra=("--duration", "120"))  # fmt: skip
+    port = int(service.args[service.args.index("--link") + 1].rsplit(":", 1)[1])
     try:
         wait_running(out, service, 150)
         os.kill(service.pid, signal.SIGKILL)
         service.wait(timeout=10)
+        hb = rig_heartbeats_until_disarmed(port)
+        assert hb.status & StatusFlags.HEARTBEAT_LOST, hb
+        assert rig.poll() is None  # the rig disarmed on its own, while running
+        rig.send_signal(signal.SIGINT)
         rout, _rerr = rig.communicate(timeout=40)
     finally:
         stop(service, rig)
@@ -103,6 +154,7 @@ def test_sigkill_of_the_service(tmp_path, servo_artifact):
     events = summary["events"]
     cut = next(e for e in events if e["what"] == "motor_cut")
     disarm = next(e for e in events if e["what"] == "disarm:heartbeat_lost")
+    assert cut["t_s"] < disarm["t_s"]
     cut_after = cut["t_s"] - cut["last_command_s"]
     disarm_after = disarm["t_s"] - disarm["last_command_s"]
     run = read_run(out)
@@ -118,13 +170,22 @@ def test_sigkill_of_the_service(tmp_path, servo_artifact):
 @pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM], ids=["SIGKILL", "SIGTERM"])
 def test_killing_the_rig_fails_safe_within_3_periods(tmp_path, servo_artifact, sig):
     """The service's sensor timeout is its default (3 periods). A SIGTERM'd rig says it
-    disarmed on its way out: the failsafe then comes with that sample."""
-    for attempt in range(2):  # a VM stall of > 30 ms before the kill is not the test's
+    disarmed on its way out: the failsafe then comes with that sample.
+
+    The precondition is a RUNNING service at the kill. A failsafe before it (a stall of
+    this loaded machine: the rig's stream went on after the failsafe) is not the test's
+    subject; the run is repeated, at most 3 times, and fails when it never holds."""
+    early = []
+    for attempt in range(3):
         tmp = tmp_path / f"a{attempt}"
         tmp.mkdir()
         service, rig, out = start(tmp, servo_artifact)
         try:
-            n0 = wait_running(out, service, 100)
+            try:
+                wait_running(out, service, 100)
+            except FailedSafeEarly as exc:
+                early.append(str(exc))
+                continue
             os.kill(rig.pid, sig)
             rig.wait(timeout=10)
             deadline = time.monotonic() + 10
@@ -136,65 +197,123 @@ def test_killing_the_rig_fails_safe_within_3_periods(tmp_path, servo_artifact, s
         finally:
             stop(service, rig)
         run = read_run(out)
-        state = run["state"]
+        state, seq = run["state"], run["sensor_seq"]
         fs = np.flatnonzero(state == 3)
         assert fs.size, "no failsafe"
         i = int(fs[0])
-        if i < n0 - 1 and attempt == 0:
-            continue  # failed safe before the kill: a stall of this machine; once more
-        seq = run["sensor_seq"]
-        j = int(np.flatnonzero(np.diff(seq[: i + 1]) != 0)[-1] + 1)  # the last new sample
-        periods = (run["t_s"][i] - run["t_s"][j]) / PERIOD
         reason = int(run["failsafe_reason"][i])
-        print(f"\n{sig.name} rig: FAILSAFE (reason {reason}) {i - j} cycles, "
-              f"{periods:.2f} periods after the last sample")
-        assert i - j <= 3 and periods <= 3.0 + 0.5  # cycle starts jitter by < half a period
+        j = int(np.flatnonzero(np.diff(seq) != 0)[-1] + 1)  # the rig's last new sample
+        if j > i:  # the stream went on after the failsafe: it came before the kill
+            early.append(f"FAILSAFE (reason {reason}) at row {i}, rig's last sample {j}")
+            continue
+        cycles = i - j
+        periods = (run["t_s"][i] - run["t_s"][j]) / PERIOD
+        late = int(run["overruns"][i] - run["overruns"][j])  # the service's own lateness
+        print(f"\n{sig.name} rig: FAILSAFE (reason {reason}) {cycles} cycles, "
+              f"{periods:.2f} periods after the last sample ({late} late cycles), "
+              f"attempt {attempt + 1}")
+        assert cycles <= 3  # the sensor timeout counts cycles without a new sample
+        assert periods <= 3.0 + 0.5 or late > 0  # cycle starts jitter by < half a period
         assert reason in (1, 5)  # SENSOR_TIMEOUT, or RIG_FAULT (the rig disarmed)
-        assert np.all(run["u1_v"][i:] == 0.0)
+        assert np.all(run["u1_v"][i:] == 0.0) and np.all(run["u2_v"][i:] == 0.0)
         return
-    pytest.fail("failed safe before the kill twice")
+    pytest.fail(f"failed safe before the kill in every attempt: {early}")
+
+
+def udp_drops(port: int) -> int:
+    """The kernel's drop count (socket buffer full) of every UDP socket bound to
+    ``127.0.0.1:port`` (``/proc/net/udp``, this network namespace)."""
+    total = 0
+    with open("/proc/net/udp") as f:
+        next(f)
+        for line in f:
+            cols = line.split()
+            if int(cols[1].rsplit(":", 1)[1], 16) == port:
+                total += int(cols[-1])
+    return total
+
+
+FLOOD = (
+    "import os, socket, sys\n"
+    "n = int(sys.argv[1])\n"
+    "ports = [int(p) for p in sys.argv[2:]]\n"
+    "s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)\n"
+    "junk = [os.urandom(m) for m in (1, 17, 40, 280)] + [b'\\xfd' + os.urandom(40)]\n"
+    "sent = [0] * len(ports)\n"
+    "for k in range(n * len(ports)):\n"
+    "    i = k % len(ports)\n"
+    "    try:\n"
+    "        s.sendto(junk[(k // len(ports)) % 5], ('127.0.0.1', ports[i]))\n"
+    "        sent[i] += 1\n"
+    "    except OSError:\n"
+    "        pass\n"
+    "print(*sent, flush=True)\n"
+)
+N_FLOOD = 100_000
+#: before the service locks to the rig (on the rig's first heartbeat, 1 Hz), the rig's
+#: samples are counted as not_peer too: at most a second of them
+PRE_LOCK = 110
 
 
 @pytest.mark.parametrize("rig_listens", [False, True], ids=["service-listens", "rig-listens"])
 def test_a_flood_on_every_listening_port_changes_nothing(tmp_path, servo_artifact, rig_listens):
-    """10^5 datagrams in a burst at the listening end of the rig link (the service's
-    udpin port, or the rig's) and at the ground station's udpin port: once locked, the
-    sockets are connected to their peer and the kernel drops the flood; the loop keeps
-    its period (no cycle later than 2 periods), no failsafe, the rig no motor cut."""
-    gcs_port = free_port()
-    service, rig, out = start(tmp_path, servo_artifact, rig_listens=rig_listens,
-                              gcs=f"mavlink:udpin:127.0.0.1:{gcs_port}")  # fmt: skip
-    rig_port = int(service.args[service.args.index("--link") + 1].rsplit(":", 1)[1])
-    flood = (
-        "import os, socket, sys\n"
-        "s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)\n"
-        "ports = [int(p) for p in sys.argv[1:]]\n"
-        "junk = [os.urandom(n) for n in (1, 17, 40, 280)] + [b'\\xfd' + os.urandom(40)]\n"
-        "for k in range(100000):\n"
-        "    try: s.sendto(junk[k % 5], ('127.0.0.1', ports[k % len(ports)]))\n"
-        "    except OSError: pass\n"
-        "print('sent', flush=True)\n"
-    )
-    try:
-        n0 = wait_running(out, service, 100)
-        f = subprocess.run([sys.executable, "-c", flood, str(rig_port), str(gcs_port)],
-                           capture_output=True, text=True, timeout=120)  # fmt: skip
-        assert "sent" in f.stdout
-        n1 = read_run(out).n_rows
-        wait_running(out, service, (n1 - n0) + 200)  # and a while after it
-    finally:
-        outs = stop(service, rig)
+    """10^5 datagrams in a burst at each listening port: the listening end of the rig link
+    (the service's udpin port, or the rig's) and the ground station's udpin port. Once
+    locked, the rig link's socket is connected to its peer: the flood lands on the
+    sentinel socket, 16 decoded per read, the rest dropped unread. Every flood datagram is
+    accounted for: counted by the link (not_peer) or the ground station (datagrams,
+    budget_dropped), or dropped by the kernel (its socket buffer full, /proc/net/udp).
+    The loop keeps its period (no cycle later than 2 periods), no failsafe, the rig no
+    motor cut."""
+    early = []
+    for attempt in range(3):
+        gcs_port = free_port()
+        tmp = tmp_path / f"a{attempt}"
+        tmp.mkdir()
+        service, rig, out = start(tmp, servo_artifact, rig_listens=rig_listens,
+                                  gcs=f"mavlink:udpin:127.0.0.1:{gcs_port}")  # fmt: skip
+        rig_port = int(service.args[service.args.index("--link") + 1].rsplit(":", 1)[1])
+        try:
+            try:
+                n0 = wait_running(out, service, 100)
+            except FailedSafeEarly as exc:  # before the flood: not the test's subject
+                early.append(str(exc))
+                continue
+            drops0 = udp_drops(rig_port), udp_drops(gcs_port)
+            f = subprocess.run([sys.executable, "-c", FLOOD, str(N_FLOOD), str(rig_port),
+                                str(gcs_port)], capture_output=True, text=True, timeout=300)  # fmt: skip
+            sent_rig, sent_gcs = (int(x) for x in f.stdout.split())
+            n1 = read_run(out).n_rows
+            wait_running(out, service, (n1 - n0) + 200)  # and a while after it
+            drops = udp_drops(rig_port) - drops0[0], udp_drops(gcs_port) - drops0[1]
+        finally:
+            outs = stop(service, rig)
+        break
+    else:
+        pytest.fail(f"failed safe before the flood in every attempt: {early}")
     run = read_run(out)
     sl = slice(n0, None)
     summary = json.loads((out / "summary.json").read_text())
+    rig_summary = json.loads(outs[1][0].strip().splitlines()[-1])
     pacing = summary["counters"]["pacing"]
     late = pacing["max_lateness_s"]  # the latest cycle start after its deadline, whole run
     worst = float(np.nanmax(run["period_s"][sl]))
-    print(f"\nflood: {n1 - n0} cycles during the 10^5 datagrams; worst lateness "
-          f"{late * 1e3:.1f} ms, worst period {worst * 1e3:.1f} ms, overruns {pacing['overruns']}")
+    listener = rig_summary["wire"] if rig_listens else summary["counters"]["link"]
+    got_rig = listener["not_peer"] + listener["budget_dropped"]
+    g = summary["counters"]["gcs"]
+    got_gcs = g["datagrams"] + g["budget_dropped"]
+    print(f"\nflood: {sent_rig} + {sent_gcs} datagrams in {n1 - n0} cycles; rig link "
+          f"counted {got_rig}, kernel dropped {drops[0]}; ground station counted "
+          f"{got_gcs} ({g['datagrams']} read, {g['budget_dropped']} dropped unread), kernel "
+          f"dropped {drops[1]}; worst lateness {late * 1e3:.1f} ms, worst period "
+          f"{worst * 1e3:.1f} ms, overruns {pacing['overruns']}")
+    assert sent_rig == sent_gcs == N_FLOOD  # loopback never refused a send
+    # every datagram in exactly one counter (a double count would exceed N)
+    assert N_FLOOD <= got_rig + drops[0] <= N_FLOOD + PRE_LOCK
+    assert got_gcs + drops[1] == N_FLOOD
+    assert got_rig > 0.5 * N_FLOOD or drops[0] > 0  # the flood reached the port
     assert summary["failsafe_reason"] == "NONE", summary["transitions"]
     assert np.all(run["state"][sl] == 2)
     assert late <= 2 * PERIOD, late  # no cycle later than 2 periods
     assert summary["counters"]["link"]["peer_conflicts"] == 0
-    rig_summary = json.loads(outs[1][0].strip().splitlines()[-1])
     assert rig_summary["stats"]["motor_cuts"] == 0

@@ -100,6 +100,8 @@ class GcsCounters:
     params_refused: int = 0
     not_allowed: int = 0
     ftp_refused: int = 0
+    #: datagrams read and decoded (each one counted once; beyond a poll's budget: budget_dropped)
+    datagrams: int = 0
     budget_dropped: int = 0
     send_errors: int = 0
 
@@ -366,6 +368,7 @@ class GroundStation:
                 if not data:
                     break
                 n += 1
+                self.counters.datagrams += 1
                 src.clear()
                 msgs = self.codec.decode(data, src)
                 for msg, s in zip(msgs, src):

@@ -916,6 +916,7 @@ class RigRunner:
                 continue
             wall = self.clock()
             last_heard = wall
+            self._watch_host(wall, core.t_s)  # a new host before its frames are applied
             for f in frames:
                 if isinstance(f, ActuatorFrame):
                     nxt = core.answer(f)
@@ -1013,6 +1014,8 @@ class RigRunner:
                     core.stats.late_samples += 1
                 self.link.send(frame)
             self._k = due
+            if pending:  # a new host before its frames are applied
+                self._watch_host(wall, max(core.t_plant_s, wall - t0))
             for f in pending:
                 self._apply_one(f, max(core.t_plant_s, wall - t0), wall, judge_timeout=not heard)
         reason = self._housekeeping(wall)
@@ -1035,6 +1038,9 @@ class RigRunner:
     def _apply(self, frames: list[Any], t0: float) -> None:
         """Real time: apply received frames at their arrival time on the rig clock."""
         core = self.core
+        if frames:  # a new host before its frames are applied
+            wall = self.clock()
+            self._watch_host(wall, max(core.t_plant_s, wall - t0))
         for f in frames:
             wall = self.clock()
             self._apply_one(f, max(core.t_plant_s, wall - t0), wall)

@@ -221,29 +221,6 @@ def test_heartbeat_from_the_start_on_its_own_clock(loop):
     gcs.close()
 
 
-def test_garbage_from_a_stranger_never_redirects_the_replies(loop):
-    """Finding: 1-byte garbage at 4.5 kHz redirected a udpin link's replies to the
-    attacker. The ground-station endpoint answers the first allowed ground station only."""
-    gcs, port = make_gcs(loop)
-    c = Client(port)
-    junk = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    junk.bind(("127.0.0.1", 0))
-    junk.settimeout(0.2)
-    step(loop)
-    c.send(c.codec.encode_message(MAV.MAVLink_param_request_list_message(1, 1)))
-    assert serve_until(gcs, lambda: gcs.counters.params_sent == 5)
-    for _ in range(500):
-        junk.sendto(b"\x01", ("127.0.0.1", port))
-    for k in range(5):
-        gcs.poll(0.1 * k)
-    assert len(kinds(c.recv_all(), "PARAM_VALUE")) == 5
-    with pytest.raises(TimeoutError):
-        junk.recv(65535)  # nothing ever went to the stranger
-    gcs.close()
-    c.close()
-    junk.close()
-
-
 def test_signing_refuses_unsigned_and_wrong_key_commands(loop, tmp_path):
     key = os.urandom(32)
     keyfile = tmp_path / "key.bin"

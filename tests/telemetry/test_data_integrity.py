@@ -135,11 +135,11 @@ def _check_full_disk(proc: subprocess.CompletedProcess, cycles: int) -> None:
     assert err, proc.stderr  # at once, on stderr
     assert res["corrupt"] == 0 and res["monotone"]  # what was stored is a valid stream
     s = res["summary"]
-    if s is not None:  # written atomically, or not at all (never a 0-byte file)
-        tel = s["counters"]["telemetry"]
-        assert s["cycles"] == cycles  # the loop kept controlling to the end
-        assert tel["rows_written"] == res["rows"] < cycles  # what reached the file
-        assert tel["rows_lost"] > 0 and s["telemetry_errors"]
+    assert s is not None, proc.stderr[-2000:]  # written (atomically: never a 0-byte file)
+    tel = s["counters"]["telemetry"]
+    assert s["cycles"] == cycles  # the loop kept controlling to the end
+    assert tel["rows_written"] == res["rows"] < cycles  # what reached the file
+    assert tel["rows_lost"] == cycles - res["rows"] and s["telemetry_errors"]
 
 
 def test_a_full_disk_by_file_size_limit(tmp_path, short):
@@ -243,3 +243,77 @@ def test_single_bit_flips_are_reported_or_harmless(tmp_path):
         assert same and run.metadata == good.metadata and run.schema == good.schema, bit
         silent += 1
     assert reported > 250  # nearly every bit matters; the rest are padding
+
+
+LIVE = textwrap.dedent(
+    """
+    import resource, signal, sys
+    signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+    hard = resource.getrlimit(resource.RLIMIT_FSIZE)[1]
+    resource.setrlimit(resource.RLIMIT_FSIZE, (int(sys.argv[3]), hard))
+    from trms_hil.cli import main
+    sys.exit(main(["demo", "--link", "can", "--realtime", "--scenario", sys.argv[2],
+                   "--no-rerun", "--quiet", "--gcs", sys.argv[4], "--out", sys.argv[1], "--json"]))
+    """
+)
+
+
+def test_a_write_error_is_reported_while_the_loop_runs(tmp_path, short):
+    """Finding: a full disk was silent until the end. In real time (4 s) with a 40 KB
+    file-size limit the archive fills within the first second: the stderr line and the
+    ground station's STATUSTEXT must come while the service still runs (seconds before
+    its exit), the loop must go on controlling every cycle to the end, and the summary
+    must say what was lost."""
+    import socket
+    import time
+
+    from firmware_iface.mavlink.codec import MAV
+
+    out = tmp_path / "run"
+    sc = tmp_path / "sc.toml"
+    sc.write_text(SHORT.replace("duration_s = 3.0", "duration_s = 4.0"))
+    gcs = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    gcs.bind(("127.0.0.1", 0))
+    gcs.settimeout(0.05)
+    url = f"mavlink:udpout:127.0.0.1:{gcs.getsockname()[1]}"
+    proc = subprocess.Popen([sys.executable, "-c", LIVE, str(out), str(sc), "40000", url],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)  # fmt: skip
+    parser = MAV.MAVLink(None, 255, 190)
+    parser.robust_parsing = True
+    t_text = None
+    try:
+        deadline = time.monotonic() + 60
+        while t_text is None and proc.poll() is None and time.monotonic() < deadline:
+            try:
+                data = gcs.recv(65535)
+            except TimeoutError:
+                continue
+            for m in parser.parse_buffer(data) or []:
+                if m.get_type() == "STATUSTEXT" and "TELEMETRY ERROR" in m.text:
+                    t_text = time.monotonic()
+        alive_at_text = proc.poll() is None
+        line = proc.stderr.readline()  # the first stderr line: the write error
+        alive_at_line = proc.poll() is None
+        t_line = time.monotonic()
+        _stdout, rest = proc.communicate(timeout=60)
+        t_exit = time.monotonic()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+        gcs.close()
+    assert t_text is not None, "no STATUSTEXT about the write error reached the ground station"
+    assert alive_at_text and alive_at_line, (line, rest[-2000:])
+    assert "telemetry write error" in line, (line, rest[-2000:])
+    assert t_exit - t_text > 1.0 and t_exit - t_line > 1.0  # reported at once, not at exit
+    assert proc.returncode == 4 and "Traceback" not in rest, rest[-3000:]
+    s = json.loads((out / "summary.json").read_text())  # the summary exists
+    tel = s["counters"]["telemetry"]
+    run = read_run(out)
+    # controlled to the end: every deadline of the 4 s a cycle (or counted as skipped)
+    assert s["exit_reason"] == "duration reached" and s["sim_s"] == pytest.approx(4.0)
+    assert s["cycles"] + s["counters"]["pacing"]["skipped_deadlines"] == 401
+    assert s["final_state"] == "RUNNING" and s["failsafe_reason"] == "NONE"
+    assert tel["rows_written"] == run.n_rows < 200  # the file stopped early in the run
+    assert tel["rows_lost"] == s["cycles"] - run.n_rows and s["telemetry_errors"]
+    assert run.corrupt_batches == 0

@@ -49,6 +49,15 @@ class Peer:
         self.codec = MavlinkCodec(sysid, 190 if sysid == 255 else 1, signing=signing)
         self.parser = MAV.MAVLink(None, sysid, 190)
         self.parser.robust_parsing = True
+        self.inbox: list[bytes] = []
+
+    def collect(self) -> None:
+        """Read what has arrived, without waiting (so that the socket never overflows)."""
+        try:
+            while True:
+                self.inbox.append(self.sock.recv(65535, socket.MSG_DONTWAIT))
+        except (BlockingIOError, TimeoutError):
+            pass
 
     def send(self, data: bytes) -> None:
         self.sock.sendto(data, ("127.0.0.1", self.port))
@@ -57,7 +66,8 @@ class Peer:
         self.send(self.codec.encode_message(msg))
 
     def datagrams(self, timeout_s: float = 0.1) -> list[bytes]:
-        out = []
+        """Everything received so far (and within ``timeout_s`` more)."""
+        out, self.inbox = self.inbox, []
         self.sock.settimeout(timeout_s)
         try:
             while True:
@@ -98,13 +108,16 @@ def loop(servo_artifact):
     return lp
 
 
-def poll_for(gcs: GroundStation, clock: Clock, seconds: int) -> None:
+def poll_for(gcs: GroundStation, clock: Clock, seconds: int, *peers: Peer) -> None:
     """``seconds`` of the ground station's clock, polled every 50 ms (a heartbeat each
-    second, ATTITUDE at 20 Hz), with a moment for the kernel between polls."""
+    second, ATTITUDE at 20 Hz), with a moment for the kernel between polls; the peers
+    collect what reached them."""
     for _ in range(seconds * 20):
         clock.t += 0.05
         gcs.poll(0.0)
         time.sleep(0.0005)  # real sockets: let the datagrams cross (no test clock here)
+        for p in peers:
+            p.collect()
 
 
 @pytest.mark.parametrize("signed", [False, True], ids=["plain", "signed"])
@@ -127,21 +140,21 @@ def test_garbage_and_forgeries_never_redirect_the_ground_station(loop, signed):
             forged.append(fake.encode_message(MAV.MAVLink_param_request_list_message(1, 1)))
     try:
         junk(stranger, forged)  # before any ground station: nobody is locked by it
-        poll_for(gcs, clock, 2)
+        poll_for(gcs, clock, 2, genuine, stranger)
         assert stranger.datagrams(0.05) == []  # a request from a stranger: answered to no one
         p0 = gcs.counters.params_sent
         genuine.message(MAV.MAVLink_param_request_list_message(1, 1))
-        poll_for(gcs, clock, 1)
+        poll_for(gcs, clock, 1, genuine, stranger)
         assert gcs.counters.params_sent - p0 == 5
         first = genuine.messages()
         assert len(kinds(first, "PARAM_VALUE")) == 5
 
         hb0, att0 = gcs.counters.heartbeats, gcs.counters.attitudes
         junk(stranger, forged)  # after the lock: the stranger's frames come last
-        poll_for(gcs, clock, 5)  # replies provoked by the clock after the garbage
+        poll_for(gcs, clock, 5, genuine, stranger)  # replies provoked after the garbage
         genuine.message(MAV.MAVLink_param_request_read_message(1, 1, b"LIM_PITCH_RAD", -1))
         junk(stranger, forged)
-        poll_for(gcs, clock, 1)
+        poll_for(gcs, clock, 1, genuine, stranger)
         got = genuine.messages()
         assert gcs.counters.heartbeats - hb0 >= 5 and gcs.counters.attitudes - att0 >= 50
         assert len(kinds(got, "HEARTBEAT")) == gcs.counters.heartbeats - hb0

@@ -26,7 +26,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from firmware_iface.frames import Heartbeat, StatusFlags
+from firmware_iface.frames import (
+    AckResult,
+    ActuatorFrame,
+    ArmCommand,
+    CommandAck,
+    Heartbeat,
+    StatusFlags,
+)
 from firmware_iface.mavlink.codec import MavlinkCodec
 from trms_hil.telemetry.archive import read_run
 
@@ -317,3 +324,98 @@ def test_a_flood_on_every_listening_port_changes_nothing(tmp_path, servo_artifac
     assert late <= 2 * PERIOD, late  # no cycle later than 2 periods
     assert summary["counters"]["link"]["peer_conflicts"] == 0
     assert rig_summary["stats"]["motor_cuts"] == 0
+
+
+RELAY = (
+    "import select, socket, sys, time\n"
+    "front = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)\n"
+    "front.bind(('127.0.0.1', 0))\n"
+    "back = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)\n"
+    "back.bind(('127.0.0.1', 0))\n"
+    "back.connect(('127.0.0.1', int(sys.argv[1])))\n"
+    "log = open(sys.argv[2], 'w')\n"
+    "print(front.getsockname()[1], flush=True)\n"
+    "host = None\n"
+    "while True:\n"
+    "    for s in select.select([front, back], [], [], 0.5)[0]:\n"
+    "        try:\n"
+    "            data, addr = s.recvfrom(65535)\n"
+    "            if s is front:\n"
+    "                host = addr\n"
+    "                back.send(data)\n"
+    "            elif host is not None:\n"
+    "                front.sendto(data, host)\n"
+    "        except OSError:\n"
+    "            continue\n"
+    "        log.write(f'{time.monotonic()} {int(s is front)} {data.hex()}\\n')\n"
+    "        log.flush()\n"
+)
+
+
+def relayed(log: Path) -> tuple[list[tuple[float, object]], list[tuple[float, object]]]:
+    """What the relay passed, decoded: (to the rig, to the host), with the times."""
+    to_rig: list[tuple[float, object]] = []
+    to_host: list[tuple[float, object]] = []
+    rig_side, host_side = MavlinkCodec(1, 1, peer_system=200), MavlinkCodec(200, 1, peer_system=1)
+    for line in log.read_text().splitlines():
+        t, front, data = line.split()
+        if front == "1":
+            to_rig.extend((float(t), f) for f in rig_side.decode(bytes.fromhex(data)))
+        else:
+            to_host.extend((float(t), f) for f in host_side.decode(bytes.fromhex(data)))
+    return to_rig, to_host
+
+
+def test_sigterm_of_the_service_sends_0_v_and_a_disarm_that_reach_the_rig(tmp_path, servo_artifact):
+    """SIGTERM: the service's last frames are the safe command (0 V) and a DISARM, and the
+    rig gets them (a relay between the two sees them pass, the rig's ACK come back and
+    its heartbeat report disarmed); the rig's summary says it was disarmed by command
+    (not by its heartbeat timeout 3 s later)."""
+    rig_port = free_port()
+    log = tmp_path / "relay.log"
+    relay = subprocess.Popen([sys.executable, "-c", RELAY, str(rig_port), str(log)],
+                             stdout=subprocess.PIPE, text=True, preexec_fn=_priority)  # fmt: skip
+    relay_port = int(relay.stdout.readline())
+    cfg = tmp_path / "service.toml"
+    cfg.write_text("")
+    out = tmp_path / "run"
+    rig = subprocess.Popen([*CLI, "sim", "--link", f"mavlink:udpin:127.0.0.1:{rig_port}",
+                            "--realtime", "--json", "--duration", "120"],
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
+                           preexec_fn=_priority)  # fmt: skip
+    service = subprocess.Popen([*CLI, "serve", "--link", f"mavlink:udpout:127.0.0.1:{relay_port}",
+                                "--controller", str(servo_artifact), "--config", str(cfg), "--arm",
+                                "--gcs", "", "--out", str(out), "--json"],
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
+                               preexec_fn=_priority)  # fmt: skip
+    try:
+        wait_running(out, service, 100)
+        t_term = time.monotonic()
+        service.send_signal(signal.SIGTERM)
+        sout, serr = service.communicate(timeout=30)
+        end = time.monotonic() + 10
+        while time.monotonic() < end and not any(  # the rig's heartbeat: disarmed
+            isinstance(f, Heartbeat) and not f.armed for t, f in relayed(log)[1] if t > t_term
+        ):
+            time.sleep(0.2)  # a real process we wait for
+        rig.send_signal(signal.SIGINT)
+        rout, _ = rig.communicate(timeout=30)
+    finally:
+        stop(service, rig)
+        relay.kill()
+        relay.communicate()
+    to_rig, to_host = relayed(log)
+    assert service.returncode == 0, serr[-2000:]
+    assert json.loads(sout)["exit_reason"] == "SIGTERM"
+    after = [f for t, f in to_rig if t > t_term]
+    acts = [f for f in after if isinstance(f, ActuatorFrame)]
+    arms = [i for i, f in enumerate(after) if isinstance(f, ArmCommand)]
+    assert acts and acts[-1].u1_v == 0.0 and acts[-1].u2_v == 0.0, acts[-3:]
+    assert arms and not after[arms[-1]].arm  # a DISARM ...
+    assert after.index(acts[-1]) < arms[-1]  # ... after the safe command
+    acks = [f for t, f in to_host if t > t_term and isinstance(f, CommandAck)]
+    assert acks and acks[-1].result == AckResult.ACCEPTED  # the rig took the DISARM
+    rig_summary = json.loads(rout.strip().splitlines()[-1])
+    whats = [e["what"] for e in rig_summary["events"]]
+    assert "disarm:command" in whats and "disarm:heartbeat_lost" not in whats, whats
+    assert "motor_cut" not in whats[: whats.index("disarm:command")]  # no cut came first

@@ -84,6 +84,27 @@ def test_genuine_frames_after_a_far_jump_all_arrive():
     tr2 = SequenceTracker(clock=clock2)
     frames = [(1, T), (2, 2 * T), (3, 10**12), (3, 3 * T), (4, 4 * T)]  # a clock leap
     assert feed(tr2, frames, clock2) == [1, 2, 3, 4]
+    c = tr2.counters  # the leap is one jump (a candidate that never confirms), no resync
+    assert (c.seq_jumps, c.resyncs, c.duplicates, c.stale, c.stream_conflicts) == (1, 0, 0, 0, 0)
+
+
+def test_a_backward_clock_jump_with_the_sequence_going_on_is_a_resync():
+    """The rig's clock steps back (its time base restarted) while its numbering goes on:
+    the frames are in sequence by number but not by time, so they are jumps; three of
+    them in sequence with each other while the old stream is silent replace it (the
+    service fails safe on the resync: RIG_RESYNC), and the stream goes on from there."""
+    clock = Clock()
+    tr = SequenceTracker(clock=clock)
+    before = [(k, (100 + k) * T) for k in range(1, 4)]
+    after = [(k, (k - 4) * T) for k in range(4, 9)]  # seq 4.. at rig time 0, T, ...
+    assert feed(tr, before + after, clock) == [1, 2, 3, 6, 7, 8]
+    c = tr.counters
+    assert (c.seq_jumps, c.resyncs, c.stale, c.duplicates) == (2, 1, 0, 0)
+    assert c.seq_gaps == 0 and c.accepted == 6
+    # one frame back in time alone (the sequence going on) never resynchronises
+    tr2 = SequenceTracker(clock=Clock())
+    got = feed(tr2, [(1, 5 * T), (2, 6 * T), (3, 2 * T), (4, 7 * T), (5, 8 * T)])
+    assert got == [1, 2, 4, 5] and tr2.counters.resyncs == 0 and tr2.counters.seq_jumps == 1
 
 
 def test_wrap_is_continuity():

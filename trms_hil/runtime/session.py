@@ -89,6 +89,14 @@ def run_session(
     from trms_hil.telemetry.session import open_recorder
 
     controller, art = build_controller(controller_path, config)
+    url = config.gcs.url if gcs_url is None else gcs_url
+    # before anything is written: a refused ground-station link leaves no run behind
+    try:
+        gcs_signing = signing_for(url, config.link, "gcs") if url else None
+    except BaseException:
+        if isinstance(run_dir, RunDir):
+            run_dir.discard_if_empty()
+        raise
     if not isinstance(run_dir, RunDir):
         run_dir = RunDir.create(run_dir)
     meta = run_metadata(
@@ -114,7 +122,6 @@ def run_session(
         recorder,
     )
     gcs = None
-    url = config.gcs.url if gcs_url is None else gcs_url
     if url:
         from trms_hil.runtime.gcs import GroundStation, standard_params
 
@@ -123,7 +130,7 @@ def run_session(
                                 system_id=config.gcs.system_id,
                                 attitude_rate_hz=config.gcs.attitude_rate_hz,
                                 values_rate_hz=config.gcs.values_rate_hz,
-                                signing=signing_for(url, config.link, "gcs"),
+                                signing=gcs_signing,
                                 allowed_ids=config.gcs.ground_station_ids)  # fmt: skip
         except BaseException:
             recorder.close()

@@ -16,6 +16,7 @@ suite pays for decoding, not for Python loops in the test."""
 
 from __future__ import annotations
 
+import collections
 import math
 import os
 import random
@@ -74,19 +75,34 @@ def _raw_frame(sysid: int, msgid: int, payload: bytes, extra: int, seq: int = 0)
     return body + crc.to_bytes(2, "little")
 
 
-def mavlink_fuzz(n: int, seed: int, signing: SigningConfig | None = None) -> list[bytes]:
+#: The fuzz kinds whose frames are well framed (a valid CRC) and fail exactly one check:
+#: the decoder skips each whole, so each lands in exactly one counter.
+WELL_FRAMED = (-1, 4, 5, 6, 9, 10, 11)
+
+
+def mavlink_fuzz(n: int, seed: int, signing: SigningConfig | None = None
+                 ) -> tuple[list[bytes], list[int]]:  # fmt: skip
     """``n`` malformed MAVLink frames from the rig's system id, each one bad (it can only be
-    dropped) and each counted at least once by the decoder."""
+    dropped) and each counted at least once by the decoder; returns them and the kind of
+    each (-1: a signed frame with only signature bytes changed, its CRC still valid).
+    Seeded: the same frames for the same seed."""
     rng = random.Random(seed)
+    rand = rng.randbytes
     # the genuine frames to mutate and replay were signed 30 s ago (a capture)
     past = time.time() - 30.0
     rig = MavlinkCodec(1, 1, signing=signing, clock_unix_s=lambda: past)
     valid = _valid_rig_frames(rig, rng)
     sensor_extra = MAV.MAVLink_trms_sensor_message.crc_extra
-    other_key = SigningConfig(os.urandom(32)) if signing is not None else None
+    other_key = SigningConfig(rand(32)) if signing is not None else None
     stranger = MavlinkCodec(1, 1, signing=other_key)
     unsigned = MavlinkCodec(1, 1)
     out: list[bytes] = []
+    kinds: list[int] = []
+
+    def signature_only(base: bytes, b: bytearray) -> bool:
+        covered = 10 + base[1] + 2  # header, payload, CRC: what the CRC protects
+        return signing is not None and b[:covered] == base[:covered] and b != base
+
     while len(out) < n:
         kind = rng.randrange(9 if signing is None else 12)
         base = rng.choice(valid)
@@ -95,17 +111,20 @@ def mavlink_fuzz(n: int, seed: int, signing: SigningConfig | None = None) -> lis
             bit = rng.randrange(8, len(b) * 8)
             b[bit >> 3] ^= 1 << (bit & 7)
             out.append(bytes(b))
-        elif kind == 1:  # several bytes replaced
+            kind = -1 if signature_only(base, b) else kind
+        elif kind == 1:  # several bytes changed
             b = bytearray(base)
             for _ in range(rng.randint(2, 6)):
-                b[rng.randrange(1, len(b))] = rng.randrange(256)
+                k = rng.randrange(1, len(b))
+                b[k] = (b[k] + rng.randrange(1, 256)) & 0xFF
             out.append(bytes(b))
+            kind = -1 if signature_only(base, b) else kind
         elif kind == 2:  # a length that runs past the frame
             b = bytearray(base)
             b[1] = min(255, b[1] + rng.randint(1, 40))
             out.append(bytes(b))
         elif kind == 3:  # unknown message id, valid CRC
-            out.append(_raw_frame(1, rng.randrange(50_000, 1 << 24), os.urandom(rng.randint(1, 40)), 0))
+            out.append(_raw_frame(1, rng.randrange(50_000, 1 << 24), rand(rng.randint(1, 40)), 0))
         elif kind == 4:  # a sensor frame of another system, valid CRC
             b = bytearray(_raw_frame(rng.randrange(2, 200), 42100, base[10:10 + base[1]], sensor_extra))
             out.append(bytes(b))
@@ -113,20 +132,21 @@ def mavlink_fuzz(n: int, seed: int, signing: SigningConfig | None = None) -> lis
             payload = struct.pack("<QIiiiiiiH", 10, 5, 2**31 - 1, -(2**31), 0, 0, 0, 0, 1)
             out.append(_raw_frame(1, 42100, payload, sensor_extra))
         elif kind == 6:  # a payload longer than the message allows
-            out.append(_raw_frame(1, 42100, os.urandom(60), sensor_extra))
+            out.append(_raw_frame(1, 42100, rand(60), sensor_extra))
         elif kind == 7:  # unsupported incompatibility flags
             b = bytearray(base)
             b[2] = rng.choice((0x02, 0x04, 0x80))
             out.append(bytes(b))
         elif kind == 8:  # a header cut short at the end of the datagram: see the batching
-            out.append(base[: rng.randint(1, 9)] + b"\xfd" + os.urandom(3))
+            out.append(base[: rng.randint(1, 9)] + b"\xfd" + rand(3))
         elif kind == 9:  # signed with another key
             out.append(stranger.encode_sensor(SensorFrame(1, 1, 0.0, 0.0, 0, 0, 0, 0, 1)))
         elif kind == 10:  # unsigned on a signed link
             out.append(unsigned.encode_sensor(SensorFrame(1, 1, 0.0, 0.0, 0, 0, 0, 0, 1)))
         else:  # a replay of a captured genuine signed frame
             out.append(base)
-    return out
+        kinds.append(kind)
+    return out, kinds
 
 
 def batches(frames: list[bytes], size: int) -> list[bytes]:
@@ -193,8 +213,13 @@ def test_mavlink_rig_link_fuzz(servo_artifact, tmp_path, signed):
         signing = SigningConfig.from_file(key, persist=False)
         host_opts = {"signing": signing}
         rig_cfg = RigConfig(pacing="lockstep", idle_timeout_s=5.0, signing_key_file=str(key))
-    frames = mavlink_fuzz(N_FUZZ, seed=1 + signed, signing=signing)
-    tap = FuzzTap(batches(frames, 250))
+    frames, kind_of = mavlink_fuzz(N_FUZZ, seed=1 + signed, signing=signing)
+    # the well-framed ones in datagrams of their own: a corrupted neighbour's bytes, read
+    # again one byte on, could otherwise (a CRC matches 1 in 65536) run into them
+    framed = [f for f, kd in zip(frames, kind_of) if kd in WELL_FRAMED]
+    broken_frames = [f for f, kd in zip(frames, kind_of) if kd not in WELL_FRAMED]
+    tap = FuzzTap(batches(framed, 250) + batches(broken_frames, 250))
+    kinds = collections.Counter(kind_of)
     summary, _link = run_against_rig(
         "mavlink:udpin:127.0.0.1:0",
         lambda lk: f"mavlink:udpout:127.0.0.1:{lk.endpoint.local_address[1]}",
@@ -205,13 +230,28 @@ def test_mavlink_rig_link_fuzz(servo_artifact, tmp_path, signed):
     assert summary.cycles == 501 and summary.final_state == "RUNNING"
     assert summary.failsafe_reason == "NONE"
     codec = c["codec"]
-    counted = sum(v for k, v in codec.items() if k not in ("frames_ok", "garbage_bytes"))
     lk = c["link"]
-    counted += lk["not_peer"] + lk["duplicates"] + lk["stale"] + lk["seq_jumps"]
-    assert counted >= N_FUZZ, (codec, lk)  # every bad frame counted (some more than once)
-    if signed:
-        assert codec["bad_signature"] > 0 and codec["unsigned_refused"] > 0
-        assert codec["replayed"] > 0
+    assert lk["budget_dropped"] == 0  # every fuzz datagram was decoded
+    k = kinds.get
+    # exact: each well-framed hostile frame is skipped whole, counted once, in its counter
+    # (signed: the unsigned ones are refused before their other fault is seen)
+    assert codec["bad_length"] == k(6, 0)
+    if not signed:
+        assert codec["wrong_system"] == k(4, 0) and codec["out_of_range"] == k(5, 0)
+        assert codec["unsigned_refused"] == codec["bad_signature"] == codec["replayed"] == 0
+    else:
+        assert codec["unsigned_refused"] == k(4, 0) + k(5, 0) + k(10, 0)
+        assert codec["wrong_system"] == codec["out_of_range"] == 0
+        # a wrong key, a changed signature, a capture from 30 s ago: refused by the signature
+        assert codec["bad_signature"] + codec["replayed"] == k(9, 0) + k(-1, 0) + k(11, 0)
+        assert codec["bad_signature"] > 0 and codec["replayed"] > 0
+    # the corrupted ones: at least once each, in the counters of a broken frame (the scan
+    # resynchronises one byte on, so one corrupted frame may count more than once)
+    broken = codec["bad_header"] + codec["truncated"] + codec["unknown_id"] + codec["bad_crc"]
+    assert broken >= sum(k(i, 0) for i in (0, 1, 2, 3, 7, 8)), (codec, kinds)
+    assert sum(kinds.values()) == N_FUZZ
+    # nothing of it reached the loop: the genuine stream only
+    assert lk["not_peer"] == lk["peer_conflicts"] == lk["seq_jumps"] == lk["resyncs"] == 0, lk
 
 
 def can_fuzz(n: int, seed: int) -> list[can.Message]:

@@ -17,6 +17,7 @@ suite pays for decoding, not for Python loops in the test."""
 from __future__ import annotations
 
 import collections
+import dataclasses
 import math
 import os
 import random
@@ -28,7 +29,6 @@ from pathlib import Path
 from typing import Any
 
 import can
-import numpy as np
 import pytest
 
 from firmware_iface.can.codec import ID_ARM, ID_HEARTBEAT_HOST, ID_HEARTBEAT_RIG, ID_SENSOR_A
@@ -315,9 +315,13 @@ def test_can_rig_link_fuzz(servo_artifact, tmp_path):
 
 
 # ------------------------------------------------------------------ ground station
-def gcs_fuzz(n: int, seed: int, signing: SigningConfig | None) -> tuple[list[bytes], int]:
-    """Hostile ground-station traffic; returns (frames, how many are PARAM_SET/ARM from
-    the ground station's own id with valid framing)."""
+def gcs_fuzz(n: int, seed: int, signing: SigningConfig | None
+             ) -> tuple[list[bytes], collections.Counter]:  # fmt: skip
+    """Hostile ground-station traffic, seeded; returns the frames and how many of each
+    kind there are: ``set``/``set_stranger`` (PARAM_SET from the ground station's id /
+    another), ``cmd``/``cmd_stranger`` (a COMMAND_LONG that decodes: any command, or an
+    ARM/DISARM with param1 0 or 1), ``arm_bad`` (ARM/DISARM with another param1: refused
+    by the decoder), ``read``, ``garbage``, ``corrupt``."""
     rng = random.Random(seed)
     gcs = MavlinkCodec(255, 190, signing=signing)
     stranger = MavlinkCodec(42, 1, signing=signing)
@@ -325,82 +329,128 @@ def gcs_fuzz(n: int, seed: int, signing: SigningConfig | None) -> tuple[list[byt
              b"NO_SUCH_PARAM", b"\xff\xfe\x00"]  # fmt: skip
     values = [math.nan, math.inf, -math.inf, 1e38, -1e38, 0.0, -1.0, 3.0, 1e-30, 0.5, 1000.0]
     out = []
-    hostile = 0
+    kinds: collections.Counter = collections.Counter()
     while len(out) < n:
         kind = rng.randrange(6)
         src = gcs if rng.random() < 0.7 else stranger
+        who = "" if src is gcs else "_stranger"
         if kind == 0:
             v = rng.choice(values) if rng.random() < 0.7 else rng.uniform(-1e6, 1e6)
             out.append(src.encode_message(MAV.MAVLink_param_set_message(1, 1, rng.choice(names),
                                                                         v, 9)))  # fmt: skip
-            hostile += src is gcs
+            kinds["set" + who] += 1
         elif kind == 1:
+            cmd = rng.randrange(65535)
+            cmd += cmd >= 400  # any command but ARM/DISARM
             out.append(src.encode_message(MAV.MAVLink_command_long_message(
-                1, 1, rng.randrange(65536), 0, *(rng.choice(values) for _ in range(7)))))  # fmt: skip
+                1, 1, cmd, 0, *(rng.choice(values) for _ in range(7)))))  # fmt: skip
+            kinds["cmd" + who] += 1
         elif kind == 2:
+            p1 = rng.choice((0.0, 1.0, 2.0, math.nan))
             out.append(src.encode_message(MAV.MAVLink_command_long_message(
-                1, 1, 400, 0, rng.choice((0.0, 1.0, 2.0, math.nan)), 0, 0, 0, 0, 0, 0)))  # fmt: skip
+                1, 1, 400, 0, p1, 0, 0, 0, 0, 0, 0)))  # fmt: skip
+            kinds[("cmd" + who) if p1 in (0.0, 1.0) else "arm_bad"] += 1
         elif kind == 3:
             out.append(src.encode_message(MAV.MAVLink_param_request_read_message(
                 1, 1, rng.choice(names), rng.randrange(-32768, 32768))))  # fmt: skip
+            kinds["read"] += 1
         elif kind == 4:
-            out.append(os.urandom(rng.randint(1, 60)))
+            out.append(b"\x01" + rng.randbytes(rng.randint(0, 59)).replace(b"\xfd", b"\x00"))
+            kinds["garbage"] += 1
         else:
             b = bytearray(src.encode_message(MAV.MAVLink_param_request_list_message(1, 1)))
-            b[rng.randrange(1, len(b))] ^= 0xFF
+            b[rng.randrange(1, 10 + b[1] + 2)] ^= 0xFF  # under the CRC: it fails
             out.append(bytes(b))
-    return out, hostile
+            kinds["corrupt"] += 1
+    return out, kinds
 
 
 @pytest.mark.parametrize("signed", [False, True], ids=["plain", "signed"])
 def test_ground_station_fuzz(servo_artifact, tmp_path, signed):
+    """10^5 hostile frames into the ground station of a running service (run_service, the
+    loop cycling in lockstep on the in-process rig, armed): each datagram is sent once
+    the service has read the one before, so none is dropped and every one is accounted
+    for; each PARAM_SET from the ground station's id is taken or refused, each command or
+    PARAM_SET from a stranger refused as not allowed, each bad ARM refused by the decoder;
+    the loop never sees a non-finite or out-of-bounds tunable."""
     signing = None
     if signed:
         key = tmp_path / "g.key"
         write_key(key)
         signing = SigningConfig.from_file(key, persist=False)
-    sc = load_scenario(SCENARIO)
+    frames, kinds = gcs_fuzz(N_FUZZ, seed=4 + signed,
+                             signing=SigningConfig(signing.key) if signing else None)  # fmt: skip
+    unsigned = 0
+    if signed:  # every other frame from someone without the key
+        plain = MavlinkCodec(255, 190).encode_message(MAV.MAVLink_param_set_message(
+            1, 1, b"LIM_PITCH_RAD", 9.0, 9))  # fmt: skip
+        frames = [f for i, f in enumerate(frames) for f in ((f, plain) if i % 4 == 0 else (f,))]
+        unsigned = (N_FUZZ + 3) // 4  # in order: the signed ones' timestamps go forward
+    long_run = tmp_path / "long.toml"  # the loop outlasts the attack; it is stopped then
+    long_run.write_text('[scenario]\nname = "long"\nduration_s = 3600.0\nrate_hz = 100.0\n')
+    sc = load_scenario(str(long_run))
     link = open_link("inproc", scenario=sc)
-    ctrl, _ = build_controller(servo_artifact, ServiceConfig())
+    svc = ServiceConfig(loop=LoopSection(pacing="lockstep", lockstep_spin_s=0.0))
+    ctrl, _ = build_controller(servo_artifact, svc)
     loop = ServiceLoop(link, ctrl, sc.reference_at, LoopConfig(), None)
     gcs = GroundStation("mavlink:udpin:127.0.0.1:0", loop, standard_params(loop),
                         signing=signing)  # fmt: skip
     port = gcs.endpoint.local_address[1]
-    frames, _hostile = gcs_fuzz(N_FUZZ, seed=4 + signed,
-                               signing=SigningConfig(signing.key) if signing else None)  # fmt: skip
-    if signed:  # half of it from someone without the key
-        frames = [f if i % 2 else MavlinkCodec(255, 190).encode_message(
-            MAV.MAVLink_param_request_list_message(1, 1)) for i, f in enumerate(frames)]  # fmt: skip
-    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 16)
-    spec = {f: (getattr(Tunables(), f), None) for f in Tunables.SAFETY_FIELDS}
-    t = 0.0
+    blobs = batches(frames, 50)
+    stop = threading.Event()
+    sent = [0]
+    seen: list[Any] = []
+
+    def attacker() -> None:
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            cycle_sent = -1
+            for k, blob in enumerate(blobs):
+                deadline = time.monotonic() + 10
+                # the service has read the one before, in a cycle before this one (one
+                # poll per cycle: within a poll, it would go on reading, up to the budget)
+                while gcs.counters.datagrams < k or loop.counters.cycles <= cycle_sent:
+                    if stop.is_set() or time.monotonic() > deadline:
+                        return  # the service ended or hangs: the asserts say which
+                    time.sleep(0.0002)  # a real socket: the service's turn
+                cycle_sent = loop.counters.cycles
+                sock.sendto(blob, ("127.0.0.1", port))
+                sent[0] += 1
+                if k % 100 == 0:
+                    seen.append(loop.next_tunables)
+            deadline = time.monotonic() + 10
+            while gcs.counters.datagrams < len(blobs) and time.monotonic() < deadline:
+                time.sleep(0.001)
+        finally:
+            sock.close()
+            stop.set()
+
+    thread = threading.Thread(target=attacker, daemon=True)
+    thread.start()
     try:
-        for k, blob in enumerate(batches(frames, 50)):
-            sock.sendto(blob, ("127.0.0.1", port))
-            if k % 4 == 0:  # the loop keeps cycling meanwhile (lockstep, in process)
-                loop.ingest(link.recv(0.0))
-                t = loop.last_sensor.rig_time_us * 1e-6 if loop.last_sensor else 0.0
-                loop.cycle(t)
-            gcs.poll(t)
-            tun = loop.next_tunables
-            for name in ("ref_pitch_gain", "ref_yaw_gain", *spec):
-                v = getattr(tun, name)
-                assert math.isfinite(v)
-            Tunables(**{f.name: getattr(tun, f.name) for f in __import__("dataclasses").fields(tun)})
-        deadline = time.monotonic() + 5
-        while time.monotonic() < deadline and gcs.poll(t) is None and gcs.endpoint.recv(0.0):
-            pass
+        summary = run_service(link, loop, svc, run_dir=tmp_path, recorder=None, duration_s=None,
+                              gcs=gcs, stop=stop, install_signals=False)  # fmt: skip
     finally:
-        sock.close()
+        stop.set()
+        thread.join(timeout=30)
         gcs.close()
         link.close()
     c = gcs.counters
-    assert loop.counters.cycles >= 500
-    assert c.params_set + c.params_refused > 0 and c.not_allowed > 0
-    if signed:
-        assert gcs.codec.counters.unsigned_refused > 0
-    assert np.isfinite(loop.tunables.pitch_limit_rad)
+    codec = gcs.codec.counters
+    assert summary.exit_reason == "stopped" and summary.cycles >= len(blobs)
+    assert sent[0] == len(blobs) == c.datagrams and c.budget_dropped == 0  # every datagram read
+    # each frame where it belongs, exactly
+    assert c.params_set + c.params_refused == kinds["set"], (c, kinds)
+    assert c.not_allowed == kinds["set_stranger"] + kinds["cmd_stranger"], (c, kinds)
+    assert c.commands == kinds["cmd"] + kinds["cmd_stranger"], (c, kinds)
+    assert codec.out_of_range == kinds["arm_bad"]
+    # a corrupted byte under the CRC: counted at least once as a broken frame (the scan
+    # resynchronises one byte on, so it may count more than once)
+    assert codec.bad_crc + codec.truncated + codec.bad_header + codec.unknown_id >= kinds["corrupt"]
+    assert codec.garbage_bytes > 0 and codec.unsigned_refused == unsigned
+    for tun in [*seen, loop.tunables]:  # what the loop could have taken: always valid
+        Tunables(**{f.name: getattr(tun, f.name) for f in dataclasses.fields(tun)})
+        assert all(math.isfinite(getattr(tun, f.name)) for f in dataclasses.fields(tun))
 
 
 def test_distinct_flags_cost_no_memory():

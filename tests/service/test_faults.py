@@ -4,7 +4,9 @@ on the CAN link with the virtual rig in a thread of this process (python-can's v
 bus; every frame goes through the link code, the filters and the codec); the rig faults
 on the in-process rig; the service restart reopens the same bus. Lockstep: the runs are
 deterministic for a seed, so a fault that only costs frames must leave the archive's
-values identical to the fault-free run's."""
+values identical to the fault-free run's. MAVLink corruption runs with the rig as a
+process (its --fault on the command line); loss and delay also in real time. The fault
+table of docs/reliability.md is checked against tools/reliability.py."""
 
 from __future__ import annotations
 
@@ -52,11 +54,16 @@ def files(tmp_path_factory):
     return d, sc, rig, cfg
 
 
-def demo(files, servo_artifact, name, link, *faults):
+def demo(files, servo_artifact, name, link, *faults, realtime=False):
     d, sc, rig, cfg = files
     out = d / name
+    if realtime:  # a loss costs a sample here: ride out 20 of them in a row (as the table)
+        cfg = d / "rt.toml"
+        cfg.write_text("[safety]\nsensor_timeout_periods = 20\n")
     argv = ["demo", "--link", link, "--controller", str(servo_artifact), "--scenario", str(sc),
             "--config", str(cfg), "--no-rerun", "--out", str(out), "--json"]  # fmt: skip
+    if realtime:
+        argv += ["--realtime", "--quiet", "--gcs", "none"]
     if link != "inproc":
         argv += ["--rig-config", str(rig)]
     for f in faults:
@@ -89,6 +96,33 @@ def test_lockstep_frame_faults_leave_the_run_identical(files, servo_artifact, ba
         np.testing.assert_array_equal(run[name], baseline[name], err_msg=name)
     seen = res["counters"]["codec"].get(counter, 0) + res["counters"]["link"].get(counter, 0)
     assert seen > 0
+
+
+def test_mavlink_corruption_is_dropped_by_the_crc_and_leaves_the_run_identical(files, servo_artifact):
+    """The corrupt fault over MAVLink (the rig a process: `trms-hil sim --fault` through
+    the command line): the service's decoder drops each corrupted frame on its CRC
+    (bad_crc), the rig drops the host's likewise; in lockstep the archive's values are
+    those of the fault-free MAVLink run."""
+    code0, base, _, _ = demo(files, servo_artifact, "mav-base", "mavlink")
+    code, run, res, summary = demo(files, servo_artifact, "mav-corrupt", "mavlink", "corrupt:p=0.05")
+    assert code0 == 0 and code == 0 and summary["failsafe_reason"] == "NONE"
+    for name in VALUES:
+        np.testing.assert_array_equal(run[name], base[name], err_msg=name)
+    assert res["counters"]["codec"]["bad_crc"] > 0
+
+
+def test_realtime_loss_and_delay_keep_controlling(files, servo_artifact, baseline):
+    """Real time (the rig a thread, CAN): 5 % of the frames lost each way and 15 ± 5 ms
+    of delay. Expected: keep controlling (no failsafe: at most 20 samples in a row may be
+    missing); a lost sample is a missed period; the run still tracks its references."""
+    code, run, res, summary = demo(files, servo_artifact, "rt-lossy", "can", "loss:p=0.05",
+                                   "delay:ms=15,jitter_ms=5", realtime=True)  # fmt: skip
+    assert code == 0 and summary["failsafe_reason"] == "NONE", summary["transitions"]
+    assert summary["final_state"] == "RUNNING"
+    assert res["counters"]["loop"]["missed_periods"] > 0  # the lost samples
+    assert np.all(np.diff(run["t_s"]) > 0) and np.all(np.diff(run["sensor_seq"]) >= 0)
+    assert abs(run["pitch_rad"][-1] - baseline["pitch_rad"][-1]) < 0.03
+    assert abs(run["yaw_rad"][-1] - baseline["yaw_rad"][-1]) < 0.05
 
 
 @pytest.mark.parametrize("spec", ["reorder:p=0.2,depth=2", "delay:ms=3,jitter_ms=2"])
@@ -187,3 +221,33 @@ def test_wire_faults_need_a_wire(files, servo_artifact, capsys):
     err = capsys.readouterr().err
     assert code == 2 and "no wire" in err and err.count("\n") == 1
     assert not Path(d / "nowire").exists()
+
+
+def _reliability():
+    import importlib.util
+
+    path = Path(__file__).resolve().parents[2] / "tools" / "reliability.py"
+    spec = importlib.util.spec_from_file_location("reliability_tool", path)
+    assert spec is not None and spec.loader is not None
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_the_reliability_table_is_what_its_script_makes(tmp_path):
+    """docs/reliability.md's fault table has one row per run of tools/reliability.py, in
+    its order, and its fault-free lockstep row is what a run makes now (lockstep is
+    deterministic: outcome and Table 5 cells equal). A changed cell or a missing run is
+    found (``--check``)."""
+    rel = _reliability()
+    fresh = rel.fault_free_row()
+    assert rel.check(rel.DOC, fresh) == [], "regenerate it: python tools/reliability.py"
+    doc = rel.DOC.read_text()
+    row = next(ln for ln in doc.splitlines() if ln.startswith("| lockstep | `(none)` |"))
+    cells = row.split("|")
+    cells[4] = " 9.99 / 9.99 / 9.99 "  # the pitch cell
+    bad = tmp_path / "reliability.md"
+    bad.write_text(doc.replace(row, "|".join(cells)))
+    assert len(rel.check(bad, fresh)) == 1
+    bad.write_text(doc.replace(next(ln for ln in doc.splitlines() if "`reboot:at=45`" in ln) + "\n", ""))
+    assert "not this script's" in rel.check(bad, fresh)[0]

@@ -5,10 +5,12 @@ Keys
 campaign_1000_s : a 1000-plant campaign (nominal + 2 corners + 997 interior plants of the
     ±10 % box, 7-state plant, default scenario 80 s at 100 Hz, the shipped MOI, runtime
     semantics with quantization and noise) on a LocalCluster of 2 workers, wall time
-    (workers warmed up first: kernel loaded, imports done).
-campaign_1000_1_worker_s : the same on a LocalCluster of 1 worker, same run.
+    (workers warmed up first: kernel loaded, imports done): the median of ``REPEATS`` (3)
+    runs on the same cluster, the runs themselves in ``campaign_1000_runs_s`` (the first
+    is often the slowest: 5.38 s then 4.86 s on a quiet machine).
+campaign_1000_1_worker_s : the same on a LocalCluster of 1 worker (median of 3), same run.
 dask_speedup_2_workers : their ratio (needs both cores free).
-dask_tasks_2_workers, dask_busy_fraction_2_workers : the 2-worker run's tasks and the
+dask_tasks_2_workers, dask_busy_fraction_2_workers : the last 2-worker run's tasks and the
     fraction of its wall time the two workers spent computing them (Dask's task stream):
     near 1 means nothing structural (task size, serialization, start-up) limits the
     speedup, only the CPU the workers get.
@@ -40,6 +42,7 @@ from typing import Any
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
+REPEATS = 3  # timed campaigns per cluster size (their median is reported)
 MOI = ROOT / "trms_hil" / "controllers" / "moi.json"
 
 
@@ -135,17 +138,23 @@ def run() -> dict[str, Any]:
         return out
     from trms_hil.engine.dist import open_executor
 
-    times = {}
+    times: dict[int, float] = {}
+    runs: dict[int, list[float]] = {}
     busy: list[float] = []
     for n in (1, 2):
         with open_executor(workers=n) as ex:
             _campaign(ex, 40)  # warm-up: imports and the kernel in every worker
-            times[n] = _campaign(ex, busy=busy if n == 2 else None)
+            runs[n] = []
+            for r in range(REPEATS):
+                last = n == 2 and r == REPEATS - 1
+                runs[n].append(_campaign(ex, busy=busy if last else None))
+            times[n] = float(np.median(runs[n]))
     out["campaign_1000_1_worker_s"] = round(times[1], 2)
     out["campaign_1000_s"] = round(times[2], 2)
+    out["campaign_1000_runs_s"] = [round(t, 2) for t in runs[2]]
     out["dask_speedup_2_workers"] = round(times[1] / times[2], 2)
     out["dask_tasks_2_workers"] = len(busy)
-    out["dask_busy_fraction_2_workers"] = round(sum(busy) / (2 * times[2]), 3)
+    out["dask_busy_fraction_2_workers"] = round(sum(busy) / (2 * runs[2][-1]), 3)
     out["cores"] = os.cpu_count()
     out["load_1m_end"] = round(os.getloadavg()[0], 2)
     return out

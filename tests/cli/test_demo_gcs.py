@@ -52,9 +52,16 @@ def _demo(tmp_path: Path, port: int, *extra: str) -> dict:
 def test_realtime_serves_the_configured_url_by_default(tmp_path, listener, capsys):
     summary = _demo(tmp_path, listener.getsockname()[1], "--realtime")
     capsys.readouterr()
-    kinds = {m.get_type() for m in _heard(listener)}
+    heard = _heard(listener)
+    kinds = {m.get_type() for m in heard}
     assert {"HEARTBEAT", "ATTITUDE", "NAMED_VALUE_FLOAT", "STATUSTEXT"} <= kinds
+    # whether or not a loaded machine let the rig arm within the 1 s, the operator is told
+    # the vehicle came up and why it stopped (first and last STATUSTEXT)
+    texts = [m.text for m in heard if m.get_type() == "STATUSTEXT"]
+    assert texts[0] == "TRMS up: DISARMED"
+    assert texts[-1] == f"TRMS stopped: {summary['exit_reason']}"
     gcs = summary["counters"]["gcs"]
+    assert gcs["statustexts"] == len(texts)
     assert gcs["heartbeats"] >= 1 and gcs["named_values"] >= 6 * 10  # 20 Hz sets over ~1 s
 
 

@@ -177,6 +177,7 @@ class GroundStation:
         self._next_att = -math.inf
         self._next_values = -math.inf
         self._closed = False
+        self._announced = False
         self._udpin = isinstance(self.endpoint, UdpInEndpoint)
         self._src: list[int] = []
         self._arm_waiting: list[tuple[int, int]] = []  # who asked, answered when it settles
@@ -356,6 +357,9 @@ class GroundStation:
         """
         if self._closed:
             return
+        if not self._announced:  # the operator learns the vehicle is up, whatever follows
+            self._announced = True
+            self.statustext(f"TRMS up: {self.loop.state.name}")
         ep = self.endpoint
         src = self._src
         n = 0
@@ -389,6 +393,14 @@ class GroundStation:
         if now >= self._next_values:
             self._named_values(t_s)
             self._next_values = now + self.values_period_s
+
+    def farewell(self, why: str) -> None:
+        """The last word to the ground station: the run is over and why (NOTICE), with a
+        final heartbeat so that it shows the state the service left in."""
+        if self._closed:
+            return
+        self._heartbeat()
+        self.statustext(f"TRMS stopped: {why}", 5)
 
     def close(self) -> None:
         if not self._closed:

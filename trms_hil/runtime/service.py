@@ -436,6 +436,7 @@ def run_service(
     if alarm is not None:
         alarm.drain(gcs)
     if gcs is not None:
+        gcs.farewell(exit_reason)
         gcs.close()
     sm = loop.sm
     counters: dict[str, Any] = {

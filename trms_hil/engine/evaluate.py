@@ -52,6 +52,13 @@ from sim.scenario import Scenario
 from trms_hil.control.artifact import ControllerArtifact
 from trms_hil.core.errors import ConfigError
 from trms_hil.engine.batch import Engine, chunk_loops
+from trms_hil.engine.figures import (
+    T5,
+    BatchTrace,
+    limit_cycle_batch,
+    table5_batch,
+    u_noise_batch,
+)
 from trms_hil.metrics import compute_metrics
 
 __all__ = [
@@ -86,17 +93,28 @@ class LoopTrace:
 
 
 Provider = Callable[..., dict[str, float]]
+#: a provider's batch form: ``fn(batch_trace) -> {name: (N,) array}``, equal to the
+#: provider on every loop of the batch
+BatchProvider = Callable[[BatchTrace], dict[str, FloatArray]]
 
 
 @dataclass
 class MetricRegistry:
-    """Named providers of figures; each declares the value names it produces."""
+    """Named providers of figures; each declares the value names it produces, and may
+    have a batch form (:meth:`compute_batch` uses it; the others run loop by loop)."""
 
     providers: dict[str, tuple[Provider, tuple[str, ...]]] = field(default_factory=dict)
+    batch: dict[str, BatchProvider] = field(default_factory=dict)
 
-    def register(self, name: str, fn: Provider, names: Iterable[str]) -> None:
-        """Add (or replace) provider ``name`` producing the values ``names``."""
+    def register(self, name: str, fn: Provider, names: Iterable[str],
+                 batch: BatchProvider | None = None) -> None:  # fmt: skip
+        """Add (or replace) provider ``name`` producing the values ``names``; ``batch``
+        computes them for every loop of a :class:`BatchTrace` at once (it must equal
+        ``fn`` on each loop)."""
         self.providers[name] = (fn, tuple(names))
+        self.batch.pop(name, None)
+        if batch is not None:
+            self.batch[name] = batch
 
     def names(self) -> tuple[str, ...]:
         """Every value name some provider produces."""
@@ -111,10 +129,35 @@ class MetricRegistry:
                 out.update(fn(obj, *args))
         return out
 
+    def compute_batch(self, bt: BatchTrace, only: Iterable[str] | None = None,
+                      vectorized: bool = True) -> list[dict[str, float]]:  # fmt: skip
+        """The figures of every loop of ``bt`` (one dict per loop, in the order of
+        :meth:`compute`): batch forms where registered (unless ``vectorized`` is
+        false), the other providers on each loop's :class:`LoopTrace`."""
+        sel = set(self.providers) if only is None else set(only)
+        out: list[dict[str, float]] = [{} for _ in range(bt.n)]
+        for name, (fn, _) in self.providers.items():
+            if name not in sel:
+                continue
+            bfn = self.batch.get(name) if vectorized else None
+            if bfn is not None:
+                cols = {k: v.tolist() for k, v in bfn(bt).items()}
+                for j, d in enumerate(out):
+                    for k, v in cols.items():
+                        d[k] = v[j]
+            else:
+                for j, d in enumerate(out):
+                    d.update(fn(loop_trace(bt, j)))
+        return out
 
-_T5 = ("rise_time_s", "settling_time_s", "overshoot_pct", "mean_rise_time_s",
-       "mean_settling_time_s", "mean_overshoot_pct", "steady_state_error_rad",
-       "coupling_peak_rad", "u_peak_v", "u_cmd_peak_v", "n_steps", "n_unsettled")  # fmt: skip
+
+def loop_trace(bt: BatchTrace, j: int) -> LoopTrace:
+    """Loop ``j`` of a batch as the per-loop providers see it."""
+    return LoopTrace(bt.t_s, bt.ref, bt.y[j], bt.u[j], bt.u_cmd[j], bt.state[j],
+                     int(bt.failsafe_reason[j]), bt.scenario)  # fmt: skip
+
+
+_T5 = T5
 
 
 def _table5(tr: LoopTrace) -> dict[str, float]:
@@ -255,12 +298,70 @@ def _stability(tr: LoopTrace) -> dict[str, float]:
             "limit_cycle": float(lc), "stable": float(not diverged and not lc)}  # fmt: skip
 
 
+# ------------------------------------------------------------------ batch forms
+def _per_loop(bt: BatchTrace, rows: Iterable[int], fn: Provider,
+              out: dict[str, FloatArray]) -> None:  # fmt: skip
+    """``fn`` on the loops ``rows`` one by one, into the columns ``out``."""
+    for j in rows:
+        for k, v in fn(loop_trace(bt, int(j))).items():
+            out[k][j] = v
+
+
+def _table5_batch(bt: BatchTrace) -> dict[str, FloatArray]:
+    """``table5`` of every loop (:func:`trms_hil.engine.figures.table5_batch`; a loop with
+    a non-finite measured angle while RUNNING goes through :func:`_table5`)."""
+    running = bt.state == 2
+    fin = np.all(np.isfinite(bt.y) | ~running[:, :, None], axis=(1, 2))
+    fast = np.flatnonzero(fin)
+    out = {f"{a}.{m}": np.full(bt.n, math.inf) for a in AXES for m in _T5}
+    if fast.size:
+        for k, v in table5_batch(bt, fast).items():
+            out[k][fast] = v
+    _per_loop(bt, np.flatnonzero(~fin), _table5, out)
+    return out
+
+
+def _u_noise_batch(bt: BatchTrace) -> dict[str, FloatArray]:
+    """``u_noise`` of every loop: loops whose RUNNING cycles are one block [k0, k1) of
+    more than 10 cycles in groups of the same block (one group but for failsafes), the
+    rest through :func:`_u_noise`."""
+    run = bt.state == 2
+    nrun = run.sum(axis=1)
+    k0 = np.argmax(run, axis=1)
+    k1 = run.shape[1] - np.argmax(run[:, ::-1], axis=1)
+    block = (nrun > 10) & (nrun == k1 - k0)
+    out = {f"{a}.u_noise_v": np.full(bt.n, math.inf) for a in AXES}
+    keys = np.stack([k0, k1], axis=1)
+    for a, b in np.unique(keys[block], axis=0):
+        g = np.flatnonzero(block & (k0 == a) & (k1 == b))
+        n1, n2 = u_noise_batch(bt.t_s[a:b], bt.ref[a:b], bt.u[g, a:b])
+        out["pitch.u_noise_v"][g] = n1
+        out["yaw.u_noise_v"][g] = n2
+    _per_loop(bt, np.flatnonzero(~block & (nrun > 10)), _u_noise, out)
+    return out
+
+
+def _stability_batch(bt: BatchTrace) -> dict[str, FloatArray]:
+    """``stability`` of every loop (:func:`trms_hil.engine.figures.limit_cycle_batch`)."""
+    fsr = np.asarray(bt.failsafe_reason, dtype=np.int64)
+    diverged = np.isin(fsr, DIVERGED_REASONS) | ~np.all(np.isfinite(bt.y), axis=(1, 2))
+    lc = np.zeros(bt.n, dtype=bool)
+    calm = np.flatnonzero(~diverged)
+    if calm.size:
+        lc[calm] = limit_cycle_batch(bt, calm, LIMIT_CYCLE_SMOOTH_S)
+    return {"failsafe_reason": fsr.astype(float), "diverged": diverged.astype(float),
+            "limit_cycle": lc.astype(float), "stable": (~diverged & ~lc).astype(float)}  # fmt: skip
+
+
 #: The figures every engine evaluation computes (see the module docstring).
 LOOP_METRICS = MetricRegistry()
-LOOP_METRICS.register("table5", _table5, [f"{a}.{m}" for a in AXES for m in _T5])
-LOOP_METRICS.register("u_noise", _u_noise, [f"{a}.u_noise_v" for a in AXES])
+LOOP_METRICS.register("table5", _table5, [f"{a}.{m}" for a in AXES for m in _T5],
+                      batch=_table5_batch)  # fmt: skip
+LOOP_METRICS.register("u_noise", _u_noise, [f"{a}.u_noise_v" for a in AXES],
+                      batch=_u_noise_batch)  # fmt: skip
 LOOP_METRICS.register("stability", _stability,
-                      ["failsafe_reason", "diverged", "limit_cycle", "stable"])  # fmt: skip
+                      ["failsafe_reason", "diverged", "limit_cycle", "stable"],
+                      batch=_stability_batch)  # fmt: skip
 
 
 def loop_task(payload: tuple[Any, ...]) -> list[tuple[int, dict[str, float]]]:
@@ -324,12 +425,14 @@ def evaluate_loops(
     only: Iterable[str] | None = None,
     backend: str = "numba",
     progress: Callable[[int], None] | None = None,
+    vectorized: bool = True,
 ) -> list[LoopRecord]:
     """Run N loops on the engine and return their figures (no trajectories kept).
 
     Parameters are those of :func:`trms_hil.engine.batch.simulate_batch`; ``registry``
     (default :data:`LOOP_METRICS`) and ``only`` (provider names) select the figures;
-    ``progress(n_done)`` is called after every chunk of loops.
+    ``progress(n_done)`` is called after every chunk of loops; ``vectorized=False``
+    computes every figure loop by loop (the reference the batch forms equal).
     """
     n = len(plants)
     if n == 0:
@@ -349,10 +452,10 @@ def evaluate_loops(
     for lo in range(0, n, step):
         hi = min(n, lo + step)
         recs, fsr = eng.run(list(plants[lo:hi]), seed_list[lo:hi], cidx[lo:hi])
-        for j in range(hi - lo):
-            tr = LoopTrace(sch.t_s, ref, recs["y"][j], recs["u"][j], recs["u_cmd"][j],
-                           recs["state"][j].astype(np.int8), int(fsr[j]), scenario)  # type: ignore[arg-type]  # fmt: skip
-            out.append(LoopRecord(lo + j, reg.compute(tr, only)))
+        bt = BatchTrace(sch.t_s, ref, recs["y"], recs["u"], recs["u_cmd"],
+                        recs["state"].astype(np.int8), fsr, scenario)  # type: ignore[arg-type]  # fmt: skip
+        for j, values in enumerate(reg.compute_batch(bt, only, vectorized)):
+            out.append(LoopRecord(lo + j, values))
         if progress is not None:
             progress(hi)
     return out

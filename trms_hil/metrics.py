@@ -46,11 +46,56 @@ step size") or the mean of ``y`` over the last 10 % of the window
 (``final_value="measured"``, what python-control and MATLAB use when no final value is
 given).
 
+Noisy recordings
+----------------
+A rig's angles carry sensor noise (the paper's 0.1° = 1.75 mrad, 1σ) and encoder counts
+(2π/4096 = 1.53 mrad). The 2 % band of a 0.2 rad step is ±4 mrad, 2.3σ: judged sample by
+sample, noise alone leaves the band every few dozen samples (the step is "not settled")
+and the largest noise peak adds 2-3 % to the overshoot. Per measured step:
+
+1. **Noise sigma.** Given (``MetricsParams.noise_sigma_rad``, a sensor spec; ``metrics
+   --noise-sigma 0.1deg``) or estimated from the window's samples by
+   :func:`estimate_noise_sigma` (rms of the second differences without their largest 1 %,
+   over sqrt(6): noise plus quantization, what the band sees).
+2. **Gate.** If 5σ fits in the band (``noise_gate``: ``σ·5 <= band·|d|``), the step is
+   judged on its samples as above: noise-free data, and the default scenario's 0.3 mrad
+   with the encoder (σ̂ 0.4-0.7 mrad against 4 mrad), give exactly the figures of the
+   sample definitions. Otherwise (``noise_treated``):
+3. **Smoothing.** Rise and settling are taken on an order-2 Savitzky-Golay smoothing of
+   ``z`` over ``smooth_window_s`` (0.3 s: 31 samples at 100 Hz; zero phase, so no delay;
+   exact for quadratics, so a step response's edges and tails are not shifted: measured,
+   0 samples of bias on settling and rise for the responses of the tests and the
+   experimental scenario's true angles). It divides the noise by 3.7 (σ_s = 0.27σ at
+   31 samples); a window of tens of ms (2-5 samples) would divide it by less than 1.5.
+   The overshoot (and undershoot and peak time) is taken on a smoothing over the step's
+   rise time (at least ``smooth_window_s``, at most ``overshoot_window_max_s``, 1 s): the
+   peak is as slow as the rise; it counts only if it exceeds 3σ of that smoothed signal
+   (below it, 0: an overshoot smaller than the noise's is not resolved).
+4. **Band.** ``max(settling_band·|d|, 3σ_s)`` (``band_noise_k``): widened only when the
+   smoothed noise is comparable with the band (small steps); ``band_widened`` says so.
+5. **Settling.** The first sample inside the band after the last one beyond it by more
+   than ``exit_noise_k`` (1) σ_s, provided the tail rule holds. The *bracket*
+   ``settling_early_s`` / ``settling_late_s`` is the last-exit settling time with the band
+   widened / narrowed by ``bracket_noise_k`` (2) σ_s: where a response runs along the
+   band's edge (within the noise), the settling time is not resolved by the data, and
+   the bracket says by how much.
+
+Known answers (tests/telemetry/test_metrics_noise.py): first- and second-order responses
+(0.2/0.4 rad, overshoot 0-9.5 %) with 0.1° noise and the encoder, 20 seeds each, are
+within 0.15 s (settling), 0.03 s (rise) and 0.5 % of the step (overshoot) of their
+noise-free figures; the sample definitions say "not settled" and miss the overshoot by
+up to 3.5 %. Every step reports ``noise_sigma_rad``, ``noise_source``, ``noise_treated``,
+``smooth_window_s``, ``overshoot_window_s``, ``band_rad``, ``band_widened`` and the
+bracket. Steady-state error, IAE/ISE, effort and the coupling peak are computed on the
+samples in every case (the means are unbiased by white noise; IAE and the coupling peak
+include it).
+
 Relation to python-control's ``step_info`` and MATLAB's ``stepinfo``
 ----------------------------------------------------------------------
 These are the ``step_info`` definitions applied to ``z`` with ``final_output=1``: with the
 same samples the rise time, settling time, overshoot and undershoot are identical
-(tested) for every step that settles before the window's tail. Differences:
+(tested) for every step that settles before the window's tail and is not noise-treated
+(noise below the gate, or ``noise_sigma_rad=0``). Differences:
 
 1. ``step_info`` assumes the response starts at 0 and measures against the final value
    alone; we measure against ``yfinal − r0`` (MATLAB's ``yinit`` argument), so steps from
@@ -107,12 +152,14 @@ __all__ = [
     "StepMetrics",
     "UserTable",
     "compute_metrics",
+    "estimate_noise_sigma",
     "exclusion_lines",
     "fmt_sig",
     "format_steps",
     "format_table",
     "metrics_from_columns",
     "metrics_from_run",
+    "noise_lines",
     "read_user_table",
 ]
 
@@ -185,6 +232,28 @@ class MetricsParams:
         the band over at least this tail.
     min_samples : int
         Windows with fewer finite samples are excluded.
+    noise_sigma_rad : float or None
+        Measurement noise (1σ, rad) of the angles when known (a sensor spec: 0.1° is
+        0.001745 rad); None: estimated per step from the data (:func:`estimate_noise_sigma`);
+        0: no noise treatment at all.
+    noise_gate : float
+        A step is judged on the smoothed signal when its band (``settling_band`` of the
+        step) is narrower than ``noise_gate`` noise sigmas (5); wider bands are judged on
+        the samples as they are, exactly as without noise.
+    smooth_window_s : float
+        Savitzky-Golay window (order 2) for settling and rise of a noise-treated step [s].
+    band_noise_k : float
+        The settling band of a noise-treated step is at least ``band_noise_k`` sigmas of
+        the smoothed signal (3); a band widened so is reported.
+    exit_noise_k : float
+        On a noise-treated step, only a departure beyond the band by more than
+        ``exit_noise_k`` smoothed sigmas (1) counts as leaving it.
+    bracket_noise_k : float
+        The settling bracket of a noise-treated step: the settling times with the band
+        widened and narrowed by ``bracket_noise_k`` smoothed sigmas (2).
+    overshoot_window_max_s : float
+        Longest Savitzky-Golay window for the overshoot (the window is the step's rise
+        time, at least ``smooth_window_s``, at most this) [s].
     """
 
     settling_band: float = 0.02
@@ -193,6 +262,13 @@ class MetricsParams:
     final_value: str = "reference"
     tail_fraction: float = 0.1
     min_samples: int = 3
+    noise_sigma_rad: float | None = None
+    noise_gate: float = 5.0
+    smooth_window_s: float = 0.3
+    band_noise_k: float = 3.0
+    exit_noise_k: float = 1.0
+    bracket_noise_k: float = 2.0
+    overshoot_window_max_s: float = 1.0
 
     def __post_init__(self) -> None:
         lo, hi = self.rise_limits
@@ -208,6 +284,17 @@ class MetricsParams:
             raise ValueError(f"tail_fraction must be in (0, 1], got {self.tail_fraction}")
         if not self.min_step > 0.0:
             raise ValueError(f"min_step must be > 0, got {self.min_step}")
+        sig = self.noise_sigma_rad
+        if sig is not None and not (math.isfinite(sig) and sig >= 0.0):
+            raise ValueError(f"noise_sigma_rad must be finite and >= 0, got {sig}")
+        for name in ("noise_gate", "band_noise_k", "exit_noise_k", "bracket_noise_k"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0.0):
+                raise ValueError(f"{name} must be finite and >= 0, got {v}")
+        for name in ("smooth_window_s", "overshoot_window_max_s"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0.0):
+                raise ValueError(f"{name} must be finite and > 0, got {v}")
 
 
 def _num(x: float | None) -> float | None:
@@ -216,7 +303,15 @@ def _num(x: float | None) -> float | None:
 
 @dataclass(frozen=True)
 class StepMetrics:
-    """Metrics of one measured step of one axis (times in s from the step, angles in rad)."""
+    """Metrics of one measured step of one axis (times in s from the step, angles in rad).
+
+    ``noise_sigma_rad`` (and ``noise_source``: "estimated" or "given") is the angle noise
+    of the window; ``noise_treated`` whether rise, settling and overshoot were taken on the
+    smoothed signal (``smooth_window_s``, ``overshoot_window_s``) against ``band_rad``
+    (``band_widened``: wider than the 2 %), with the settling bracket
+    ``settling_early_s``/``settling_late_s`` (both equal ``settling_time_s`` when not
+    treated). See "Noisy recordings" in the module docstring.
+    """
 
     axis: str
     t_start_s: float
@@ -234,6 +329,15 @@ class StepMetrics:
     effort_v2_s: float
     u_peak_v: float
     coupling_peak_rad: float
+    noise_sigma_rad: float = math.nan
+    noise_source: str = "estimated"
+    noise_treated: bool = False
+    settling_early_s: float = math.nan
+    settling_late_s: float = math.nan
+    smooth_window_s: float = 0.0
+    overshoot_window_s: float = 0.0
+    band_rad: float = math.nan
+    band_widened: bool = False
 
     @property
     def step_rad(self) -> float:
@@ -434,6 +538,13 @@ class RunMetrics:
                 "settled": f"inside the band over at least the last {p.tail_fraction:g} of "
                 "the window",
                 "final_value": p.final_value,
+                "noise": "steps whose band is narrower than "
+                f"{p.noise_gate:g} noise sigmas: rise/settling on a {p.smooth_window_s:g} s "
+                "Savitzky-Golay (order 2) smoothing, overshoot on one over the rise time, band "
+                f">= {p.band_noise_k:g} smoothed sigmas, exits beyond {p.exit_noise_k:g} "
+                "smoothed sigma; see noise_* per step",
+                "noise_sigma_rad": p.noise_sigma_rad if p.noise_sigma_rad is not None
+                else "estimated per step",
                 "min_step_rad": p.min_step,
                 "measured": "steps whose whole window is RUNNING and recorded",
                 "aggregate": "mean over measured steps where defined; worst = max, null if "
@@ -458,6 +569,127 @@ def _trapz(y: np.ndarray, t: np.ndarray) -> float:
 def _first(mask: np.ndarray) -> int | None:
     idx = np.flatnonzero(mask)
     return int(idx[0]) if idx.size else None
+
+
+# ----------------------------------------------------------------------------- noise
+#: Trimmed-rms correction: the rms of a unit Gaussian without its largest 1 % of |x|
+#: (|x| < 2.576) is 0.9616; dividing by it makes the estimator unbiased on white noise.
+_TRIM_FRACTION = 0.01
+_TRIM_RMS = 0.9616
+
+
+def estimate_noise_sigma(y: np.ndarray) -> float:
+    """Robust 1σ of the white measurement noise of a sampled signal [its unit].
+
+    The second difference ``y[k+1] - 2 y[k] + y[k-1]`` removes a smooth signal (what is
+    left of a step response sampled at 100 Hz is ``y''·dt²``, micro-radians) and
+    multiplies white noise's variance by 6. The estimate is the rms of the second
+    differences without their largest 1 % (so that a few spikes or the step's first
+    samples do not count), corrected for the trimming, over ``sqrt(6)``.
+
+    An rms, not a median of absolute deviations: an encoder's angles sit on a lattice of
+    counts, and with noise below a count most second differences are exactly 0, which
+    makes a MAD 0 (or one count) whatever the noise is; the rms of a quantized signal is
+    its true noise power (noise plus the ``q²/12`` of quantization when the noise spans
+    several counts). Non-finite samples are skipped. Fewer than 8 samples: NaN.
+
+    Examples
+    --------
+    >>> rng = np.random.default_rng(0)
+    >>> t = np.arange(8000) * 0.01
+    >>> y = 0.2 * (1 - np.exp(-t / 0.5)) + 0.00175 * rng.standard_normal(t.size)  # 0.1 deg
+    >>> round(estimate_noise_sigma(y) * 1e3, 2)  # mrad
+    1.76
+    """
+    v = np.asarray(y, dtype=np.float64)
+    v = v[np.isfinite(v)]
+    if v.size < 8:
+        return math.nan
+    d2 = np.abs(np.diff(v, 2))
+    keep = max(1, int(math.floor((1.0 - _TRIM_FRACTION) * d2.size)))
+    kept = np.partition(d2, keep - 1)[:keep]
+    return float(math.sqrt(float(np.mean(kept * kept))) / _TRIM_RMS / math.sqrt(6.0))
+
+
+def _sg_gain(n: int) -> float:
+    """Noise power gain of the centre of an order-2 Savitzky-Golay window of n samples
+    (its centre coefficient, 3(3n²−7) / (4n(n²−4)))."""
+    return 3.0 * (3.0 * n * n - 7.0) / (4.0 * n * (n * n - 4.0))
+
+
+def _sg_samples(window_s: float, dt: float, n: int) -> int:
+    """Odd window length in samples for ``window_s`` (at least 5, at most ``n``)."""
+    w = int(round(window_s / dt)) if dt > 0 else 5
+    w = max(5, w | 1)
+    if w > n:
+        w = n if n % 2 else n - 1
+    return w
+
+
+def _smooth(z: np.ndarray, w: int) -> np.ndarray:
+    """Zero-phase order-2 Savitzky-Golay smoothing (a polynomial fit at the ends)."""
+    if w < 5:
+        return z
+    from scipy.signal import savgol_filter
+
+    return np.asarray(savgol_filter(z, w, 2, mode="interp"), dtype=np.float64)
+
+
+@dataclass(frozen=True)
+class _Noisy:
+    rise_s: float
+    settling_s: float
+    settling_early_s: float
+    settling_late_s: float
+    overshoot_pct: float
+    undershoot_pct: float
+    peak_time_s: float
+    window_s: float
+    overshoot_window_s: float
+    band: float
+
+
+def _judge_noisy(
+    tv: np.ndarray, z: np.ndarray, sigma_z: float, n_tail: int, p: MetricsParams
+) -> _Noisy:
+    """Rise, settling and overshoot of a normalised noisy response ``z`` whose noise is
+    ``sigma_z`` (in units of the step); the rules are in the module docstring."""
+    nan = math.nan
+    n = len(z)
+    dt = float(np.median(np.diff(tv))) if n > 1 else 0.0
+    w = _sg_samples(p.smooth_window_s, dt, n)
+    zs = _smooth(z, w)
+    sig_s = sigma_z * math.sqrt(_sg_gain(w)) if w >= 5 else sigma_z
+    lo, hi = p.rise_limits
+    i_lo, i_hi = _first(zs >= lo), _first(zs >= hi)
+    rise = float(tv[i_hi] - tv[i_lo]) if i_lo is not None and i_hi is not None else nan
+    band = max(p.settling_band, p.band_noise_k * sig_s)
+    err = np.abs(zs - 1.0)
+
+    def settle(inner: float, outer: float) -> float:
+        # the first sample inside `inner` after the last one at or beyond `outer`
+        out = np.flatnonzero(err >= outer)
+        start = 0 if out.size == 0 else int(out[-1]) + 1
+        inside = np.flatnonzero(err[start:] < inner)
+        k = start + int(inside[0]) if inside.size else n
+        return float(tv[k]) if k <= n - n_tail else nan
+
+    settling = settle(band, band + p.exit_noise_k * sig_s)
+    early = settle(band + p.bracket_noise_k * sig_s, band + p.bracket_noise_k * sig_s)
+    inner = band - p.bracket_noise_k * sig_s
+    late = settle(inner, inner) if inner > 0 else nan
+    # overshoot: the peak is slower than the edges; smooth over the rise time
+    t_os = p.smooth_window_s if math.isnan(rise) else max(p.smooth_window_s, rise)
+    t_os = min(t_os, p.overshoot_window_max_s)
+    w_os = _sg_samples(t_os, dt, n)
+    zo = _smooth(z, w_os)
+    sig_o = sigma_z * math.sqrt(_sg_gain(w_os)) if w_os >= 5 else sigma_z
+    zmax = float(np.max(zo))
+    overshoot = 100.0 * (zmax - 1.0) if zmax - 1.0 > p.band_noise_k * sig_o else 0.0
+    zmin = float(np.min(zo))
+    undershoot = -100.0 * zmin if -zmin > p.band_noise_k * sig_o else 0.0
+    return _Noisy(rise, settling, early, late, overshoot, undershoot,
+                  float(tv[int(np.argmax(zo))]), w * dt, w_os * dt, band)  # fmt: skip
 
 
 def _one_step(
@@ -487,18 +719,34 @@ def _one_step(
     if abs(d) < 1e-12:
         return "measured final value equals the initial reference (no step to normalise)"
     z = (yv - r0) / d
-    lo, hi = p.rise_limits
-    i_lo, i_hi = _first(z >= lo), _first(z >= hi)
-    rise = float(tv[i_hi] - tv[i_lo]) if i_lo is not None and i_hi is not None else nan
-    outside = np.flatnonzero(np.abs(z - 1.0) >= p.settling_band)
-    settled = 0 if outside.size == 0 else int(outside[-1]) + 1
-    # settled only if inside the band over the whole tail (see the module docstring)
-    settling = float(tv[settled]) if settled <= len(tv) - n_tail else nan
-    zmax = float(np.max(z))
-    overshoot = 100.0 * (zmax - 1.0) if zmax > 1.0 else 0.0
-    zmin = float(np.min(z))
-    undershoot = -100.0 * zmin if zmin < 0.0 else 0.0
-    peak_time = float(tv[int(np.argmax(z))])
+    if p.noise_sigma_rad is None:
+        sigma, source = estimate_noise_sigma(yv), "estimated"
+    else:
+        sigma, source = float(p.noise_sigma_rad), "given"
+    band_rad = p.settling_band * abs(d)
+    if sigma * p.noise_gate > band_rad:
+        j = _judge_noisy(tv, z, sigma / abs(d), n_tail, p)
+        rise, settling = j.rise_s, j.settling_s
+        overshoot, undershoot, peak_time = j.overshoot_pct, j.undershoot_pct, j.peak_time_s
+        treat: dict[str, Any] = {"noise_treated": True, "smooth_window_s": j.window_s,
+                 "settling_early_s": j.settling_early_s, "settling_late_s": j.settling_late_s,
+                 "overshoot_window_s": j.overshoot_window_s,
+                 "band_rad": j.band * abs(d), "band_widened": j.band > p.settling_band}  # fmt: skip
+    else:
+        lo, hi = p.rise_limits
+        i_lo, i_hi = _first(z >= lo), _first(z >= hi)
+        rise = float(tv[i_hi] - tv[i_lo]) if i_lo is not None and i_hi is not None else nan
+        outside = np.flatnonzero(np.abs(z - 1.0) >= p.settling_band)
+        settled = 0 if outside.size == 0 else int(outside[-1]) + 1
+        # settled only if inside the band over the whole tail (see the module docstring)
+        settling = float(tv[settled]) if settled <= len(tv) - n_tail else nan
+        zmax = float(np.max(z))
+        overshoot = 100.0 * (zmax - 1.0) if zmax > 1.0 else 0.0
+        zmin = float(np.min(z))
+        undershoot = -100.0 * zmin if zmin < 0.0 else 0.0
+        peak_time = float(tv[int(np.argmax(z))])
+        treat = {"band_rad": band_rad, "settling_early_s": settling,
+                 "settling_late_s": settling}  # fmt: skip
     e = r[valid] - yv
     uv = u[np.isfinite(u)]
     tu = t[np.isfinite(u)]
@@ -521,6 +769,9 @@ def _one_step(
         effort_v2_s=_trapz(uv * uv, tu) if uv.size else nan,
         u_peak_v=float(np.max(np.abs(uv))) if uv.size else nan,
         coupling_peak_rad=coupling,
+        noise_sigma_rad=sigma,
+        noise_source=source,
+        **treat,
     )
 
 
@@ -831,6 +1082,29 @@ class UserTable:
     notes: tuple[str, ...] = ()
 
 
+def parse_noise_sigma(text: str) -> float:
+    """``"0.1deg"``, ``"1.75mrad"``, ``"0.00175"`` (rad) -> the noise sigma in rad.
+
+    Raises
+    ------
+    ValueError
+        Not a finite number >= 0 with an optional unit (deg, mrad, rad).
+    """
+    t = text.strip().lower()
+    scale = 1.0
+    for unit, f in (("mrad", 1e-3), ("deg", math.pi / 180.0), ("rad", 1.0)):
+        if t.endswith(unit):
+            t, scale = t[: -len(unit)].strip(), f
+            break
+    try:
+        v = float(t) * scale
+    except ValueError:
+        raise ValueError(f"not a noise sigma: {text!r} (a number with deg, mrad or rad)") from None
+    if not (math.isfinite(v) and v >= 0.0):
+        raise ValueError(f"noise sigma must be finite and >= 0, got {text!r}")
+    return v
+
+
 def parse_column_map(text: str | None) -> dict[str, str]:
     """``"t=time,pitch=theta"`` -> ``{"t": "time", "pitch": "theta"}`` (validated)."""
     if not text:
@@ -1107,9 +1381,37 @@ def format_table(
     elif source == "rig":
         lines.append("  the paper's H∞ MOI on its rig (Table 5):")
         lines += _rows(rig, _WIDTHS)
+    lines += noise_lines(result)
     lines += exclusion_lines(result)
     lines += [f"  note: {n}" for n in result.notes]
     return "\n".join(lines)
+
+
+def noise_lines(result: RunMetrics) -> list[str]:
+    """One line per axis with noise-treated steps: the noise sigma, the smoothing and the
+    band used (indented by two spaces); nothing for a noise-free recording."""
+    out = []
+    for axis in AXES:
+        steps = [s for s in result.axis(axis).steps if s.noise_treated]
+        if not steps:
+            continue
+        n_all = len(result.axis(axis).steps)
+        sig = _mean([s.noise_sigma_rad for s in steps])
+        src = "given" if all(s.noise_source == "given" for s in steps) else "estimated"
+        win = _max([s.smooth_window_s for s in steps])
+        win_o = [s.overshoot_window_s for s in steps]
+        widened = sum(1 for s in steps if s.band_widened)
+        which = "every step" if len(steps) == n_all else f"{len(steps)} of {n_all} steps"
+        line = (
+            f"  noise: {axis} σ {fmt_sig(sig * 1e3)} mrad ({src}; {which}): settling and rise "
+            f"on a {fmt_sig(win)} s Savitzky-Golay smoothing, overshoot on "
+            + (f"{fmt_sig(min(win_o))} s" if min(win_o) == max(win_o)
+               else f"{fmt_sig(min(win_o))}-{fmt_sig(max(win_o))} s")
+        )
+        if widened:
+            line += f"; band widened to 3σ of the smoothed signal on {widened}"
+        out.append(line)
+    return out
 
 
 def _step_label(axis: str, t0: float, r0: float, r1: float) -> str:
@@ -1137,19 +1439,31 @@ def exclusion_lines(result: RunMetrics) -> list[str]:
 
 def format_steps(result: RunMetrics) -> str:
     """Every step as a text table (measured, then excluded with the reason)."""
-    head = ("axis", "t0 [s]", "step [rad]", "settling [s]", "rise [s]", "overshoot [%]",
-            "e_ss [rad]", "IAE [rad·s]", "coupling [rad]")  # fmt: skip
-    widths = (8, 9, 12, 14, 10, 15, 12, 13, 14)
+    treated = any(s.noise_treated for a in AXES for s in result.axis(a).steps)
+    head: tuple[str, ...] = ("axis", "t0 [s]", "step [rad]", "settling [s]", "rise [s]",
+                             "overshoot [%]", "e_ss [rad]", "IAE [rad·s]", "coupling [rad]")  # fmt: skip
+    widths: tuple[int, ...] = (8, 9, 12, 14, 10, 15, 12, 13, 14)
+    if treated:
+        head += ("σ [mrad]", "band [mrad]", "settling ±2σ [s]")
+        widths += (10, 13, 18)
+        widths = (*widths[:8], 16, *widths[9:])
     rows: list[list[str]] = [list(head)]
     for axis in AXES:
         for s in result.axis(axis).steps:
-            rows.append([
+            row = [
                 axis, f"{s.t_start_s:.2f}", fmt_sig(s.step_rad),
                 fmt_sig(s.settling_time_s) if s.settled else "not settled",
                 fmt_sig(s.rise_time_s) if math.isfinite(s.rise_time_s) else "no rise",
                 fmt_sig(s.overshoot_pct), fmt_sig(s.steady_state_error_rad),
                 fmt_sig(s.iae_rad_s), fmt_sig(s.coupling_peak_rad),
-            ])  # fmt: skip
+            ]  # fmt: skip
+            if treated:
+                early, late = (fmt_sig(v) if math.isfinite(v) else "not settled"
+                               for v in (s.settling_early_s, s.settling_late_s))  # fmt: skip
+                bracket = f"{early} – {late}" if s.noise_treated else ""
+                band = fmt_sig(s.band_rad * 1e3) + ("*" if s.band_widened else "")
+                row += [fmt_sig(s.noise_sigma_rad * 1e3), band, bracket]
+            rows.append(row)
         for e in result.axis(axis).excluded:
             rows.append([axis, f"{e.t_start_s:.2f}", fmt_sig(e.step_rad), f"excluded: {e.reason}"])
     return "\n".join(_rows(rows, widths))

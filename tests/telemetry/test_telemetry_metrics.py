@@ -104,7 +104,10 @@ def test_property_equals_step_info_noisy(zeta, wn, r0, size, sign, noise, seed):
     rng = np.random.default_rng(seed)
     n = rng.normal(0.0, noise * size, size=len(T) + 100)
     t, ref, y, zero, k = _single_step(second_order_step(T, zeta, wn), r0, r1, noise=n)
-    (s,) = compute_metrics(t, ref, y, zero, zero).pitch.steps
+    # the sample definitions themselves: noise treatment off (noise up to 1 % of the step
+    # would otherwise be smoothed, tests/telemetry/test_metrics_noise.py)
+    raw = MetricsParams(noise_sigma_rad=0.0)
+    (s,) = compute_metrics(t, ref, y, zero, zero, params=raw).pitch.steps
     z = (y[k:] - r0) / (r1 - r0)
     if not np.any(z >= 0.9):
         # too slow to reach 90 % in the window: step_info raises IndexError, we say NaN

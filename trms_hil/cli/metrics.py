@@ -65,6 +65,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="smallest reference change that is a step [rad]",
     )
     parser.add_argument(
+        "--noise-sigma",
+        metavar="SIGMA",
+        default=None,
+        help="angle noise of the sensor, 1 sigma (0.1deg, 1.75mrad, 0.00175 = rad): steps "
+        "whose band is narrower than 5 sigma are judged on a smoothed signal; 0 turns that "
+        "off; default: estimated per step from the data (the table shows it)",
+    )
+    parser.add_argument(
         "--paper",
         choices=("auto", "simulation", "rig", "none"),
         default="auto",
@@ -155,12 +163,14 @@ def _parquet(p: Path, params: Any) -> tuple[Any, bool]:
 def run(args: argparse.Namespace) -> int:
     """Compute and print the metrics; exit code as in the module docstring."""
     from trms_hil.core.errors import ConfigError
-    from trms_hil.metrics import MetricsParams, format_steps, format_table
+    from trms_hil.metrics import MetricsParams, format_steps, format_table, parse_noise_sigma
 
     try:
+        sigma = None if args.noise_sigma is None else parse_noise_sigma(args.noise_sigma)
         params = MetricsParams(
-            settling_band=args.band, final_value=args.final_value, min_step=args.min_step
-        )
+            settling_band=args.band, final_value=args.final_value, min_step=args.min_step,
+            noise_sigma_rad=sigma,
+        )  # fmt: skip
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
     result, truncated, source = _load(args, params)

@@ -21,7 +21,7 @@ from trms_hil.control.artifact import load_artifact
 from trms_hil.engine.box import ParameterBox
 from trms_hil.engine.evaluate import LOOP_METRICS, _table5, evaluate_loops, loop_trace
 from trms_hil.engine.figures import BatchTrace
-from trms_hil.metrics import compute_metrics
+from trms_hil.metrics import MetricsParams, compute_metrics
 from trms_hil.runtime.session import DEFAULT_CONTROLLER
 
 T = 0.01
@@ -102,11 +102,13 @@ def test_batch_figures_equal_the_per_loop_figures(duration_s: float) -> None:
     assert fast[4]["diverged"] == 1.0 and fast[5]["failsafe_reason"] == 4.0
     assert fast[6]["limit_cycle"] == 1.0 and fast[0]["limit_cycle"] == 0.0
     assert fast[7]["pitch.u_noise_v"] > 0 and math.isfinite(fast[7]["pitch.u_noise_v"])
-    # and the Table 5 numbers are those of trms_hil.metrics for the loop alone
+    # and the Table 5 numbers are those of trms_hil.metrics for the loop alone (its sample
+    # definitions: loop 5's 1 mrad noise would otherwise be smoothed, as on a rig recording)
+    raw = MetricsParams(noise_sigma_rad=0.0)
     for j in (0, 1, 5):
         tr = loop_trace(bt, j)
         run = compute_metrics(tr.t_s, tr.ref[:, 0], tr.y[:, 0], tr.ref[:, 1], tr.y[:, 1],
-                              tr.u[:, 0], tr.u[:, 1], state=tr.state, end_s=duration_s)  # fmt: skip
+                              tr.u[:, 0], tr.u[:, 1], raw, state=tr.state, end_s=duration_s)  # fmt: skip
         for axis in ("pitch", "yaw"):
             am = run.axis(axis)
             assert fast[j][f"{axis}.n_steps"] == len(am.steps)

@@ -59,7 +59,7 @@ from trms_hil.engine.figures import (
     table5_batch,
     u_noise_batch,
 )
-from trms_hil.metrics import compute_metrics
+from trms_hil.metrics import MetricsParams, compute_metrics
 
 __all__ = [
     "AXES",
@@ -160,11 +160,16 @@ def loop_trace(bt: BatchTrace, j: int) -> LoopTrace:
 _T5 = T5
 
 
+#: The sample definitions (metrics' noise treatment off): the engine's figures are those
+#: of the samples, which the vectorized path (figures.py) reproduces bit for bit.
+_SAMPLE_DEFS = MetricsParams(noise_sigma_rad=0.0)
+
+
 def _table5(tr: LoopTrace) -> dict[str, float]:
     fr = np.where(tr.state == 3, tr.failsafe_reason, 0)
     run = compute_metrics(
         tr.t_s, tr.ref[:, 0], tr.y[:, 0], tr.ref[:, 1], tr.y[:, 1], tr.u[:, 0], tr.u[:, 1],
-        state=tr.state, failsafe_reason=fr, end_s=tr.scenario.duration_s,
+        _SAMPLE_DEFS, state=tr.state, failsafe_reason=fr, end_s=tr.scenario.duration_s,
     )  # fmt: skip
     out: dict[str, float] = {}
     for i, axis in enumerate(AXES):

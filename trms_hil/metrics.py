@@ -85,8 +85,8 @@ Known answers (tests/telemetry/test_metrics_noise.py): first- and second-order r
 within 0.15 s (settling), 0.03 s (rise) and 0.5 % of the step (overshoot) of their
 noise-free figures; the sample definitions say "not settled" and miss the overshoot by
 up to 3.5 %. Every step reports ``noise_sigma_rad``, ``noise_source``, ``noise_treated``,
-``smooth_window_s``, ``overshoot_window_s``, ``band_rad``, ``band_widened`` and the
-bracket. Steady-state error, IAE/ISE, effort and the coupling peak are computed on the
+``smooth_window_s``, ``smoothed_sigma_rad``, ``overshoot_window_s``, ``band_rad``,
+``band_widened`` and the bracket; the tables print a ``noise:`` line per treated axis. Steady-state error, IAE/ISE, effort and the coupling peak are computed on the
 samples in every case (the means are unbiased by white noise; IAE and the coupling peak
 include it).
 
@@ -335,6 +335,7 @@ class StepMetrics:
     settling_early_s: float = math.nan
     settling_late_s: float = math.nan
     smooth_window_s: float = 0.0
+    smoothed_sigma_rad: float = math.nan
     overshoot_window_s: float = 0.0
     band_rad: float = math.nan
     band_widened: bool = False
@@ -486,6 +487,8 @@ class AxisMetrics:
             "ise_rad2_s": _num(_mean(self._vals("ise_rad2_s"))),
             "effort_v2_s": _num(_mean(self._vals("effort_v2_s"))),
             "coupling_peak_rad": _num(_mean(self._vals("coupling_peak_rad"))),
+            "noise_sigma_rad": _num(_mean(self._vals("noise_sigma_rad"))),
+            "n_noise_treated": sum(1 for s in self.steps if s.noise_treated),
             "in_data": self.in_data,
             "n_steps": len(self.steps),
             "n_unsettled": self.n_unsettled,
@@ -645,6 +648,7 @@ class _Noisy:
     undershoot_pct: float
     peak_time_s: float
     window_s: float
+    sigma_s: float
     overshoot_window_s: float
     band: float
 
@@ -689,7 +693,7 @@ def _judge_noisy(
     zmin = float(np.min(zo))
     undershoot = -100.0 * zmin if -zmin > p.band_noise_k * sig_o else 0.0
     return _Noisy(rise, settling, early, late, overshoot, undershoot,
-                  float(tv[int(np.argmax(zo))]), w * dt, w_os * dt, band)  # fmt: skip
+                  float(tv[int(np.argmax(zo))]), w * dt, sig_s, w_os * dt, band)  # fmt: skip
 
 
 def _one_step(
@@ -731,6 +735,7 @@ def _one_step(
         treat: dict[str, Any] = {"noise_treated": True, "smooth_window_s": j.window_s,
                  "settling_early_s": j.settling_early_s, "settling_late_s": j.settling_late_s,
                  "overshoot_window_s": j.overshoot_window_s,
+                 "smoothed_sigma_rad": j.sigma_s * abs(d),
                  "band_rad": j.band * abs(d), "band_widened": j.band > p.settling_band}  # fmt: skip
     else:
         lo, hi = p.rise_limits
@@ -1362,6 +1367,7 @@ def format_table(
     for axis in AXES:
         rows.append([axis, *_axis_cells(result.axis(axis))])
     lines += _rows(rows, _WIDTHS)
+    lines += noise_lines(result)
     t4, t5 = PAPER_TABLE4["moi"], PAPER_TABLE5["moi"]
     sim = [
         [f"  {axis}", "", _paper(t4["settling_s"][i]), "—", "0 (zero overshoot)"]
@@ -1381,7 +1387,6 @@ def format_table(
     elif source == "rig":
         lines.append("  the paper's H∞ MOI on its rig (Table 5):")
         lines += _rows(rig, _WIDTHS)
-    lines += noise_lines(result)
     lines += exclusion_lines(result)
     lines += [f"  note: {n}" for n in result.notes]
     return "\n".join(lines)
@@ -1399,14 +1404,19 @@ def noise_lines(result: RunMetrics) -> list[str]:
         sig = _mean([s.noise_sigma_rad for s in steps])
         src = "given" if all(s.noise_source == "given" for s in steps) else "estimated"
         win = _max([s.smooth_window_s for s in steps])
-        win_o = [s.overshoot_window_s for s in steps]
+        lo_o, hi_o = (fmt_sig(f([s.overshoot_window_s for s in steps])) for f in (min, max))
         widened = sum(1 for s in steps if s.band_widened)
         which = "every step" if len(steps) == n_all else f"{len(steps)} of {n_all} steps"
+        early = min(s.settling_early_s for s in steps)
+        lates = [s.settling_late_s for s in steps]
+        late = "not settled" if any(math.isnan(v) for v in lates) else f"{fmt_sig(max(lates))} s"
+        sig_s = _max([s.smoothed_sigma_rad for s in steps])
         line = (
             f"  noise: {axis} σ {fmt_sig(sig * 1e3)} mrad ({src}; {which}): settling and rise "
             f"on a {fmt_sig(win)} s Savitzky-Golay smoothing, overshoot on "
-            + (f"{fmt_sig(min(win_o))} s" if min(win_o) == max(win_o)
-               else f"{fmt_sig(min(win_o))}-{fmt_sig(max(win_o))} s")
+            + (f"{lo_o} s" if lo_o == hi_o else f"{lo_o}-{hi_o} s")
+            + f"; settling with the band ±2σ of the smoothed signal (±{fmt_sig(2e3 * sig_s)} "
+            f"mrad): {fmt_sig(early)} s – {late}"
         )
         if widened:
             line += f"; band widened to 3σ of the smoothed signal on {widened}"
@@ -1444,7 +1454,7 @@ def format_steps(result: RunMetrics) -> str:
                              "overshoot [%]", "e_ss [rad]", "IAE [rad·s]", "coupling [rad]")  # fmt: skip
     widths: tuple[int, ...] = (8, 9, 12, 14, 10, 15, 12, 13, 14)
     if treated:
-        head += ("σ [mrad]", "band [mrad]", "settling ±2σ [s]")
+        head += ("σ [mrad]", "band [mrad]", "settling ±2σs [s]")
         widths += (10, 13, 18)
         widths = (*widths[:8], 16, *widths[9:])
     rows: list[list[str]] = [list(head)]

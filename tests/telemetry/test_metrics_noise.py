@@ -219,4 +219,43 @@ def test_steps_table_shows_noise_columns_only_when_treated() -> None:
     z = 0 * r
     assert "σ [mrad]" not in format_steps(compute_metrics(T, r, y0, z, z))
     text = format_steps(compute_metrics(T, r, _measure(y0, 2), z, z))
-    assert "σ [mrad]" in text and "settling ±2σ [s]" in text
+    assert "σ [mrad]" in text and "settling ±2σs [s]" in text
+
+
+def test_experimental_scenario_measured_angles_against_the_true_ones() -> None:
+    """The shipped MOI on the ``experimental`` scenario (the engine: the scenario's own
+    perturbed plant, 0.1° noise, encoder, 10 ms delays, disturbances; 80 s, 4+4 steps):
+    Table 5 of the *measured* angles against that of the true ones. The sample
+    definitions call every measured pitch step not settled; noise-treated, every step
+    settles, rise is within 0.03 s and overshoot within 0.5 % of the true angles', yaw
+    settling within 0.15 s, and the true settling time lies in every step's bracket
+    (pitch runs along the band's edge within the noise for seconds: its brackets say so)."""
+    from sim.scenario import load_scenario
+    from trms_hil.control.artifact import load_artifact
+    from trms_hil.engine.batch import simulate_batch
+    from trms_hil.runtime.session import DEFAULT_CONTROLLER
+
+    sc = load_scenario("experimental")
+    b = simulate_batch([load_artifact(DEFAULT_CONTROLLER)], sc, [sc.plant_params()])
+    k = int(np.flatnonzero(b.state[0] == 2)[0])
+
+    def table5(y: np.ndarray, params: MetricsParams | None = None):  # type: ignore[no-untyped-def]
+        return compute_metrics(b.t_s[k:], b.ref[k:, 0], y[k:, 0], b.ref[k:, 1], y[k:, 1],
+                               b.u[0, k:, 0], b.u[0, k:, 1], params, state=b.state[0, k:],
+                               end_s=sc.duration_s)  # fmt: skip
+
+    true, meas, raw = table5(b.y_true[0]), table5(b.y[0]), table5(b.y[0], RAW)
+    assert raw.pitch.n_unsettled == 4
+    for axis in ("pitch", "yaw"):
+        ts, ms = true.axis(axis).steps, meas.axis(axis).steps
+        assert len(ts) == len(ms) == 4
+        for t_, m in zip(ts, ms, strict=True):
+            assert not t_.noise_treated and m.noise_treated
+            assert m.noise_sigma_rad == pytest.approx(math.sqrt(SIGMA**2 + Q**2 / 12), rel=0.1)
+            assert m.settled and t_.settled
+            assert abs(m.rise_time_s - t_.rise_time_s) <= 0.03 + 1e-9
+            assert abs(m.overshoot_pct - t_.overshoot_pct) <= 0.5
+            late = math.inf if math.isnan(m.settling_late_s) else m.settling_late_s
+            assert m.settling_early_s <= t_.settling_time_s <= late
+            if axis == "yaw":
+                assert abs(m.settling_time_s - t_.settling_time_s) <= 0.15

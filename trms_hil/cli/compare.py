@@ -140,9 +140,9 @@ def margins_of(art: Any) -> dict[str, Any]:
 def experimental_true_angles(arts: dict[str, Any], scenario: Any) -> dict[str, Any]:
     """Table 5 metrics of the *true* angles of each controller on ``scenario`` (the engine,
     the scenario's own perturbed plant and noise seed). With the paper's 0.1° noise the
-    measured angle leaves a 0.2 rad step's 2 % band (2.3σ) every few dozen samples, so the
-    service run's settling, measured on what the rig reports, says "not settled"; the true
-    angle says whether the plant settled."""
+    measured angle leaves a 0.2 rad step's 2 % band (2.3σ) every few dozen samples; the
+    service run's figures, on what the rig reports, are judged on a smoothed signal
+    (trms_hil.metrics, "Noisy recordings"), and the true angle is the check on them."""
     import numpy as np
 
     from trms_hil.engine.batch import simulate_batch

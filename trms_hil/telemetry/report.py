@@ -926,7 +926,7 @@ def summary_markdown(names: Sequence[str], summary: Mapping[str, dict[str, Any]]
             "campaigns below (stable = no divergence, no limit cycle; meeting its target = "
             "stable and the worst step within the target). α, delay margin, noise: the linear "
             "loop the runtime closes (tables below). Experimental: the service run, measured "
-            "on the reported (noisy) angles as Table 5 would be, and the same scenario on the "
-            "engine measured on the true angles (0.1° noise is 2.3σ of a 0.2 rad step's 2 % "
-            "band, so the reported angle rarely stays in it).", ""]  # fmt: skip
+            "on the reported (noisy) angles as Table 5 would be (0.1° noise is 2.3σ of a "
+            "0.2 rad step's 2 % band: judged on a smoothed signal, trms_hil.metrics), and the "
+            "same scenario on the engine measured on the true angles.", ""]  # fmt: skip
     return "\n".join([*head, _md_table(["", *names], rows), ""]) + "\n"

@@ -74,7 +74,9 @@ and the largest noise peak adds 2-3 % to the overshoot. Per measured step:
 4. **Band.** ``max(settling_band·|d|, 3σ_s)`` (``band_noise_k``): widened only when the
    smoothed noise is comparable with the band (small steps); ``band_widened`` says so.
 5. **Settling.** The first sample inside the band after the last one beyond it by more
-   than ``exit_noise_k`` (1) σ_s, provided the tail rule holds. The *bracket*
+   than ``exit_noise_k`` (1) σ_s, provided the tail rule holds (without the margin the
+   smoothed noise re-crosses the band around a slow crossing; with it, a response within
+   1σ_s of the band's edge is settled at its first entry). The *bracket*
    ``settling_early_s`` / ``settling_late_s`` is the last-exit settling time with the band
    widened / narrowed by ``bracket_noise_k`` (2) σ_s: where a response runs along the
    band's edge (within the noise), the settling time is not resolved by the data, and

@@ -377,7 +377,11 @@ def test_ground_station_fuzz(servo_artifact, tmp_path, signed):
     if signed:
         key = tmp_path / "g.key"
         write_key(key)
-        signing = SigningConfig.from_file(key, persist=False)
+        # the frames are signed before the service starts: a stream heard for the first
+        # time must be within window_s of its clock; generating 10^5 signed frames takes
+        # ~1 s at load 4, more on a loaded CI machine, past the default 5 s. The widest
+        # window (60 s) keeps this test about counting; the window has its own tests.
+        signing = dataclasses.replace(SigningConfig.from_file(key, persist=False), window_s=60.0)
     frames, kinds = gcs_fuzz(N_FUZZ, seed=4 + signed,
                              signing=SigningConfig(signing.key) if signing else None)  # fmt: skip
     unsigned = 0

@@ -387,6 +387,13 @@ LINEAR_METRICS.register("robust_sensor", _robust_sensor, _ROBUST_SENSOR)
 LINEAR_METRICS.register("robust_delay", _robust_delay, _ROBUST_DELAY)
 LINEAR_METRICS.register("robust_box", _robust_box, _ROBUST_BOX)
 
+#: The order of a staged linear evaluation (:meth:`Evaluator.linear_staged`): cheapest
+#: first (measured per candidate of the shipped spec: gamma free, robust_box ~0.1 s,
+#: robust_margins ~0.2 s, robust_delay ~0.35 s, robust_sensor ~0.5 s); providers not
+#: listed (plug-ins) come last, in registration order.
+LINEAR_ORDER = ("gamma", "closed_loop", "margins", "linear_step", "robust_box",
+                "robust_margins", "robust_delay", "robust_sensor")  # fmt: skip
+
 
 # ------------------------------------------------------------------ stage 2: groups
 #: the campaign's spec of one plant (settling pitch/yaw [s], overshoot [%])
@@ -464,7 +471,8 @@ def known_metrics() -> set[str]:
 @dataclass(frozen=True)
 class Evaluation:
     """One candidate's values; ``stage`` is ``"linear"`` (screened out, or no nonlinear
-    metric needed) or ``"full"``."""
+    metric needed), ``"full"`` or ``"bounded"`` (its staged linear stage stopped once
+    the search knew enough: only some linear values)."""
 
     values: dict[str, float]
     stage: str
@@ -532,6 +540,22 @@ class Evaluator:
         """Stage 1 values of one artifact."""
         return LINEAR_METRICS.compute(artifact, self._linear_providers, self.settings)
 
+    def linear_staged(
+        self, artifact: Any, stop: Callable[[dict[str, float]], bool] | None = None
+    ) -> tuple[dict[str, float], bool]:
+        """Stage 1 one provider at a time in :data:`LINEAR_ORDER`, until ``stop(values so
+        far)`` is true; returns (values, complete). Without ``stop``: :meth:`linear`."""
+        if stop is None:
+            return self.linear(artifact), True
+        rank = {n: i for i, n in enumerate(LINEAR_ORDER)}
+        order = sorted(self._linear_providers, key=lambda n: rank.get(n, len(rank)))
+        out: dict[str, float] = {}
+        for k, name in enumerate(order):
+            out.update(LINEAR_METRICS.compute(artifact, [name], self.settings))
+            if k < len(order) - 1 and stop(out):
+                return out, False
+        return out, True
+
     def _ratio(self, values: dict[str, float]) -> float:
         r = 0.0
         for m, b in self.bounds.items():
@@ -545,15 +569,21 @@ class Evaluator:
         artifacts: Sequence[Any],
         final: bool = False,
         linear: Sequence[dict[str, float]] | None = None,
+        bounded: Sequence[bool] | None = None,
     ) -> list[Evaluation]:
         """Both stages for a batch of artifacts (one nonlinear batch for all survivors);
-        ``linear``: their stage-1 values if already computed (e.g. on the workers)."""
+        ``linear``: their stage-1 values if already computed (e.g. on the workers);
+        ``bounded``: the candidates whose staged stage 1 stopped early (stage
+        ``"bounded"``: no nonlinear stage, their values are the ones computed)."""
         lin = [self.linear(a) for a in artifacts] if linear is None else list(linear)
+        cut = [False] * len(lin) if bounded is None else [bool(b) for b in bounded]
         ratios = [self._ratio(v) for v in lin]
+        results = [Evaluation(v, "bounded" if c else "linear", r)
+                   for v, r, c in zip(lin, ratios, cut)]  # fmt: skip
         if not self.groups or not self._use:
-            return [Evaluation(v, "linear", r) for v, r in zip(lin, ratios)]
-        go = [i for i, r in enumerate(ratios) if final or r <= self.settings.screen]
-        results = [Evaluation(v, "linear", r) for v, r in zip(lin, ratios)]
+            return results
+        go = [i for i, r in enumerate(ratios)
+              if not cut[i] and (final or r <= self.settings.screen)]  # fmt: skip
         if not go:
             return results
         s = self.settings

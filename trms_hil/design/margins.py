@@ -348,8 +348,9 @@ def _delays(delay_s: float | Sequence[float], m: int, Ts: float) -> list[tuple[i
 
 
 def sample_with_delay(
-    A: FloatArray, B: FloatArray, Ts: float, delay_s: float | Sequence[float] = 0.0
-) -> tuple[FloatArray, FloatArray, int]:
+    A: FloatArray, B: FloatArray, Ts: float, delay_s: float | Sequence[float] = 0.0,
+    cache: dict[float, tuple[FloatArray, FloatArray]] | None = None,
+) -> tuple[FloatArray, FloatArray, int]:  # fmt: skip
     """Exact sampling of ``x' = A x + B u(t − τ)`` under a zero-order hold.
 
     The input computed at ``t_k`` reaches the plant at ``t_k + τ_j`` (per input j,
@@ -370,6 +371,9 @@ def sample_with_delay(
         Sample period [s].
     delay_s : float or sequence of float
         Delay of every input, or one per input [s].
+    cache : dict, optional
+        ``Ψ(t)`` by ``t`` for repeated calls with the same ``A``, ``B`` (a delay scan):
+        the same matrices, computed once.
 
     Returns
     -------
@@ -384,10 +388,14 @@ def sample_with_delay(
     nbuf = max(w + (1 if f > 0 else 0) for w, f in dl)
 
     def psi(t: float) -> tuple[FloatArray, FloatArray]:
+        if cache is not None and t in cache:
+            return cache[t]
         E = np.zeros((n + m, n + m))
         E[:n, :n] = A * t
         E[:n, n:] = B * t
         X = sla.expm(E)
+        if cache is not None:
+            cache[t] = (X[:n, :n], X[:n, n:])
         return X[:n, :n], X[:n, n:]
 
     Phi, _ = psi(Ts)
@@ -584,8 +592,10 @@ def _selectors(variant: int) -> tuple[FloatArray, FloatArray]:
     return Cy, Cz
 
 
-def _close(parts: _Parts, Ad: FloatArray, Bd: FloatArray, n_plant: int) -> StateSpace:
-    """Closed loop of the sampled plant (Ad, Bd; no feedthrough) and the compensator."""
+def _close_A(
+    parts: _Parts, Ad: FloatArray, Bd: FloatArray, n_plant: int
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    """The state matrix of :func:`_close` (and the selectors and ``Ux`` it uses)."""
     N = Ad.shape[0]
     nk = parts.Ak.shape[0]
     Cy, Cz = _selectors(n_plant)
@@ -593,8 +603,19 @@ def _close(parts: _Parts, Ad: FloatArray, Bd: FloatArray, n_plant: int) -> State
     Cz = np.hstack([Cz, np.zeros((4, N - n_plant))])
     # u_c = Cc xk + Dcr r + Dcy (Cy ξ + d_y) + Dcz (Cz ξ + [d_r; 0]) ; u_p = u_c + d_u
     Ux = parts.Dcy @ Cy + parts.Dcz @ Cz
+    A = np.empty((N + nk, N + nk))
+    A[:N, :N] = Ad + Bd @ Ux
+    A[:N, N:] = Bd @ parts.Cc
+    A[N:, :N] = parts.Bky @ Cy
+    A[N:, N:] = parts.Ak
+    return A, Cy, Cz, Ux
+
+
+def _close(parts: _Parts, Ad: FloatArray, Bd: FloatArray, n_plant: int) -> StateSpace:
+    """Closed loop of the sampled plant (Ad, Bd; no feedthrough) and the compensator."""
+    nk = parts.Ak.shape[0]
+    A, Cy, Cz, Ux = _close_A(parts, Ad, Bd, n_plant)
     Dcr_ = parts.Dcz[:, :2]  # the NDI's gains on the measured rates
-    A = np.block([[Ad + Bd @ Ux, Bd @ parts.Cc], [parts.Bky @ Cy, parts.Ak]])
     Z2 = np.zeros((2, 2))
     I2 = np.eye(2)
     B = np.block(
@@ -986,10 +1007,11 @@ def _sensor_channels(
 
 # ------------------------------------------------------------------ delay margin
 def _loop_radius(
-    parts: _Parts, A: FloatArray, B: FloatArray, n_plant: int, delays: Sequence[float]
-) -> float:
-    Ad, Bd, _ = sample_with_delay(A, B, parts.Ts, delays)
-    return float(np.max(np.abs(np.linalg.eigvals(_close(parts, Ad, Bd, n_plant).A))))
+    parts: _Parts, A: FloatArray, B: FloatArray, n_plant: int, delays: Sequence[float],
+    cache: dict[float, tuple[FloatArray, FloatArray]] | None = None,
+) -> float:  # fmt: skip
+    Ad, Bd, _ = sample_with_delay(A, B, parts.Ts, delays, cache)
+    return float(np.max(np.abs(np.linalg.eigvals(_close_A(parts, Ad, Bd, n_plant)[0]))))
 
 
 def delay_margin(
@@ -1021,12 +1043,13 @@ def delay_margin(
     p = params if params is not None else TRMSParams()
     parts = _parts(artifact)
     A, B = _plant_jacobian(p, variant)
+    cache: dict[float, tuple[FloatArray, FloatArray]] = {}  # Ψ(t) of this plant
 
     def unstable(tau: float) -> bool:
         d = [delay_s, delay_s]
         for j in (0, 1) if channel is None else (channel,):
             d[j] += tau
-        return _loop_radius(parts, A, B, variant, d) >= 1.0
+        return _loop_radius(parts, A, B, variant, d, cache) >= 1.0
 
     if unstable(0.0):
         return 0.0

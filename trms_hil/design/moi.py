@@ -114,17 +114,43 @@ def _evaluator(spec: MOISpec, executor: Any = None) -> Evaluator:
                      executor)  # fmt: skip
 
 
-def _design_task(payload: tuple[Any, ...]) -> tuple[Any, float | None, str, dict[str, float]]:
-    """Design one point and compute its stage-1 values (on a worker)."""
-    spec, point, evaluator = payload
+def lower_bound(spec: MOISpec, values: dict[str, float]) -> float:
+    """A lower bound of :func:`objective_of` of a candidate of which only ``values`` (some
+    of the metrics) are known: the worst must ratio among them (``AIM_OFFSET +`` it when
+    the spec has aims and it already exceeds 1, else 0, since the aims are unknown)."""
+    musts = 0.0
+    for q in spec.inequalities:
+        if q.priority == "must" and q.metric in values:
+            v = values[q.metric]
+            musts = max(musts, v / q.bound if math.isfinite(v) else PENALTY / 10)
+    if not any(q.priority == "aim" for q in spec.inequalities):
+        return musts
+    return AIM_OFFSET + musts if musts > 1.0 else 0.0
+
+
+def _design_task(
+    payload: tuple[Any, ...],
+) -> tuple[Any, float | None, str, dict[str, float], bool]:
+    """Design one point and compute its stage-1 values (here or on a worker):
+    ``(spec, point, evaluator[, bound])`` -> ``(artifact, gamma, error, values, bounded)``.
+
+    With a finite ``bound`` the linear providers run cheapest first and stop as soon as
+    the candidate's :func:`lower_bound` exceeds it (``bounded`` true)."""
+    spec, point, evaluator = payload[:3]
+    bound = float(payload[3]) if len(payload) > 3 else math.inf
     art, gamma, err = _design(spec, point)
     if art is None:
-        return None, None, err, {}
+        return None, None, err, {}, False
     from trms_hil.linsys import blas_single_thread
 
+    g = {} if gamma is None else {"gamma": float(gamma)}
+
+    def stop(v: dict[str, float]) -> bool:
+        return lower_bound(spec, {**v, **g}) > bound
+
     with blas_single_thread():
-        lin = evaluator.linear(art)
-    return art, gamma, "", lin
+        lin, complete = evaluator.linear_staged(art, stop if math.isfinite(bound) else None)
+    return art, gamma, "", lin, not complete
 
 
 def evaluate_points(
@@ -134,28 +160,34 @@ def evaluate_points(
     *,
     final: bool = False,
     keep_artifacts: bool = False,
+    bounds: Sequence[float] | None = None,
 ) -> list[PointResult]:
     """Design every point, then evaluate the designs as one batch (see the module
     docstring); a point whose design fails gets the penalty objective. With a cluster
-    executor the designs and their linear stage run on its workers, one task per point."""
+    executor the designs and their linear stage run on its workers, one task per point.
+
+    ``bounds[i]``: the objective point i has to reach to matter (the search's target
+    energy of that trial); its evaluation stops as soon as its :func:`lower_bound`
+    exceeds it (stage ``"bounded"``, the objective that bound: the search's decision is
+    the one the complete evaluation gives, since the objective is at least the bound)."""
     ex = evaluator.executor
+    bnd = [math.inf] * len(points) if bounds is None else [float(b) for b in bounds]
     if ex is not None and getattr(ex, "client", None) is not None and len(points) > 1:
         import copy
 
         light = copy.copy(evaluator)
         light.executor = None  # workers compute stage 1 only
-        full = ex.map(_design_task, [(spec, p, light) for p in points])
-        designs = [(a, g, e) for a, g, e, _ in full]
-        lins: list[dict[str, float]] | None = [v for *_, v in full]
+        full = ex.map(_design_task, [(spec, p, light, b) for p, b in zip(points, bnd)])
     else:
-        designs = [_design(spec, p) for p in points]
-        lins = None
+        full = [_design_task((spec, p, evaluator, b)) for p, b in zip(points, bnd)]
+    designs = [(a, g, e) for a, g, e, _, _ in full]
     ok = [i for i, d in enumerate(designs) if d[0] is not None]
     from trms_hil.core.errors import TrmsError
 
     try:
         evs = evaluator.evaluate([designs[i][0] for i in ok], final=final,
-                                 linear=None if lins is None else [lins[i] for i in ok])  # fmt: skip
+                                 linear=[full[i][3] for i in ok],
+                                 bounded=[full[i][4] for i in ok])  # fmt: skip
     except (TrmsError, np.linalg.LinAlgError, ValueError, FloatingPointError) as exc:
         msg = " ".join(str(exc).split())
         return [PointResult(p, {}, PENALTY, msg) for p in points]
@@ -170,8 +202,8 @@ def evaluate_points(
         vals = dict(ev.values)
         if gamma is not None:
             vals["gamma"] = float(gamma)
-        out.append(PointResult(p, vals, objective_of(spec, vals), "",
-                               art if keep_artifacts else None, ev.stage))  # fmt: skip
+        f = lower_bound(spec, vals) if ev.stage == "bounded" else objective_of(spec, vals)
+        out.append(PointResult(p, vals, f, "", art if keep_artifacts else None, ev.stage))
     return out
 
 
@@ -293,6 +325,7 @@ def run_moi(
     scheduler: str | None = None,
     executor: Any = None,
     record: Callable[[dict[str, Any]], None] | None = None,
+    lazy: bool = True,
 ) -> MOIResult:
     """Search the weights for a point satisfying every inequality (minimax).
 
@@ -314,6 +347,13 @@ def run_moi(
     record : callable, optional
         ``record(row)`` for every evaluated candidate as soon as its batch is done (the
         rows of ``MOIResult.evaluated``: point, objective, stage, error, values).
+    lazy : bool
+        Evaluate a trial of the search only as far as the search's decision needs
+        (default): its linear providers cheapest first, stopping once its lower bound
+        exceeds the energy of the member it competes with (stage ``"bounded"``, the
+        objective that lower bound, only the values computed). The search (every point,
+        the best, the history) is the same as with ``lazy=False``, which evaluates every
+        trial completely (complete rows, e.g. for the Pareto figure).
 
     Returns
     -------
@@ -325,13 +365,13 @@ def run_moi(
     nw = int(workers if workers is not None else spec.search.workers)
     addr = scheduler if scheduler is not None else (spec.search.scheduler or None)
     if executor is not None:
-        return _run(spec, executor, progress, max_evaluations, record)
+        return _run(spec, executor, progress, max_evaluations, record, lazy)
     with open_executor(nw if nw > 1 else None, addr) as ex:
-        return _run(spec, ex, progress, max_evaluations, record)
+        return _run(spec, ex, progress, max_evaluations, record, lazy)
 
 
 def _run(spec: MOISpec, ex: Any, progress: Any, max_evaluations: int | None,
-         record: Any = None) -> MOIResult:  # fmt: skip
+         record: Any = None, lazy: bool = True) -> MOIResult:  # fmt: skip
     t0 = time.perf_counter()
     budget = int(max_evaluations if max_evaluations is not None else spec.search.max_evaluations)
     budget = max(1, budget)
@@ -349,13 +389,15 @@ def _run(spec: MOISpec, ex: Any, progress: Any, max_evaluations: int | None,
     class _Budget(Exception):
         pass
 
-    def batch(us: np.ndarray) -> np.ndarray:
-        """Objectives of the rows of ``us`` (at most the remaining budget is spent)."""
+    def batch(us: np.ndarray, targets: np.ndarray | None = None) -> np.ndarray:
+        """Objectives of the rows of ``us`` (at most the remaining budget is spent);
+        ``targets``: the energies the trials compete with (see :func:`_run`)."""
         left = budget - state["n"]
         if left <= 0:
             raise _Budget
         rows = us[:left]
-        res = evaluate_points(spec, [point(u) for u in rows], ev)
+        bounds = None if targets is None else targets[: len(rows)].tolist()
+        res = evaluate_points(spec, [point(u) for u in rows], ev, bounds=bounds)
         for r in res:
             row = {"point": r.point, "objective": r.objective, "stage": r.stage,
                    "error": r.error, "values": r.values}  # fmt: skip
@@ -384,10 +426,20 @@ def _run(spec: MOISpec, ex: Any, progress: Any, max_evaluations: int | None,
         pts = np.vstack([u0[None, :]] + ([extra] if extra is not None and len(extra) else []))
         batch(pts[: budget if spec.search.method != "none" else 1])
     else:
-        from scipy.optimize import differential_evolution
+        # scipy's differential_evolution is this solver with rng=default_rng(seed); the
+        # solver object itself gives each trial's target energy: in the deferred,
+        # vectorized form trial i competes with member i and replaces it only if its
+        # objective is <= that energy, so a trial whose lower bound already exceeds it
+        # need not be evaluated further (lazy: the same search, bit for bit)
+        from scipy.optimize._differentialevolution import DifferentialEvolutionSolver
+
+        solver: Any = None
 
         def func(x: np.ndarray) -> np.ndarray:  # (nvar, S) -> (S,)
-            return batch(np.atleast_2d(x.T))
+            us = np.atleast_2d(x.T)
+            e = None if solver is None else np.asarray(solver.population_energies, dtype=float)
+            ok = lazy and e is not None and e.shape == (us.shape[0],) and np.isfinite(e).all()
+            return batch(us, e.copy() if ok and e is not None else None)
 
         def stop(intermediate_result: Any) -> bool:
             return state["best_f"] <= target or state["n"] >= budget
@@ -395,12 +447,14 @@ def _run(spec: MOISpec, ex: Any, progress: Any, max_evaluations: int | None,
         maxiter = max(0, -(-(budget - npop) // npop))  # the last generation may be cut
         init = np.random.default_rng(spec.search.seed).random((npop, nvar))
         init[0] = u0  # the start point is a member of the first generation
+        solver = DifferentialEvolutionSolver(
+            func, [(0.0, 1.0)] * nvar, popsize=spec.search.popsize, maxiter=maxiter,
+            init=init, rng=np.random.default_rng(spec.search.seed), vectorized=True,
+            updating="deferred", polish=False, tol=0.0, atol=0.0, callback=stop,
+        )  # fmt: skip
         try:
-            differential_evolution(
-                func, [(0.0, 1.0)] * nvar, popsize=spec.search.popsize, maxiter=maxiter,
-                init=init, rng=spec.search.seed, vectorized=True, updating="deferred",
-                polish=False, tol=0.0, atol=0.0, callback=stop,
-            )  # fmt: skip
+            with solver:
+                solver.solve()
         except _Budget:
             pass
     best = point(state["best_u"])

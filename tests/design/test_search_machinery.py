@@ -81,3 +81,31 @@ def test_the_driven_solver_is_scipys_differential_evolution() -> None:
         return np.vstack(seen)
 
     assert np.array_equal(trials(True), trials(False))
+
+
+def test_exact_shortcuts_of_the_margins() -> None:
+    """The search's cheaper margin computations give the same numbers: the μ lower bound's
+    grid peak from the frequencies where Osborne's bound allows it, the delay scan's
+    state matrix alone and its Ψ cache."""
+    from sim.model import TRMSParams
+    from trms_hil.control.artifact import load_artifact
+    from trms_hil.design import margins as mg
+    from trms_hil.runtime.session import DEFAULT_CONTROLLER
+
+    art = load_artifact(DEFAULT_CONTROLLER)
+    loop = mg.runtime_loop(art)
+    w = mg.frequency_grid(art.Ts, n=300)
+    Mf = mg._freq(loop.sensitivity("sensor"), w) - 0.5 * np.eye(4)
+    full, _ = mg.mu_repeated_lower(Mf, refine=False)
+    part = mg._lower_peak_grid(Mf, mg.osborne_bound(Mf))
+    assert np.argmax(part) == np.argmax(full) and part.max() == full.max()
+    done = np.isfinite(part)
+    assert np.array_equal(part[done], full[done]) and done.sum() < 0.5 * len(w)
+    parts = mg._parts(art)
+    A, B = mg._plant_jacobian(TRMSParams(), 6)
+    cache: dict[float, Any] = {}
+    for d in ([0.0, 0.0131], [0.0257, 0.0], [0.0131, 0.0131]):
+        Ad, Bd, _ = mg.sample_with_delay(A, B, art.Ts, d)
+        Ad2, Bd2, _ = mg.sample_with_delay(A, B, art.Ts, d, cache)
+        assert np.array_equal(Ad, Ad2) and np.array_equal(Bd, Bd2)
+        assert np.array_equal(mg._close_A(parts, Ad, Bd, 6)[0], mg._close(parts, Ad, Bd, 6).A)

@@ -30,6 +30,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--history", metavar="FILE",
                         help="write every evaluated candidate (point, objective, values) as JSON lines")  # fmt: skip
+    parser.add_argument("--complete", action="store_true",
+                        help="evaluate every trial completely (the search is the same; its "
+                        "history rows then carry every value, e.g. for tools/moi_pareto.py)")  # fmt: skip
     parser.add_argument("--json", action="store_true", help="print one JSON summary on stdout")
     parser.add_argument("--quiet", action="store_true", help="no progress display")
 
@@ -102,7 +105,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         res = run_moi(spec, workers=args.workers, progress=progress,
                       max_evaluations=args.max_evaluations, scheduler=args.scheduler,
-                      record=record)  # fmt: skip
+                      record=record, lazy=not args.complete)  # fmt: skip
     finally:
         if prog_ctx is not None:
             prog_ctx.stop()

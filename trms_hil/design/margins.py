@@ -941,6 +941,24 @@ def _disk_channels(
     return out, sim, ms, mt
 
 
+def _lower_peak_grid(Mf: NDArray[np.complex128], upper: FloatArray, block: int = 64) -> FloatArray:
+    """:func:`mu_repeated_lower` (grid only) of the matrices ``Mf`` where it can be the
+    largest: in decreasing order of an upper bound ``upper`` of μ (Osborne's), until the
+    bound of the next matrix is below the largest lower bound found; the others are
+    ``-inf``. Its maximum and first maximizer are those of the full grid (the same values
+    where computed: one matrix at a time either way), at a fraction of the cost."""
+    out = np.full(len(Mf), -np.inf)
+    order = np.argsort(-upper, kind="stable")
+    best = -np.inf
+    for lo in range(0, len(order), block):
+        if upper[order[lo]] < best * (1.0 - 1e-9):
+            break
+        idx = order[lo : lo + block]
+        out[idx] = mu_repeated_lower(Mf[idx], refine=False)[0]
+        best = max(best, float(np.max(out[idx])))
+    return out
+
+
 def _sensor_channels(
     loop: RuntimeLoop, w: FloatArray
 ) -> tuple[list[ChannelMargins], SimultaneousMargin]:
@@ -973,7 +991,8 @@ def _sensor_channels(
         dg, dp = disk_gain_phase(alpha)
         out.append(ChannelMargins("sensor", name, alpha, dg, dp, wpk, math.nan, math.nan,
                                   math.nan))  # fmt: skip
-    lower, _ = mu_repeated_lower(Mf, refine=False)
+    osb = osborne_bound(Mf)
+    lower = _lower_peak_grid(Mf, osb)
 
     def lfun(ww: FloatArray) -> FloatArray:
         return mu_repeated_lower(_freq(Ssys, ww) - 0.5 * np.eye(4))[0]
@@ -983,7 +1002,6 @@ def _sensor_channels(
     un, _ = _peak(lambda ww: _sv_max(_freq(Ssys, ww) - 0.5 * np.eye(4)), w, sv, wmax)
     # full D-scales only where the cheap diagonal (Osborne) bound leaves room above the
     # lower bound's peak (elsewhere that bound already certifies mu < peak)
-    osb = osborne_bound(Mf)
     need = np.flatnonzero(osb > lo_peak * (1 + 1e-6))
     # at the peak: the bounds meeting (to 1e-7) ends the minimization
     b, x = mu_repeated_upper(_freq(Ssys, np.array([w_lo]))[0] - 0.5 * np.eye(4), 2,

@@ -320,7 +320,7 @@ def _table5_batch(bt: BatchTrace) -> dict[str, FloatArray]:
     fast = np.flatnonzero(fin)
     out = {f"{a}.{m}": np.full(bt.n, math.inf) for a in AXES for m in _T5}
     if fast.size:
-        for k, v in table5_batch(bt, fast).items():
+        for k, v in table5_batch(bt, fast, _SAMPLE_DEFS).items():
             out[k][fast] = v
     _per_loop(bt, np.flatnonzero(~fin), _table5, out)
     return out

@@ -85,16 +85,21 @@ def _row_max(vals: FloatArray, mask: NDArray[np.bool_]) -> FloatArray:
     return np.where(take.any(axis=1), m, np.nan)
 
 
-def table5_batch(bt: BatchTrace, rows: NDArray[np.intp]) -> dict[str, FloatArray]:
+def table5_batch(
+    bt: BatchTrace, rows: NDArray[np.intp], params: MetricsParams
+) -> dict[str, FloatArray]:
     """The ``table5`` figures of the loops ``rows`` (their measured angles finite in
     every RUNNING window), as ``{name: (len(rows),) array}``.
 
-    The same definitions as :func:`trms_hil.metrics.compute_metrics` with the default
-    :class:`~trms_hil.metrics.MetricsParams` over the RUNNING windows (``end_s`` the
-    scenario's duration), then the aggregation and the unsettled surrogate of
-    ``trms_hil.engine.evaluate._table5``.
+    The same definitions as :func:`trms_hil.metrics.compute_metrics` with ``params``
+    (the sample definitions: its noise treatment off, ``noise_sigma_rad=0``, the only
+    one vectorized) over the RUNNING windows (``end_s`` the scenario's duration), then
+    the aggregation and the unsettled surrogate of ``trms_hil.engine.evaluate._table5``.
     """
-    p = MetricsParams()
+    p = params
+    if p.noise_sigma_rad != 0.0 or p.final_value != "reference":
+        raise ValueError("table5_batch: the sample definitions only (noise_sigma_rad=0, "
+                         "final_value='reference')")  # fmt: skip
     t = np.asarray(bt.t_s, dtype=np.float64)
     n = t.size
     N = rows.size

@@ -68,22 +68,59 @@ def test_wplane_is_the_inverse_tustin_map_and_keeps_the_frequency_response() -> 
     np.testing.assert_allclose(_resp(back, w), mine, rtol=1e-8, atol=1e-12)
 
 
+BINOMIAL_YAW = (BESSEL[0], ReferenceModel(0.17, 5, shape="binomial"))
+
+
+@pytest.mark.parametrize("models", [BESSEL, BINOMIAL_YAW], ids=["bessel", "binomial_yaw"])
 @pytest.mark.parametrize("structure", ["ndi", "linear"])
-def test_feedforward_generator_is_an_exact_model_inverse(structure: str) -> None:
+def test_feedforward_generator_is_an_exact_model_inverse(
+    structure: str, models: tuple[ReferenceModel, ReferenceModel]
+) -> None:
     """G(s)·F_u(s) = F_y(s) = M(s) at every frequency: the feedforward drives the
-    (coupled, for linear) design model exactly along the reference model."""
+    (coupled, for linear) design model exactly along the reference model (Bessel on both
+    axes, or the shipped pair: Bessel pitch, binomial yaw)."""
     G = design_model(structure).G
-    F = feedforward_generator(G, BESSEL)
+    F = feedforward_generator(G, models)
     w = np.logspace(-2, 2, 40)
     Fy = _resp(StateSpace(F.A, F.B, F.C[:2], F.D[:2]), w)
     Fu = _resp(StateSpace(F.A, F.B, F.C[2:], F.D[2:]), w)
     Gf = _resp(G, w)
     np.testing.assert_allclose(np.einsum("wij,wjk->wik", Gf, Fu), Fy, rtol=1e-8, atol=1e-10)
-    for i, m in enumerate(BESSEL):
+    for i, m in enumerate(models):
         np.testing.assert_allclose(Fy[:, i, i], _resp(m.to_ss(), w)[:, 0, 0], rtol=1e-8, atol=1e-12)
         assert np.max(np.abs(Fy[:, i, 1 - i])) < 1e-12
     with pytest.raises(ConfigError, match="bessel"):
         feedforward_generator(G, (ReferenceModel(0.3, 2), BESSEL[1]))
+    with pytest.raises(ConfigError, match="order >= 3"):
+        feedforward_generator(G, (ReferenceModel(0.1, 2, shape="binomial"), BESSEL[1]))
+
+
+def test_binomial_reference_model_is_the_erlang_step_without_overshoot() -> None:
+    """``shape = "binomial"``: M(s) = 1/(T s + 1)^n (its frequency response against the
+    formula), whose step is the Erlang distribution function 1 - e^(-t/T) Σ_{k<n}
+    (t/T)^k/k! (closed form against scipy's simulation of the chain): monotone, no
+    overshoot, 2 % settling at 10.5 T for n = 5 (the root of the closed form)."""
+    from scipy.optimize import brentq
+
+    T, n = 0.17, 5
+    m = ReferenceModel(T, n, shape="binomial")
+    w = np.logspace(-2, 2, 30)
+    np.testing.assert_allclose(_resp(m.to_ss(), w)[:, 0, 0], 1.0 / (1j * w * T + 1.0) ** n,
+                               rtol=1e-9, atol=1e-14)  # fmt: skip
+    t = np.linspace(0.0, 4.0, 2001)
+    ss = m.to_ss()
+    _, y = sig.step(sig.StateSpace(ss.A, ss.B, ss.C, ss.D), T=t)
+
+    def erlang(tt: np.ndarray | float) -> np.ndarray:
+        x = np.asarray(tt) / T
+        return 1.0 - np.exp(-x) * sum(x**k / math.factorial(k) for k in range(n))
+
+    np.testing.assert_allclose(y, erlang(t), atol=1e-9)
+    assert np.all(np.diff(y) >= -1e-12) and y.max() <= 1.0
+    ts = brentq(lambda tt: float(erlang(tt)) - 0.98, T, 30 * T)
+    assert ts / T == pytest.approx(10.5, abs=0.1)
+    last_out = t[np.flatnonzero(np.abs(y - 1.0) > 0.02)[-1]]
+    assert abs(last_out - ts) <= t[1]
 
 
 def test_feedforward_design_tracks_the_reference_model_on_the_design_plant() -> None:

@@ -202,7 +202,8 @@ def feedforward_generator(G: StateSpace, models: Any) -> StateSpace:
     produces ``y = y_ref`` is ``x = O⁻¹ [y_ref, ..., y_ref^(ρ-1)]`` (O stacks ``C_i A^k``)
     and ``u_ff = Ψ⁻¹ (y_ref^(ρ) − [C_i A^ρi] x)`` with ``Ψ = [C_i A^(ρi−1) B]``. The
     derivatives come from each reference model's chain states (``ReferenceModel`` of
-    shape ``bessel``, order >= ρi; at order = ρi the highest one has a feedthrough of r).
+    shape ``bessel`` or ``binomial``, order >= ρi; at order = ρi the highest one has a
+    feedthrough of r).
     """
     A, B, C = G.A, G.B, G.C
     n = G.nstates
@@ -226,9 +227,10 @@ def feedforward_generator(G: StateSpace, models: Any) -> StateSpace:
     Psii = np.linalg.inv(Psi)
     mats = []
     for i, m in enumerate(models):
-        if getattr(m, "shape", "standard") != "bessel" or m.order < rho[i]:
+        if getattr(m, "shape", "standard") not in ("bessel", "binomial") or m.order < rho[i]:
             raise ConfigError(
-                f"feedforward: weights.M[{i}] needs shape = 'bessel' and order >= {rho[i]} "
+                f"feedforward: weights.M[{i}] needs shape = 'bessel' or 'binomial' and "
+                f"order >= {rho[i]} "
                 f"(the relative degree; got {getattr(m, 'shape', '?')!r}, order {m.order})"
             )
         mats.append(m.to_ss())

@@ -186,18 +186,24 @@ class ReferenceModel:
     fast step (overshoot below 1 %, no ringing), and with n above the plant's relative
     degree (3) its derivatives feed an exact model-inverse feedforward (``two_dof =
     "feedforward"``). Order 5, T = 0.78 s settles (2 %) in 1.33 s with a 2.5 V peak on the
-    nominal pitch (0.2 rad step), T = 0.88 s in 1.51 s on yaw (0.4 rad).
+    nominal pitch (0.2 rad step), T = 0.88 s in 1.51 s on yaw (0.4 rad). Its step overshoots
+    by 0.77 % (order 5): on the 0.2 rad pitch step one encoder count, half of the 2 % budget.
+
+    ``shape = "binomial"``: ``M(s) = 1/(T s + 1)^order`` (all poles at -1/T), the same
+    chain realization (it feeds the feedforward likewise, order >= 3): the Erlang step,
+    monotone, no overshoot; order 5 settles (2 %) in 10.5 T. Slower than the Bessel for
+    the same peak voltage, so the shipped MOI uses it on yaw only (T = 0.17 s: 1.8 s).
 
     Parameters
     ----------
     T_s : float
         Time constant / group delay (s).
     order : int
-        1 or 2 (standard), 1..6 (bessel).
+        1 or 2 (standard), 1..6 (bessel, binomial).
     zeta : float
         Damping ratio of the standard second-order model.
     shape : str
-        ``"standard"`` or ``"bessel"``.
+        ``"standard"``, ``"bessel"`` or ``"binomial"``.
     """
 
     T_s: float = 0.4
@@ -208,8 +214,10 @@ class ReferenceModel:
     def __post_init__(self) -> None:
         _pos("T_s", self.T_s)
         _pos("zeta", self.zeta)
-        if self.shape not in ("standard", "bessel"):
-            raise ConfigError(f"weight field 'shape': 'standard' or 'bessel' (got {self.shape!r})")
+        if self.shape not in ("standard", "bessel", "binomial"):
+            raise ConfigError(
+                f"weight field 'shape': 'standard', 'bessel' or 'binomial' (got {self.shape!r})"
+            )
         top = 2 if self.shape == "standard" else 6
         if not isinstance(self.order, int) or not 1 <= self.order <= top:
             raise ConfigError(
@@ -225,13 +233,15 @@ class ReferenceModel:
             b = np.asarray(bessel(self.order, 1.0, analog=True, norm="delay")[1], dtype=float)
             d = b * self.T_s ** np.arange(self.order, -1, -1)
             return np.asarray(d / d[0])
+        if self.shape == "binomial":  # (s + 1/T)^n
+            return np.asarray(np.poly(np.full(self.order, -1.0 / self.T_s)), dtype=float)
         if self.order == 1:
             return np.array([1.0, 1.0 / self.T_s])
         wn = 1.0 / self.T_s
         return np.array([1.0, 2.0 * self.zeta * wn, wn * wn])
 
     def to_ss(self) -> StateSpace:
-        if self.shape == "bessel":
+        if self.shape in ("bessel", "binomial"):
             d = self.denominator()
             n = self.order
             A = np.zeros((n, n))

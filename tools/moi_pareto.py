@@ -5,6 +5,7 @@ histories (``trms-hil design --history``).
     python tools/moi_pareto.py --spec SPEC.toml --history H.jsonl [H2.jsonl ...]
         [--shipped trms_hil/controllers/moi.json] [--csv OUT.csv] [--png OUT.png]
     python tools/moi_pareto.py --from-csv docs/figures/moi_pareto.csv [--shipped ...]
+        [--previous OLD.json=LABEL ...]
 
 Every history row without a design error and with finite margins is one point: its
 simultaneous disk margin α (the smaller of plant input and sensors, from the row's
@@ -93,8 +94,18 @@ def front(points: list[dict[str, float]], key: str | None = None) -> list[dict[s
     return out
 
 
+_PREVIOUS_STYLE = (("X", "tab:purple"), ("P", "tab:brown"), ("D", "tab:olive"))
+
+
+def _mark_previous(ax: object, previous: list[tuple[str, dict[str, float]]], key: str) -> None:
+    for (label, m), (marker, colour) in zip(previous, _PREVIOUS_STYLE, strict=False):
+        if math.isfinite(m.get(key, math.nan)):
+            ax.scatter([m["alpha"]], [m[key]], marker=marker, s=120, c=colour,  # type: ignore[attr-defined]
+                       edgecolors="k", zorder=5, label=label)  # fmt: skip
+
+
 def plot(points: list[dict[str, float]], shipped: dict[str, float] | None, png: Path,
-         previous: dict[str, float] | None = None) -> None:  # fmt: skip
+         previous: list[tuple[str, dict[str, float]]] | None = None) -> None:  # fmt: skip
     import matplotlib
 
     matplotlib.use("Agg")
@@ -115,9 +126,7 @@ def plot(points: list[dict[str, float]], shipped: dict[str, float] | None, png: 
         if shipped is not None:
             ax.scatter([shipped["alpha"]], [shipped[key]], marker="*", s=260, c="tab:red",
                        edgecolors="k", zorder=5, label="shipped moi.json")  # fmt: skip
-        if previous is not None:
-            ax.scatter([previous["alpha"]], [previous[key]], marker="X", s=120, c="tab:purple",
-                       edgecolors="k", zorder=5, label="previous moi.json (1-DOF, Tustin)")  # fmt: skip
+        _mark_previous(ax, previous or [], key)
         ax.axvline(0.5, c="k", ls="--", lw=1)
         ax.axhline(bound, c="k", ls="--", lw=1)
         ax.axhline(aim, c="tab:green", ls=":", lw=1)
@@ -142,6 +151,7 @@ def plot(points: list[dict[str, float]], shipped: dict[str, float] | None, png: 
     if shipped is not None and math.isfinite(shipped.get("box_violation_p90", math.nan)):
         ax.scatter([shipped["alpha"]], [shipped["box_violation_p90"]], marker="*", s=260,
                    c="tab:red", edgecolors="k", zorder=5, label="shipped moi.json")  # fmt: skip
+    _mark_previous(ax, previous or [], "box_violation_p90")
     ax.axhline(1.0, c="k", ls="--", lw=1)
     ax.axvline(0.5, c="k", ls="--", lw=1)
     ax.set_yscale("log")
@@ -181,7 +191,8 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--spec")
     ap.add_argument("--history", nargs="+")
-    ap.add_argument("--previous", default="", help="an earlier artifact to mark")
+    ap.add_argument("--previous", nargs="*", default=[], metavar="FILE[=LABEL]",
+                    help="earlier artifacts to mark (LABEL: the legend's text)")  # fmt: skip
     ap.add_argument("--from-csv", metavar="CSV", help="re-plot the points of an earlier run")
     ap.add_argument("--shipped", default=str(ROOT / "trms_hil" / "controllers" / "moi.json"),
                     help="artifact to mark ('' for none)")  # fmt: skip
@@ -198,7 +209,10 @@ def main() -> int:
     else:
         ap.error("--spec and --history, or --from-csv")
     shipped = _marker(args.shipped) if args.shipped else None
-    previous = _marker(args.previous) if args.previous else None
+    previous = []
+    for item in args.previous:
+        path, _, label = item.partition("=")
+        previous.append((label or f"previous {Path(path).name}", _marker(path)))
     if not args.from_csv:
         Path(args.csv).parent.mkdir(parents=True, exist_ok=True)
         with open(args.csv, "w", newline="", encoding="utf-8") as fh:

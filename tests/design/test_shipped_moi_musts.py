@@ -35,8 +35,9 @@ def rob(moi):  # type: ignore[no-untyped-def]
 def test_no_unstable_plant_in_a_corner_including_campaign(moi, variant: int) -> None:  # type: ignore[no-untyped-def]
     """0 diverged or limit-cycling loops over 16 corners (slow and fast first) and 16
     interior plants; the nominal 6-state plant (the demo's) meets the spec (2.0/2.5 s,
-    2 %). (The nominal 7-state truth plant does not: its reaction-torque lead-lag, absent
-    from the design model, leaves a slow yaw tail; docs/design.md.)"""
+    2 %). (The nominal 7-state truth plant does not: its Coulomb friction, absent from the
+    design model, holds the yaw off the reference for seconds; docs/design.md, "What moves
+    the box".)"""
     sc = dataclasses.replace(load_scenario("default"), duration_s=30.0, plant_variant=variant)
     spec = CampaignSpec(sc, plants=16, corners=16, seed=21)
     res = run_campaign([moi], ["moi"], spec)

@@ -109,3 +109,25 @@ def test_exact_shortcuts_of_the_margins() -> None:
         Ad2, Bd2, _ = mg.sample_with_delay(A, B, art.Ts, d, cache)
         assert np.array_equal(Ad, Ad2) and np.array_equal(Bd, Bd2)
         assert np.array_equal(mg._close_A(parts, Ad, Bd, 6)[0], mg._close(parts, Ad, Bd, 6).A)
+
+
+def test_freqresp_is_one_solve_per_frequency() -> None:
+    """freqresp (cached Hessenberg form, stacked solves) gives exactly the numbers of one
+    Hessenberg solve per frequency, for a grid, its blocks and single frequencies."""
+    import scipy.linalg as sla
+
+    from trms_hil.control.artifact import load_artifact
+    from trms_hil.design import margins as mg
+    from trms_hil.design.lti import freqresp
+    from trms_hil.runtime.session import DEFAULT_CONTROLLER
+
+    art = load_artifact(DEFAULT_CONTROLLER)
+    S = mg.runtime_loop(art).sensitivity("sensor")
+    w = mg.frequency_grid(art.Ts, n=300)
+    H, Q = sla.hessenberg(S.A, calc_q=True)
+    Bq, Cq = Q.T @ S.B, S.C @ Q
+    eye = np.eye(S.nstates)
+    ref = np.array([Cq @ np.linalg.solve(np.exp(1j * x * S.dt) * eye - H, Bq) + S.D for x in w])
+    assert np.array_equal(freqresp(S, w), ref)
+    for k in (0, 137, 299):
+        assert np.array_equal(freqresp(S, w[k : k + 1])[0], ref[k])

@@ -24,8 +24,32 @@ __all__ = [
 ]
 
 
+#: Hessenberg forms of recently evaluated systems (a margin's peak search evaluates the
+#: same system at one frequency after another): id -> (system, H, Q.T B, C Q)
+_HESS: dict[int, tuple[StateSpace, np.ndarray, np.ndarray, np.ndarray]] = {}
+_HESS_SIZE = 16
+_SOLVE_BLOCK = 128  # frequencies per stacked solve
+
+
+def _hessenberg(sys: StateSpace) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    hit = _HESS.get(id(sys))
+    if hit is not None and hit[0] is sys and np.array_equal(hit[0].A, sys.A):
+        return hit[1], hit[2], hit[3]
+    H, Q = sla.hessenberg(sys.A, calc_q=True)
+    Bq = Q.T @ sys.B
+    Cq = sys.C @ Q
+    if len(_HESS) >= _HESS_SIZE:
+        _HESS.pop(next(iter(_HESS)))
+    _HESS[id(sys)] = (sys, H, Bq, Cq)
+    return H, Bq, Cq
+
+
 def freqresp(sys: StateSpace, w_rad_s: np.ndarray) -> np.ndarray:
-    """Frequency response G(jw) (or G(e^{jw dt}) for discrete) as (nw, p, m) complex."""
+    """Frequency response G(jw) (or G(e^{jw dt}) for discrete) as (nw, p, m) complex.
+
+    Each frequency is one solve with the Hessenberg form (computed once per system and
+    kept for the next calls); the solves of a block of frequencies are one stacked call
+    (the same LAPACK solve per matrix: the same numbers as one call per frequency)."""
     w = np.atleast_1d(np.asarray(w_rad_s, dtype=float))
     n = sys.nstates
     out = np.empty((w.size, sys.noutputs, sys.ninputs), dtype=complex)
@@ -33,13 +57,13 @@ def freqresp(sys: StateSpace, w_rad_s: np.ndarray) -> np.ndarray:
         out[:] = sys.D
         return out
     # Hessenberg form makes every solve cheap and numerically sound.
-    H, Q = sla.hessenberg(sys.A, calc_q=True)
-    Bq = Q.T @ sys.B
-    Cq = sys.C @ Q
+    H, Bq, Cq = _hessenberg(sys)
     eye = np.eye(n)
-    for i, wi in enumerate(w):
-        s = np.exp(1j * wi * sys.dt) if sys.dt > 0 else 1j * wi
-        out[i] = Cq @ np.linalg.solve(s * eye - H, Bq) + sys.D
+    for lo in range(0, w.size, _SOLVE_BLOCK):
+        wb = w[lo : lo + _SOLVE_BLOCK]
+        s = np.exp(1j * wb * sys.dt) if sys.dt > 0 else 1j * wb
+        X = np.linalg.solve(s[:, None, None] * eye - H, Bq)
+        out[lo : lo + wb.size] = Cq @ X + sys.D
     return out
 
 

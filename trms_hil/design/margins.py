@@ -67,6 +67,7 @@ assembled and their eigenvalues computed in batches (numpy).
 
 from __future__ import annotations
 
+import functools
 import itertools
 import math
 from collections.abc import Sequence
@@ -222,13 +223,22 @@ def osborne_bound(M: NDArray[np.complex128], iterations: int = 30) -> NDArray[np
     return np.asarray(np.linalg.svd(Ms, compute_uv=False)[..., 0], dtype=float)
 
 
+@functools.lru_cache(maxsize=8)
+def _triu(k: int) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
+    """``np.triu_indices(k, 1)``, computed once per k (read-only)."""
+    iu = np.triu_indices(k, 1)
+    for a in iu:
+        a.flags.writeable = False
+    return iu
+
+
 def _repeated_scaling(
     x: NDArray[np.float64], k: int
 ) -> tuple[NDArray[np.complex128], NDArray[np.complex128]]:
     """D = diag(R1, R2) (upper triangular, positive diagonal, last entry 1) and D⁻¹ from
     the parameters of :func:`mu_repeated_upper`."""
     n = 2 * k
-    iu = np.triu_indices(k, 1)
+    iu = _triu(k)
     n_off = len(iu[0])
     D = np.diag(np.exp(np.append(x[: n - 1], 0.0))).astype(complex)
     off = x[n - 1 :]
@@ -271,7 +281,7 @@ def mu_repeated_upper(
 
     M = np.asarray(M, dtype=complex)
     n = 2 * k
-    iu = np.triu_indices(k, 1)
+    iu = _triu(k)
     n_off = len(iu[0])
     # dD/dx_p as (row, col, kind): log-diagonal entries, then real/imag off-diagonal ones
     derivs: list[tuple[int, int, complex]] = [(i, i, 0j) for i in range(n - 1)]

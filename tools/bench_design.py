@@ -27,7 +27,10 @@
   musts, ``bounded`` decided by a lower bound of its objective, ``design_failed``),
   ``moi_plants`` / ``moi_corners`` (evaluation plants of the perturbed group, corners
   among them), ``moi_nonlinear_loops`` (candidate x plant runs), ``moi_objective``;
-  ``load_1m_start`` / ``load_1m_end`` beside it (the machine is shared).
+  ``moi_busy_fraction_2_workers`` (the fraction of the wall time the two workers spent
+  computing tasks, Dask's task stream: near 1 means the workers were never idle, so a
+  longer search is the CPU they got); ``load_1m_start`` / ``load_1m_end`` beside it (the
+  machine is shared).
 - ``candidate_eval_s``: one candidate's full evaluation (design + linear + nominal
   nonlinear + the box plants over the whole scenario), in process.
 
@@ -208,12 +211,19 @@ def run() -> dict[str, Any]:
         out["candidate_eval_s"] = round(time.perf_counter() - t, 3)
     if os.environ.get("TRMS_BENCH_DESIGN_QUICK"):
         return out
+    from distributed import get_task_stream
+
     from trms_hil.design.moi import run_moi
+    from trms_hil.engine.dist import open_executor
 
     out["load_1m_start"] = round(os.getloadavg()[0], 2)
     t = time.perf_counter()
-    res = run_moi(mspec, workers=2)
+    with open_executor(workers=2) as ex, get_task_stream(client=ex.client) as ts:
+        res = run_moi(mspec, executor=ex)
     out["moi_default_search_s"] = round(time.perf_counter() - t, 2)
+    busy = sum(s["stop"] - s["start"] for r in ts.data for s in r["startstops"]
+               if s["action"] == "compute")  # fmt: skip
+    out["moi_busy_fraction_2_workers"] = round(busy / (2 * out["moi_default_search_s"]), 3)
     out["moi_evaluations"] = res.evaluations
     stages = [r["stage"] or "design_failed" for r in res.evaluated]
     out["moi_evaluation_stages"] = {k: stages.count(k) for k in sorted(set(stages))}

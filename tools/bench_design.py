@@ -91,9 +91,9 @@ def _ours(G: Any, ws: Any, spec: Any, verify: bool = True) -> float:
     return r.gamma
 
 
-def _python_control_feedback(G: Any, ws: Any) -> float:
-    """The regulation problem of the explicit 2-DOF design (``build_feedback_plant``) the
-    python-control way: ``w = [d; n]``, ``z = [Wp y; Wu u]``, ``y_m = y + Wn n``."""
+def _pc_blocks(G: Any, ws: Any, wp_input: str) -> tuple[Any, list[Any]]:
+    """python-control's named blocks of either problem: G, Wp (on ``wp_input``), Wu, Wn,
+    the disturbance gains and the summing junctions of u, y and the measurement."""
     import control as ct
 
     W = ws.ss()
@@ -102,17 +102,28 @@ def _python_control_feedback(G: Any, ws: Any) -> float:
     def ss(sys: Any, name: str, inputs: Any, outputs: Any) -> Any:
         return ct.ss(sys.A, sys.B, sys.C, sys.D, name=name, inputs=inputs, outputs=outputs)
 
-    Gs = ss(G, "G", ["ug[0]", "ug[1]"], ["y[0]", "y[1]"])
-    Wp = ss(W["Wp"], "Wp", ["yd[0]", "yd[1]"], ["z1[0]", "z1[1]"])
-    Wu = ss(W["Wu"], "Wu", ["u[0]", "u[1]"], ["z2[0]", "z2[1]"])
-    Wn = ss(W["Wn"], "Wn", ["n[0]", "n[1]"], ["nw[0]", "nw[1]"])
-    gin = ct.ss([], [], [], gi, name="gin", inputs=["d[0]", "d[1]"], outputs=["di[0]", "di[1]"])
-    gout = ct.ss([], [], [], go, name="gout", inputs=["d[0]", "d[1]"], outputs=["do[0]", "do[1]"])
-    sum_u = ct.summing_junction(["u", "di"], "ug", dimension=2, name="sum_u")
-    sum_y = ct.summing_junction(["y", "do"], "yd", dimension=2, name="sum_y")
-    sum_m = ct.summing_junction(["yd", "nw"], "ymeas", dimension=2, name="sum_m")
+    blocks = [
+        ss(G, "G", ["ug[0]", "ug[1]"], ["y[0]", "y[1]"]),
+        ss(W["Wp"], "Wp", [f"{wp_input}[0]", f"{wp_input}[1]"], ["z1[0]", "z1[1]"]),
+        ss(W["Wu"], "Wu", ["u[0]", "u[1]"], ["z2[0]", "z2[1]"]),
+        ss(W["Wn"], "Wn", ["n[0]", "n[1]"], ["nw[0]", "nw[1]"]),
+        ct.ss([], [], [], gi, name="gin", inputs=["d[0]", "d[1]"], outputs=["di[0]", "di[1]"]),
+        ct.ss([], [], [], go, name="gout", inputs=["d[0]", "d[1]"], outputs=["do[0]", "do[1]"]),
+        ct.summing_junction(["u", "di"], "ug", dimension=2, name="sum_u"),
+        ct.summing_junction(["y", "do"], "yd", dimension=2, name="sum_y"),
+        ct.summing_junction(["yd", "nw"], "ymeas", dimension=2, name="sum_m"),
+    ]
+    return ss(W["M"], "M", ["r[0]", "r[1]"], ["ym[0]", "ym[1]"]), blocks
+
+
+def _python_control_feedback(G: Any, ws: Any) -> float:
+    """The regulation problem of the explicit 2-DOF design (``build_feedback_plant``) the
+    python-control way: ``w = [d; n]``, ``z = [Wp y; Wu u]``, ``y_m = y + Wn n``."""
+    import control as ct
+
+    _M, blocks = _pc_blocks(G, ws, "yd")
     P = ct.interconnect(
-        [Gs, Wp, Wu, Wn, gin, gout, sum_u, sum_y, sum_m],
+        blocks,
         inplist=["d[0]", "d[1]", "n[0]", "n[1]", "u[0]", "u[1]"],
         outlist=["z1[0]", "z1[1]", "z2[0]", "z2[1]", "ymeas[0]", "ymeas[1]"],
     )
@@ -122,30 +133,16 @@ def _python_control_feedback(G: Any, ws: Any) -> float:
 
 
 def _python_control(G: Any, ws: Any) -> float:
+    """The model-matching problem (``build_generalized_plant``) the python-control way."""
     import control as ct
 
-    W = ws.ss()
-    gi, go = ws.gd_matrices()
-
-    def ss(sys: Any, name: str, inputs: Any, outputs: Any) -> Any:
-        return ct.ss(sys.A, sys.B, sys.C, sys.D, name=name, inputs=inputs, outputs=outputs)
-
-    Gs = ss(G, "G", ["ug[0]", "ug[1]"], ["y[0]", "y[1]"])
-    Wp = ss(W["Wp"], "Wp", ["e[0]", "e[1]"], ["z1[0]", "z1[1]"])
-    Wu = ss(W["Wu"], "Wu", ["u[0]", "u[1]"], ["z2[0]", "z2[1]"])
-    Wn = ss(W["Wn"], "Wn", ["n[0]", "n[1]"], ["nw[0]", "nw[1]"])
-    M = ss(W["M"], "M", ["r[0]", "r[1]"], ["ym[0]", "ym[1]"])
-    gin = ct.ss([], [], [], gi, name="gin", inputs=["d[0]", "d[1]"], outputs=["di[0]", "di[1]"])
-    gout = ct.ss([], [], [], go, name="gout", inputs=["d[0]", "d[1]"], outputs=["do[0]", "do[1]"])
+    M, blocks = _pc_blocks(G, ws, "e")
     rpass = ct.ss(
         [], [], [], np.eye(2), name="rpass", inputs=["r[0]", "r[1]"], outputs=["rm[0]", "rm[1]"]
     )
-    sum_u = ct.summing_junction(["u", "di"], "ug", dimension=2, name="sum_u")
-    sum_y = ct.summing_junction(["y", "do"], "yd", dimension=2, name="sum_y")
     sum_e = ct.summing_junction(["yd", "-ym"], "e", dimension=2, name="sum_e")
-    sum_m = ct.summing_junction(["yd", "nw"], "ymeas", dimension=2, name="sum_m")
     P = ct.interconnect(
-        [Gs, Wp, Wu, Wn, M, gin, gout, rpass, sum_u, sum_y, sum_e, sum_m],
+        [*blocks, M, rpass, sum_e],
         inplist=["r[0]", "r[1]", "d[0]", "d[1]", "n[0]", "n[1]", "u[0]", "u[1]"],
         outlist=["z1[0]", "z1[1]", "z2[0]", "z2[1]", "rm[0]", "rm[1]", "ymeas[0]", "ymeas[1]"],
     )

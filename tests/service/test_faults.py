@@ -115,8 +115,15 @@ def test_realtime_loss_and_delay_keep_controlling(files, servo_artifact, baselin
     """Real time (the rig a thread, CAN): 5 % of the frames lost each way and 15 ± 5 ms
     of delay. Expected: keep controlling (no failsafe: at most 20 samples in a row may be
     missing); a lost sample is a missed period; the run still tracks its references."""
-    code, run, res, summary = demo(files, servo_artifact, "rt-lossy", "can", "loss:p=0.05",
-                                   "delay:ms=15,jitter_ms=5", realtime=True)  # fmt: skip
+    # Arming needs 10 fresh periods in a row within 3 s: with 5 % loss each way on a heavily
+    # loaded machine that may not come (the demo exits 1, "the rig was never armed"); such
+    # a run is repeated (at most 3 runs): this test is about controlling through the faults.
+    for attempt in range(3):
+        code, run, res, summary = demo(files, servo_artifact, f"rt-lossy{attempt}", "can",
+                                       "loss:p=0.05", "delay:ms=15,jitter_ms=5", realtime=True)  # fmt: skip
+        if any(t["to"] == "RUNNING" for t in summary["transitions"]):
+            break
+        assert code == 1 and not any(a["accepted"] for a in summary["arm_results"]), summary
     assert code == 0 and summary["failsafe_reason"] == "NONE", summary["transitions"]
     assert summary["final_state"] == "RUNNING"
     assert res["counters"]["loop"]["missed_periods"] > 0  # the lost samples

@@ -264,9 +264,21 @@ def run(args: argparse.Namespace) -> int:
             print(format_table(metrics, source="simulation"))
         if summary.failsafe_reason != "NONE":
             print(f"  FAILSAFE: {summary.failsafe_reason}")
+    not_armed = _not_armed(summary)
+    if not_armed:
+        print(f"trms-hil: demo: the rig was never armed: {not_armed}", file=sys.stderr)
     if summary.telemetry_errors:
         return EXIT_TELEMETRY
-    return 0 if summary.failsafe_reason == "NONE" else 1
+    return 0 if summary.failsafe_reason == "NONE" and not not_armed else 1
+
+
+def _not_armed(summary) -> str:
+    """Why the demo's controller never ran ("" when it did): the demo asks to arm at
+    the start, so a run with no transition to RUNNING did not do its job."""
+    if any(t["to"] == "RUNNING" for t in summary.transitions):
+        return ""
+    refused = [a["why"] for a in summary.arm_results if not a["accepted"]]
+    return refused[-1] if refused else f"the run ended ({summary.exit_reason}) before the rig armed"
 
 
 def _print_table(scenario: str, link: str, controller: Path, summary, wall: float) -> None:

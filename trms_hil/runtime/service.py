@@ -217,6 +217,9 @@ class RunSummary:
     counters: dict[str, Any]
     exit_reason: str
     telemetry_errors: list[str] = field(default_factory=list)
+    #: every arm request's outcome, in order: ``{"t_s", "accepted", "why"}`` (an ARM the
+    #: rig did not confirm in time is ``accepted: false, why: "rig not ready within 3 s"``)
+    arm_results: list[dict[str, Any]] = field(default_factory=list)
     #: real time: what was asked for and granted (sim.realtime.Privileges), and
     #: ``"text"``, the one line of :meth:`realtime_text`; empty in lockstep
     realtime: dict[str, Any] = field(default_factory=dict)
@@ -353,6 +356,9 @@ def run_service(
         from trms_hil.runtime.status import StatusLine, take_snapshot
 
         line = StatusLine(lambda: take_snapshot(loop, pacer, link)).start()
+    arm_results: list[dict[str, Any]] = []
+    loop.arm_listeners.append(lambda t, ok, why: arm_results.append(
+        {"t_s": round(t, 6), "accepted": ok, "why": why}))  # fmt: skip
     if arm:
         loop.request_arm()
     # Everything allocated so far (libraries, controller, sinks) is long-lived: move it out
@@ -463,6 +469,7 @@ def run_service(
         counters=counters,
         exit_reason=exit_reason,
         telemetry_errors=list(alarm.errors) if alarm is not None else [],
+        arm_results=arm_results,
         realtime={} if privileges is None else {**privileges.to_json(),
                                                 "text": privileges.describe()},
     )

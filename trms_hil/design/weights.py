@@ -8,6 +8,8 @@ offending field named.
 
 from __future__ import annotations
 
+import functools
+
 import math
 from dataclasses import asdict, dataclass, field
 from typing import Any
@@ -228,9 +230,7 @@ class ReferenceModel:
     def denominator(self) -> np.ndarray:
         """Monic denominator (highest power first); the numerator is its last coefficient."""
         if self.shape == "bessel":
-            from scipy.signal import bessel
-
-            b = np.asarray(bessel(self.order, 1.0, analog=True, norm="delay")[1], dtype=float)
+            b = np.array(_bessel_delay_prototype(self.order))
             d = b * self.T_s ** np.arange(self.order, -1, -1)
             return np.asarray(d / d[0])
         if self.shape == "binomial":  # (s + 1/T)^n
@@ -382,3 +382,14 @@ class WeightSet:
             np.diag(self.Gd.output_gain) if self.Gd.kind in ("output", "both") else np.zeros((2, 2))
         )
         return gi, go
+
+
+@functools.lru_cache(maxsize=8)
+def _bessel_delay_prototype(order: int) -> tuple[float, ...]:
+    """Denominator of the delay-normalized analog Bessel prototype of ``order`` (scipy's
+    ``bessel(order, 1, analog=True, norm="delay")``), computed once per order: scipy
+    finds its roots iteratively (~1.6 ms a call, a quarter of a candidate's synthesis)."""
+    from scipy.signal import bessel
+
+    return tuple(float(v) for v in bessel(order, 1.0, analog=True, norm="delay")[1])
+

@@ -9,7 +9,6 @@ offending field named.
 from __future__ import annotations
 
 import functools
-
 import math
 from dataclasses import asdict, dataclass, field
 from typing import Any

@@ -54,6 +54,7 @@ from firmware_iface.frames import (
     StatusFlags,
 )
 from firmware_iface.link import Link
+from firmware_iface.link.spin import SpinPolicy
 from firmware_iface.units import (
     ANGLE_MAX_RAD,
     RATE_MAX_RAD_S,
@@ -243,6 +244,8 @@ class RigStats:
     stalls: int = 0
     late_samples: int = 0
     backlog_dropped: int = 0
+    #: lockstep: waits that stopped polling because another task wanted the core
+    spin_backoffs: int = 0
 
 
 _ARMED = int(StatusFlags.ARMED)
@@ -759,10 +762,11 @@ class RigRunner:
         Checked about once per second; when it returns False the rig cuts its motors and
         exits (``--exit-with-parent``).
     spin_s : float
-        Lockstep: after sending a sample, poll without blocking for this long before
-        sleeping in the transport's wait (0, the default, disables it; ``trms-hil sim``
-        uses 2 ms: a rig process has a core to itself, a rig thread would only fight the
-        host for the GIL).
+        Lockstep: after sending a sample, poll without blocking for at most this long
+        before sleeping in the transport's wait, while the machine is not contended
+        (:class:`~firmware_iface.link.spin.SpinPolicy`; 0, the default, disables it;
+        ``trms-hil sim`` uses 2 ms: a rig process has a core to itself, a rig thread
+        would only fight the host for the GIL).
     """
 
     def __init__(
@@ -784,6 +788,7 @@ class RigRunner:
         self.clock = clock
         self.parent_alive = parent_alive
         self.spin_s = spin_s
+        self.spin = SpinPolicy(spin_s, clock=clock)
         self._stop = False
         self._next_hb = 0.0
         self._next_parent_check = 0.0
@@ -845,6 +850,7 @@ class RigRunner:
 
     def _finish(self, reason: str, t_s: float) -> RigSummary:
         core = self.core
+        core.stats.spin_backoffs = self.spin.contended
         core.cut_motors(t_s, reason)
         self.link.send(core.heartbeat())
         return RigSummary(
@@ -880,6 +886,8 @@ class RigRunner:
         last_heard: float | None = None
         started = wall
         last_sent = wall
+        spin = self.spin
+        spin_until = spin.until(wall)
         dup_resent = False
         self.link.send(frame)
         while not self._stop:
@@ -906,13 +914,16 @@ class RigRunner:
                 self.link.send(frame)
                 core.stats.resent_frames += 1
                 last_sent = wall
+                spin_until = spin.until(wall)
             # poll without blocking for a moment after each answer (the host's next frame
-            # usually comes within ~100 µs; an idle-state wake-up costs more), then sleep
-            spinning = wall - last_sent < self.spin_s
+            # usually comes within ~100 µs; an idle core's wake-up costs more), yielding
+            # the core between polls; sleep in the kernel once a yield shows that another
+            # task wanted the core (SpinPolicy)
+            spinning = wall < spin_until
             frames = self.link.recv(0.0 if spinning else min(cfg.resend_s, cfg.heartbeat_period_s))
             if not frames:
-                if spinning:
-                    os.sched_yield()  # let the host run if it shares this core
+                if spinning and not spin.pause():
+                    spin_until = wall
                 continue
             wall = self.clock()
             last_heard = wall
@@ -927,6 +938,7 @@ class RigRunner:
                     frame = nxt
                     self.link.send(frame)
                     last_sent = wall
+                    spin_until = spin.until(wall)
                     dup_resent = False
                 else:
                     self._handle_common(f, core.t_s, wall)

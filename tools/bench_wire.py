@@ -11,8 +11,12 @@ Keys (medians per frame unless stated):
   sensor frame and waits for the actuator frame the "host" sends back (codecs on both
   sides, :mod:`firmware_iface.transport` endpoints); median of 5 batches.
 - ``udp_lockstep_roundtrips_per_s_polling``: the same with both ends polling without
-  blocking for 2 ms before sleeping (what the service and ``trms-hil sim`` do in lockstep):
-  on an idle machine a sleeping core's wake-up dominates the round trip.
+  blocking for 2 ms before sleeping, yielding the core between polls: on an idle machine
+  a sleeping core's wake-up dominates the round trip; on a loaded one each yield hands
+  the core to another process.
+- ``udp_lockstep_roundtrips_per_s_adaptive``: polling as above, but a waiter sleeps in
+  the kernel once a yield ran another task (:class:`firmware_iface.link.spin.SpinPolicy`,
+  what the service and ``trms-hil sim`` do in lockstep).
 - ``rig_lockstep_steps_per_s``: the same against the real virtual rig process
   (``trms-hil sim --lockstep``: plant RK4, sensor model, codec), the host answering.
 - ``load_average_1m``: the machine's load while measuring (2 cores, shared).
@@ -31,6 +35,7 @@ from typing import Any
 HOST_SCRIPT = r"""
 import os, sys, time
 from firmware_iface.frames import ActuatorFrame, ModeFlags, SensorFrame
+from firmware_iface.link.spin import SpinPolicy
 from firmware_iface.mavlink.codec import MavlinkCodec
 from firmware_iface.transport import UdpInEndpoint
 ep = UdpInEndpoint("127.0.0.1", 0)
@@ -38,16 +43,22 @@ print(ep.local_address[1], flush=True)
 codec = MavlinkCodec(255, 190, peer_system=1, target_system=1)
 seq = 0
 spin_s = float(sys.argv[1])
-last = time.perf_counter()
+adaptive = sys.argv[2] == "1"
+policy = SpinPolicy(spin_s if adaptive else 0.0)
+until = time.perf_counter() + spin_s
 while True:
-    spinning = time.perf_counter() - last < spin_s
+    spinning = time.perf_counter() < until
     data = ep.recv(0.0 if spinning else 2.0)
     if not data:
         if spinning:
-            os.sched_yield()
+            if adaptive:
+                if not policy.pause():
+                    until = 0.0
+            else:
+                os.sched_yield()
             continue
         break
-    last = time.perf_counter()
+    until = policy.until(time.perf_counter()) if adaptive else time.perf_counter() + spin_s
     for f in codec.decode(data):
         if type(f) is SensorFrame:
             ep.send(codec.encode_actuator(ActuatorFrame(seq, f.seq, 1.0, -1.0, ModeFlags.ARMED)))
@@ -94,13 +105,17 @@ def _codec_figures() -> dict[str, float]:
     }
 
 
-def _udp_roundtrips(n: int = 20_000, batches: int = 5, spin_s: float = 0.0) -> float:
+def _udp_roundtrips(
+    n: int = 20_000, batches: int = 5, spin_s: float = 0.0, adaptive: bool = False
+) -> float:
     from firmware_iface.frames import ActuatorFrame, SensorFrame, StatusFlags
+    from firmware_iface.link.spin import SpinPolicy
     from firmware_iface.mavlink.codec import MavlinkCodec
     from firmware_iface.transport import UdpOutEndpoint
 
-    proc = subprocess.Popen([sys.executable, "-c", HOST_SCRIPT, str(spin_s)],
+    proc = subprocess.Popen([sys.executable, "-c", HOST_SCRIPT, str(spin_s), str(int(adaptive))],
                             stdout=subprocess.PIPE, text=True)  # fmt: skip
+    policy = SpinPolicy(spin_s)
     try:
         assert proc.stdout is not None
         port = int(proc.stdout.readline())
@@ -111,11 +126,15 @@ def _udp_roundtrips(n: int = 20_000, batches: int = 5, spin_s: float = 0.0) -> f
         def one(seq: int) -> None:
             ep.send(codec.encode_sensor(SensorFrame(seq, seq * 10_000, *_tail(f))))
             t_sent = time.perf_counter()
+            until = policy.until(t_sent) if adaptive else t_sent + spin_s
             while True:
-                spinning = time.perf_counter() - t_sent < spin_s
+                spinning = time.perf_counter() < until
                 data = ep.recv(0.0 if spinning else 2.0)
                 if not data and spinning:
-                    os.sched_yield()
+                    if not adaptive:
+                        os.sched_yield()
+                    elif not policy.pause():
+                        until = 0.0
                     continue
                 if not data:
                     raise RuntimeError("host process went silent")
@@ -209,6 +228,8 @@ def run() -> dict[str, float]:
         out["udp_lockstep_roundtrips_per_s"] = _udp_roundtrips()
         # both ends poll for 2 ms before sleeping, as the service and `trms-hil sim` do
         out["udp_lockstep_roundtrips_per_s_polling"] = _udp_roundtrips(spin_s=0.002)
+        out["udp_lockstep_roundtrips_per_s_adaptive"] = _udp_roundtrips(spin_s=0.002,
+                                                                        adaptive=True)  # fmt: skip
         out["rig_lockstep_steps_per_s"] = _rig_steps()
     # context: these machines are shared; figures drop when other jobs hold the cores
     out["load_average_1m"] = round(os.getloadavg()[0], 2)

@@ -22,13 +22,13 @@ rig is gone. The service runner is the same for both policies::
 from __future__ import annotations
 
 import math
-import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
 from firmware_iface.frames import SensorFrame
+from firmware_iface.link.spin import SpinPolicy
 
 
 @dataclass
@@ -43,6 +43,9 @@ class PacingStats:
     last_lateness_s: float = 0.0
     lockstep_resends: int = 0
     clock_restarts: int = 0
+    #: lockstep: waits that stopped polling because the core was wanted by another
+    #: task (:class:`~firmware_iface.link.spin.SpinPolicy`)
+    spin_backoffs: int = 0
 
 
 @dataclass(frozen=True, slots=True)
@@ -164,8 +167,9 @@ class LockstepPacer:
     timeout_s : float
         Wall time to wait for the rig's answer before resending (default 1 s).
     spin_s : float
-        Poll without blocking this long before sleeping in the transport's wait (0:
-        always sleep; see ``docs/service.md``).
+        Poll without blocking at most this long before sleeping in the transport's wait
+        (0: always sleep), and only while the machine is not contended
+        (:class:`~firmware_iface.link.spin.SpinPolicy`; see ``docs/service.md``).
     silent_s : float
         The rig is gone when nothing new came for this long (default ``2 * timeout_s``).
     startup_s : float
@@ -202,6 +206,7 @@ class LockstepPacer:
         self.idle = idle
         self.idle_period_s = idle_period_s
         self.clock = clock
+        self.spin = SpinPolicy(spin_s, clock=clock)
         self.stats = PacingStats()
         self._offset_s = 0.0
         self._last_s: float | None = None
@@ -231,7 +236,8 @@ class LockstepPacer:
         clock = self.clock
         start = now = clock()
         deadline = now + self.timeout_s
-        spin_until = now + self.spin_s
+        spin = self.spin
+        spin_until = spin.until(now)
         seq = link.seq_counters
         dups = seq.duplicates
         got: list[Any] = []
@@ -256,8 +262,9 @@ class LockstepPacer:
                     if type(f) is SensorFrame:
                         self.stats.cycles += 1
                         return Tick(self._now_s(f), got, time.perf_counter())
-            elif spinning:
-                os.sched_yield()  # let the rig run if it shares this core
+            elif spinning and not spin.pause():  # the core is wanted: sleep from now on
+                spin_until = now
+                self.stats.spin_backoffs += 1
             now = clock()
             if seq.duplicates != dups:
                 # the rig repeated the sample we answered: our answer was lost. Once per

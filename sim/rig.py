@@ -949,6 +949,11 @@ class RigRunner:
         # SCHED_FIFO is per thread; locked memory is the process's: only a rig that is its
         # process's main thread asks for it
         main = threading.current_thread() is threading.main_thread()
+        # the codec's dialect module is imported on first need (a stranger's message):
+        # not inside the real-time loop, where it would be a stall of its own
+        load = getattr(self.link.codec, "load_dialect", None)
+        if load is not None:
+            load()
         self._privileges = acquire(cfg.rt_priority, cfg.lock_memory and main)
         try:
             self.start_realtime(self.clock())

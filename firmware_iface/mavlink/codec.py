@@ -12,6 +12,13 @@ COMMAND_LONG arm/disarm and COMMAND_ACK become frames). Measured against pymavli
 Decoding never raises on input bytes: bad frames are counted in :class:`CodecCounters`
 and dropped, and the scan resynchronizes one byte after a bad start so the frame after a
 corrupt or truncated one survives.
+
+The generated module (1.8 MB of Python, ~230 ms to compile where no bytecode cache is
+written) is imported on first need only: the frames a rig and a service exchange
+(TRMS_SENSOR, TRMS_ACTUATOR, HEARTBEAT of either role, the ARM/DISARM COMMAND_LONG,
+COMMAND_ACK) are encoded and decoded with the constants below, which tests/wire checks
+against the generated module; any other message (a ground station's) loads it. ``MAV``
+stays this module's attribute (loaded when first read).
 """
 
 from __future__ import annotations
@@ -34,7 +41,6 @@ from firmware_iface.frames import (
     NodeState,
     SensorFrame,
 )
-from firmware_iface.mavlink import generated
 from firmware_iface.mavlink.signing import SIGNATURE_LEN, SigningConfig, SigningState
 from firmware_iface.units import (
     ANGLE_MAX_RAD,
@@ -61,42 +67,86 @@ except ImportError:  # pragma: no cover - exercised only without fastcrc
         return (_REV8[r & 0xFF] << 8) | _REV8[r >> 8]
 
 
-MAV = generated.trms
 STX_V2 = 0xFD
 HEADER_LEN = 10
 #: Longest MAVLink 2 frame: header, 255 payload bytes, CRC, signature.
 MAX_FRAME_LEN = HEADER_LEN + 255 + 2 + 13
 IFLAG_SIGNED = 0x01
-MSG_ID_SENSOR = MAV.MAVLINK_MSG_ID_TRMS_SENSOR
-MSG_ID_ACTUATOR = MAV.MAVLINK_MSG_ID_TRMS_ACTUATOR
 
+# The link's own messages, as the generated module has them (message id, payload struct
+# in wire order, CRC extra); tests/wire/test_wire_codec_lazy.py checks every constant
+# here against the generated module and trms.xml.
+MSG_ID_SENSOR = 42100  # TRMS_SENSOR
+MSG_ID_ACTUATOR = 42101  # TRMS_ACTUATOR
+MSG_ID_HEARTBEAT = 0
+MSG_ID_COMMAND_LONG = 76
+MSG_ID_COMMAND_ACK = 77
 _HEADER = struct.Struct("<BBBBBBBHB")
-_SENSOR = MAV.MAVLink_trms_sensor_message.unpacker  # <QIiiiiiiH (time_us, seq, ...)
-_ACTUATOR = (
-    MAV.MAVLink_trms_actuator_message.unpacker
-)  # <IIhhBBB (seq, sensor_seq, u1, u2, ts, tc, flags)
+_SENSOR = struct.Struct("<QIiiiiiiH")  # time_us, seq, pitch, yaw, rates, rotors, status
+_ACTUATOR = struct.Struct("<IIhhBBB")  # seq, sensor_seq, u1, u2, target sys/comp, flags
+_HEARTBEAT = struct.Struct("<IBBBBB")  # custom_mode, type, autopilot, base_mode, status, ver
+_COMMAND_LONG = struct.Struct("<fffffffHBBB")  # param1..7, command, target sys/comp, conf.
+_COMMAND_ACK = struct.Struct("<HBBiBB")  # command, result, progress, param2, target sys/comp
 _SENSOR_LEN = _SENSOR.size
 _ACTUATOR_LEN = _ACTUATOR.size
-_SENSOR_EXTRA = bytes((MAV.MAVLink_trms_sensor_message.crc_extra,))
-_ACTUATOR_EXTRA = bytes((MAV.MAVLink_trms_actuator_message.crc_extra,))
+_SENSOR_EXTRA = bytes((21,))
+_ACTUATOR_EXTRA = bytes((124,))
+_HEARTBEAT_EXTRA = bytes((50,))
+_COMMAND_LONG_EXTRA = bytes((152,))
+_COMMAND_ACK_EXTRA = bytes((143,))
+# enum values (common.xml / minimal.xml)
+MAV_TYPE_GENERIC = 0
+MAV_TYPE_ONBOARD_CONTROLLER = 18
+MAV_AUTOPILOT_GENERIC = 0
+MAV_MODE_FLAG_CUSTOM_MODE_ENABLED = 1
+MAV_MODE_FLAG_SAFETY_ARMED = 128
+MAV_STATE_BOOT = 1
+MAV_STATE_STANDBY = 3
+MAV_STATE_ACTIVE = 4
+MAV_STATE_CRITICAL = 5
 
-# msgid -> (crc extra as a 1-byte bytes, full payload length)
+# msgid -> (crc extra as a 1-byte bytes, full payload length): the link's own messages
+# now, every message of the dialect once the generated module is loaded
 _TABLE: dict[int, tuple[bytes, int]] = {
-    mid: (bytes((cls.crc_extra,)), cls.unpacker.size) for mid, cls in MAV.mavlink_map.items()
+    MSG_ID_SENSOR: (_SENSOR_EXTRA, _SENSOR_LEN),
+    MSG_ID_ACTUATOR: (_ACTUATOR_EXTRA, _ACTUATOR_LEN),
+    MSG_ID_HEARTBEAT: (_HEARTBEAT_EXTRA, _HEARTBEAT.size),
+    MSG_ID_COMMAND_LONG: (_COMMAND_LONG_EXTRA, _COMMAND_LONG.size),
+    MSG_ID_COMMAND_ACK: (_COMMAND_ACK_EXTRA, _COMMAND_ACK.size),
 }
+_DIALECT: list[Any] = []
+
+
+def load_dialect() -> Any:
+    """The generated dialect module (imported on first call; the table of every message
+    completed then)."""
+    if not _DIALECT:
+        from firmware_iface.mavlink.generated import trms
+
+        for mid, cls in trms.mavlink_map.items():
+            _TABLE.setdefault(mid, (bytes((cls.crc_extra,)), cls.unpacker.size))
+        _DIALECT.append(trms)
+    return _DIALECT[0]
+
+
+def __getattr__(name: str) -> Any:
+    if name == "MAV":  # ``from firmware_iface.mavlink.codec import MAV``: load it now
+        return load_dialect()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
 
 _ANGLE_MAX = round(ANGLE_MAX_RAD * 1e6)
 _RATE_MAX = round(RATE_MAX_RAD_S * 1e6)
 _ROTOR_MAX = round(ROTOR_MAX_RAD_S * 1e3)
 _VOLT_MAX = round(VOLTAGE_MAX_V * 1e3)
 
-_ROLE_TO_TYPE = {NodeRole.RIG: MAV.MAV_TYPE_GENERIC, NodeRole.HOST: MAV.MAV_TYPE_ONBOARD_CONTROLLER}
+_ROLE_TO_TYPE = {NodeRole.RIG: MAV_TYPE_GENERIC, NodeRole.HOST: MAV_TYPE_ONBOARD_CONTROLLER}
 _TYPE_TO_ROLE = {v: k for k, v in _ROLE_TO_TYPE.items()}
 _STATE_TO_MAV = {
-    NodeState.BOOT: MAV.MAV_STATE_BOOT,
-    NodeState.STANDBY: MAV.MAV_STATE_STANDBY,
-    NodeState.ACTIVE: MAV.MAV_STATE_ACTIVE,
-    NodeState.CRITICAL: MAV.MAV_STATE_CRITICAL,
+    NodeState.BOOT: MAV_STATE_BOOT,
+    NodeState.STANDBY: MAV_STATE_STANDBY,
+    NodeState.ACTIVE: MAV_STATE_ACTIVE,
+    NodeState.CRITICAL: MAV_STATE_CRITICAL,
 }
 _MAV_TO_STATE = {v: k for k, v in _STATE_TO_MAV.items()}
 
@@ -155,8 +205,27 @@ class MavlinkCodec:
                 if clock_unix_s is not None
                 else SigningState(signing)
             )
-        self._scratch = MAV.MAVLink(None, system_id, component_id)
-        self._decoder = MAV.MAVLink(None, 0, 0)
+        self._mav_scratch: Any = None
+        self._mav_decoder: Any = None
+
+    @property
+    def _scratch(self) -> Any:
+        """The generated module's MAVLink object that packs other messages (lazy)."""
+        if self._mav_scratch is None:
+            self._mav_scratch = load_dialect().MAVLink(None, self.system_id, self.component_id)
+        return self._mav_scratch
+
+    @property
+    def _decoder(self) -> Any:
+        """The generated module's decoder of other messages (lazy)."""
+        if self._mav_decoder is None:
+            self._mav_decoder = load_dialect().MAVLink(None, 0, 0)
+        return self._mav_decoder
+
+    @staticmethod
+    def load_dialect() -> Any:
+        """Import the generated dialect module now (see the module docstring)."""
+        return load_dialect()
 
     def close(self) -> None:
         """Persist the signing timestamps (if any) and stop their writer (idempotent)."""
@@ -251,33 +320,29 @@ class MavlinkCodec:
 
         The header's source ids are ``hb.system_id``/``hb.component_id``.
         """
-        base_mode = MAV.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+        base_mode = MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
         if hb.armed:
-            base_mode |= MAV.MAV_MODE_FLAG_SAFETY_ARMED
+            base_mode |= MAV_MODE_FLAG_SAFETY_ARMED
         check_uint(hb.system_id, 8, "system_id")
         check_uint(hb.component_id, 8, "component_id")
-        msg = MAV.MAVLink_heartbeat_message(
-            _ROLE_TO_TYPE[NodeRole(hb.role)],
-            MAV.MAV_AUTOPILOT_GENERIC,
-            base_mode,
+        payload = _HEARTBEAT.pack(
             check_uint(int(hb.status), 32, "status"),
+            _ROLE_TO_TYPE[NodeRole(hb.role)],
+            MAV_AUTOPILOT_GENERIC,
+            base_mode,
             _STATE_TO_MAV[NodeState(hb.state)],
             3,
         )
         own = (self.system_id, self.component_id)
         self.system_id, self.component_id = hb.system_id, hb.component_id
         try:
-            return self.encode_message(msg)
+            return self._frame(MSG_ID_HEARTBEAT, _HEARTBEAT_EXTRA, payload)
         finally:
             self.system_id, self.component_id = own
 
     def encode_arm(self, cmd: ArmCommand) -> bytes:
         """Encode an :class:`ArmCommand` as COMMAND_LONG MAV_CMD_COMPONENT_ARM_DISARM."""
-        msg = MAV.MAVLink_command_long_message(
-            check_uint(cmd.target_system, 8, "target_system"),
-            check_uint(cmd.target_component, 8, "target_component"),
-            ARM_DISARM_COMMAND,
-            0,
+        payload = _COMMAND_LONG.pack(
             1.0 if cmd.arm else 0.0,
             0.0,
             0.0,
@@ -285,12 +350,16 @@ class MavlinkCodec:
             0.0,
             0.0,
             0.0,
+            ARM_DISARM_COMMAND,
+            check_uint(cmd.target_system, 8, "target_system"),
+            check_uint(cmd.target_component, 8, "target_component"),
+            0,
         )
-        return self.encode_message(msg)
+        return self._frame(MSG_ID_COMMAND_LONG, _COMMAND_LONG_EXTRA, payload)
 
     def encode_ack(self, ack: CommandAck) -> bytes:
         """Encode a :class:`CommandAck` as COMMAND_ACK."""
-        msg = MAV.MAVLink_command_ack_message(
+        payload = _COMMAND_ACK.pack(
             check_uint(ack.command, 16, "command"),
             int(AckResult(ack.result)),
             0,
@@ -298,7 +367,7 @@ class MavlinkCodec:
             check_uint(ack.target_system, 8, "target_system"),
             check_uint(ack.target_component, 8, "target_component"),
         )
-        return self.encode_message(msg)
+        return self._frame(MSG_ID_COMMAND_ACK, _COMMAND_ACK_EXTRA, payload)
 
     def encode(self, frame: Frame) -> bytes:
         """Encode any frame of :mod:`firmware_iface.frames` (dispatch on its type)."""
@@ -380,6 +449,9 @@ class MavlinkCodec:
                 continue
             msgid = buf[i + 7] | (buf[i + 8] << 8) | (buf[i + 9] << 16)
             info = _TABLE.get(msgid)
+            if info is None and not _DIALECT:
+                load_dialect()
+                info = _TABLE.get(msgid)
             if info is None:
                 c.unknown_id += 1
                 i += 1
@@ -471,10 +543,64 @@ class MavlinkCodec:
                 else:
                     c.out_of_range += 1
                 continue
-            self._decode_other(buf[start:total_end], out)
+            if not self._decode_link_message(msgid, buf, start, plen, sysid, compid, out):
+                self._decode_other(buf[start:total_end], out)
             if src is not None and len(out) > n_out:
                 src.append(sysid << 8 | compid)
         return n
+
+    def _decode_link_message(
+        self, msgid: int, buf: bytes, start: int, plen: int, sysid: int, compid: int,
+        out: list[Decoded],
+    ) -> bool:  # fmt: skip
+        """The link's own HEARTBEAT, ARM/DISARM and COMMAND_ACK without the generated
+        module, as :meth:`_decode_other` decodes them; False: not one of them (or a form
+        only the generated decoder judges), decode it there."""
+        if msgid == MSG_ID_HEARTBEAT:
+            st = _HEARTBEAT
+        elif msgid == MSG_ID_COMMAND_LONG:
+            st = _COMMAND_LONG
+        elif msgid == MSG_ID_COMMAND_ACK:
+            st = _COMMAND_ACK
+        else:
+            return False
+        if plen > st.size:
+            return False
+        p = HEADER_LEN + start
+        v = st.unpack(buf[p : p + plen].ljust(st.size, b"\0"))
+        c = self.counters
+        if msgid == MSG_ID_HEARTBEAT:
+            role = _TYPE_TO_ROLE.get(v[1])
+            if role is None:
+                return False  # another vehicle's or a ground station's: a message object
+            out.append(Heartbeat(sysid, compid, role,
+                                 _MAV_TO_STATE.get(v[4], NodeState.CRITICAL),
+                                 bool(v[3] & MAV_MODE_FLAG_SAFETY_ARMED), v[0]))  # fmt: skip
+            c.frames_ok += 1
+            return True
+        if msgid == MSG_ID_COMMAND_LONG:
+            if v[7] != ARM_DISARM_COMMAND:
+                return False
+            if v[8] not in (0, self.system_id):
+                c.wrong_system += 1
+                return True
+            if v[0] not in (0.0, 1.0):
+                c.out_of_range += 1
+                return True
+            out.append(ArmCommand(v[0] == 1.0, v[8], v[9]))
+            c.frames_ok += 1
+            return True
+        if v[4] not in (0, self.system_id):
+            c.wrong_system += 1
+            return True
+        try:
+            result = AckResult(v[1])
+        except ValueError:  # a MAV_RESULT we do not model
+            c.out_of_range += 1
+            return True
+        out.append(CommandAck(v[0], result, v[4], v[5]))
+        c.frames_ok += 1
+        return True
 
     def _decode_other(self, frame: bytes, out: list[Decoded]) -> None:
         c = self.counters
@@ -489,7 +615,7 @@ class MavlinkCodec:
             return
         mid = msg.get_msgId()
         try:
-            if mid == MAV.MAVLINK_MSG_ID_HEARTBEAT:
+            if mid == MSG_ID_HEARTBEAT:
                 role = _TYPE_TO_ROLE.get(msg.type)
                 if role is not None:
                     out.append(
@@ -498,20 +624,20 @@ class MavlinkCodec:
                             msg.get_srcComponent(),
                             role,
                             _MAV_TO_STATE.get(msg.system_status, NodeState.CRITICAL),
-                            bool(msg.base_mode & MAV.MAV_MODE_FLAG_SAFETY_ARMED),
+                            bool(msg.base_mode & MAV_MODE_FLAG_SAFETY_ARMED),
                             int(msg.custom_mode),
                         )
                     )
                     c.frames_ok += 1
                     return
-            elif mid == MAV.MAVLINK_MSG_ID_COMMAND_LONG and msg.command == ARM_DISARM_COMMAND:
+            elif mid == MSG_ID_COMMAND_LONG and msg.command == ARM_DISARM_COMMAND:
                 if msg.param1 not in (0.0, 1.0):
                     c.out_of_range += 1
                     return
                 out.append(ArmCommand(msg.param1 == 1.0, msg.target_system, msg.target_component))
                 c.frames_ok += 1
                 return
-            elif mid == MAV.MAVLINK_MSG_ID_COMMAND_ACK:
+            elif mid == MSG_ID_COMMAND_ACK:
                 out.append(
                     CommandAck(
                         msg.command,

@@ -233,6 +233,20 @@ class _SocketEndpoint:
     def __init__(self) -> None:
         self._sock: socket.socket | None = None
         self._timeout: float | str | None = "unset"
+        self._poller: Any = None
+
+    def _watch(self, *socks: socket.socket) -> None:
+        """Poll these sockets in :meth:`ready` (a poll object: one system call, no
+        exception, where an empty non-blocking read costs a raised BlockingIOError)."""
+        poller = select.poll()
+        for sock in socks:
+            poller.register(sock.fileno(), select.POLLIN)
+        self._poller = poller
+
+    def ready(self) -> bool:
+        """Whether a read would find something now (data, or an error to report)."""
+        poller = self._poller
+        return poller is None or bool(poller.poll(0))
 
     def _s(self) -> socket.socket:
         if self._sock is None:
@@ -256,6 +270,7 @@ class _SocketEndpoint:
 
     def close(self) -> None:
         sock, self._sock = self._sock, None
+        self._poller = None
         if sock is not None:
             sock.close()
 
@@ -304,9 +319,11 @@ class UdpInEndpoint(_SocketEndpoint):
         bound = probe.getsockname()[:2]
         probe.close()
         self._sock = self._bind(host, bound[1])
+        self._watch(self._sock)
         self._bound = self._sock.getsockname()[:2]
         self._host = host
         self._sentinel: socket.socket | None = None
+        self._sentinel_poller: Any = None
         self._backlog: deque[tuple[bytes, Any]] = deque()
         self._stranger_backlog: deque[tuple[bytes, Any]] = deque(maxlen=64)
         self.peer: tuple[Any, ...] | None = None
@@ -355,6 +372,9 @@ class UdpInEndpoint(_SocketEndpoint):
             pass
         self._sentinel = sentinel
         self._sock = main
+        self._watch(main)
+        self._sentinel_poller = select.poll()
+        self._sentinel_poller.register(sentinel.fileno(), select.POLLIN)
         self.peer = addr
         self.locked = True
 
@@ -365,12 +385,25 @@ class UdpInEndpoint(_SocketEndpoint):
             return
         main, self._sock = self._sock, self._sentinel
         self._sentinel = None
+        self._sentinel_poller = None
         self._backlog.clear()
         self._stranger_backlog.clear()
         if main is not None:
             main.close()
+        if self._sock is not None:
+            self._watch(self._sock)
         self.peer = None
         self.locked = False
+
+    def ready(self) -> bool:
+        """Whether :meth:`recv_from` would find a datagram (or an error) now."""
+        return bool(self._backlog) or super().ready()
+
+    def strangers_waiting(self) -> bool:
+        """Locked: whether :meth:`strangers` would find something now."""
+        if self._sentinel is None:
+            return False
+        return bool(self._stranger_backlog) or bool(self._sentinel_poller.poll(0))
 
     def strangers(self, limit: int, drain: int) -> tuple[list[tuple[bytes, Any]], int]:
         """Locked: up to ``limit`` queued datagrams from others than the peer (with their
@@ -390,6 +423,7 @@ class UdpInEndpoint(_SocketEndpoint):
 
     def close(self) -> None:
         sentinel, self._sentinel = self._sentinel, None
+        self._sentinel_poller = None
         if sentinel is not None:
             sentinel.close()
         super().close()
@@ -449,6 +483,7 @@ class UdpOutEndpoint(_SocketEndpoint):
             sock.close()
             raise TransportError(f"udpout {host}:{port}: cannot connect ({exc.strerror})") from None
         self._sock = sock
+        self._watch(sock)
         self.send_errors = 0
         self.peer_unreachable = 0
 

@@ -890,8 +890,16 @@ class RigRunner:
         spin_until = spin.until(wall)
         dup_resent = False
         self.link.send(frame)
+        waiting = self.link.input_waiting
         while not self._stop:
             wall = self.clock()
+            if wall < spin_until and not waiting():
+                # polling for the host's answer: one poll of the sockets per turn (an
+                # empty read costs more); timers and host checks resume when it comes or
+                # the polling ends (spin_s is far below the heartbeat and resend periods)
+                if not spin.pause():
+                    spin_until = wall
+                continue
             reason = self._housekeeping(wall)
             if reason:
                 return self._finish(reason, core.t_s)

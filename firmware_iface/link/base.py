@@ -445,6 +445,11 @@ class Link(ABC):
         self.counters.tx_frames += 1
         return True
 
+    def input_waiting(self) -> bool:
+        """Whether :meth:`recv` may find something now, cheaper than an empty
+        ``recv(0.0)`` (a lockstep waiter polls it). True when the backend cannot tell."""
+        return True
+
     def recv(self, timeout_s: float = 0.0) -> list[Any]:
         """Frames that arrived within ``timeout_s`` (0: only what is already there), from
         the peer only, the peer's stream in order."""

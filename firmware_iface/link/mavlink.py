@@ -142,6 +142,23 @@ class MavlinkLink(Link):
         self._rx_filter = rx_filter
         self._rx_split = FrameSplitter() if (tap is not None and self._stream) else None
         self._src: list[int] = []
+        # the datagram hot path (no fault filters, no traffic log): readiness by a poll
+        ready = getattr(self.endpoint, "ready", None)
+        self._plain = tx_filter is None and rx_filter is None and tap is None and not self._stream
+        self._ready: Callable[[], bool] | None = ready if self._plain else None
+        self._strangers_waiting: Callable[[], bool] | None = getattr(
+            self.endpoint, "strangers_waiting", None)  # fmt: skip
+
+    def input_waiting(self) -> bool:
+        """Whether :meth:`recv` may find something now (one poll of the sockets; True
+        when unsure: fault filters, a traffic log, a byte stream)."""
+        ready = self._ready
+        if ready is None or self._closed:
+            return True
+        if ready():
+            return True
+        sw = self._strangers_waiting
+        return sw is not None and self._udpin and self.endpoint.locked and sw()
 
     # ------------------------------------------------------------------ identity
     def _peer_changed(self, peer: Peer | None) -> None:
@@ -198,8 +215,7 @@ class MavlinkLink(Link):
     def _recv(self, timeout_s: float) -> list[Any]:
         lock = self.peer_lock
         lock.expire(self.clock())
-        if self._tx_filter is None and self._rx_filter is None and self._tap is None \
-                and not self._stream:  # fmt: skip
+        if self._plain:
             return self._recv_datagrams(timeout_s)
         out: list[Any] = []
         decode = self.codec.feed if self._stream else self.codec.decode
@@ -256,7 +272,11 @@ class MavlinkLink(Link):
         admit = self.peer_lock.admit
         decode = self.codec.decode
         rx = self._rx
-        data, addr = rx(timeout_s)
+        ready = self._ready
+        if timeout_s <= 0.0 and ready is not None and not ready():
+            data, addr = b"", None  # nothing queued: no read (it would raise inside)
+        else:
+            data, addr = rx(timeout_s)
         while data:
             src.clear()
             frames = decode(data, src)
@@ -266,9 +286,13 @@ class MavlinkLink(Link):
             if not self._take_budget(len(data), len(frames) or 1):
                 self.counters.budget_dropped += self._drain()
                 break
+            if ready is not None and not ready():
+                break  # the queue is empty: no read to find that out
             data, addr = rx(0.0)
         if self._udpin and self.endpoint.locked:
-            self._check_strangers()
+            sw = self._strangers_waiting
+            if sw is None or sw():
+                self._check_strangers()
         return out
 
     def _check_strangers(self) -> None:

@@ -243,11 +243,19 @@ class LockstepPacer:
         got: list[Any] = []
         idle = self.idle
         resent_on_dup = False
+        waiting = link.input_waiting
         while True:
+            spinning = now < spin_until
+            if spinning and now < deadline and not waiting():
+                # nothing queued: one poll of the sockets (an empty read costs more)
+                if not spin.pause():  # the core is wanted: sleep from now on
+                    spin_until = now
+                    self.stats.spin_backoffs += 1
+                now = clock()
+                continue
             # the read budget is per read here: a wait can be long (a rig restarting),
             # and a budget spent on the rig's repeats must not hide its next sample
             link.begin_cycle()
-            spinning = now < spin_until
             if spinning:
                 wait = 0.0
             elif idle is not None:

@@ -6,13 +6,16 @@ cycle_us_median, cycle_us_p99 : decode-to-encode compute time of one cycle insid
     service (the archive's ``compute_s``), lockstep run over MAVLink UDP.
 lockstep_rtf_mavlink, lockstep_rtf_inproc : simulated seconds per wall second of the
     default 80 s scenario (rig process over MAVLink UDP loopback / rig core in-process).
-rt1k_late_vs_bare : late cycles of the service loop at 1 kHz (a real-time demo over UDP
-    loopback, ``RT1K_S`` seconds, default 30) over those of a bare timer loop (the same
-    pacer, the same privileges, nothing else) run for half that time just before and
-    half just after it: the ratio of their late fractions (a cycle is late when it starts
-    more than 10 % of a period after its deadline: the pacer's overrun). A bare loop with
-    no late cycle counts as one. ``rt1k_late``, ``rt1k_cycles``, ``rt1k_bare_late``,
-    ``rt1k_bare_cycles`` beside it; ``rt1k_overruns`` is ``rt1k_late`` (its old name),
+rt1k_late_vs_bare : late cycles of the service loop at 1 kHz (real-time demos over UDP
+    loopback, ``RT1K_S`` seconds in all, default 30) over those of a bare timer loop (the
+    same pacer, the same privileges, nothing else) in the same run: the two alternate in
+    ``RT1K_BLOCKS`` blocks each (default 6; bare first in even blocks, the loop first in
+    odd ones), so a change of the machine's load meets both; the ratio of their late
+    fractions (a cycle is late when it starts more than 10 % of a period after its
+    deadline: the pacer's overrun). A bare loop with no late cycle counts as one.
+    ``rt1k_late``, ``rt1k_cycles``, ``rt1k_bare_late``, ``rt1k_bare_cycles`` beside
+    it, and per block (in order) ``rt1k_late_per_block``,
+    ``rt1k_bare_late_per_block``; ``rt1k_overruns`` is ``rt1k_late`` (its old name),
     ``rt1k_jitter_p99_us`` the 99th percentile of |period - 1 ms| from the archive,
     ``rt1k_max_lateness_ms``, ``rt1k_bare_max_lateness_ms``.
 rt100_spurious_failsafes : failsafes of a fault-free real-time demo at 100 Hz with the
@@ -133,12 +136,14 @@ def run(long: bool = False) -> dict:
                 c = run["compute_s"][np.isfinite(run["compute_s"])] * 1e6
                 out["cycle_us_median"] = round(float(np.median(c)), 1)
                 out["cycle_us_p99"] = round(float(np.percentile(c, 99)), 1)
-        # 1 kHz real time over UDP loopback, bracketed by a bare timer loop
+        # 1 kHz real time over UDP loopback, alternating with a bare timer loop
         seconds = float(os.environ.get("RT1K_S", "30"))
+        blocks = max(1, int(os.environ.get("RT1K_BLOCKS", "6")))
+        block_s = seconds / blocks
         ctrl1k = _artifact(tmp, 0.001)
         sc = tmp / "rt1k.toml"
         sc.write_text(
-            f"[scenario]\nname='rt1k'\nduration_s={seconds}\nrate_hz=1000.0\nsubsteps=1\n"
+            f"[scenario]\nname='rt1k'\nduration_s={block_s}\nrate_hz=1000.0\nsubsteps=1\n"
             "[reference.pitch]\ntimes_s=[1.0]\nvalues_rad=[0.1]\n"
         )
         cfg = tmp / "rt1k_service.toml"
@@ -147,16 +152,26 @@ def run(long: bool = False) -> dict:
         cfg.write_text("[safety]\nsensor_timeout_periods = 1000\n")
         rig_cfg = tmp / "rt1k_rig.toml"  # likewise the rig's 100 ms command timeout
         rig_cfg.write_text("[rig]\ncommand_timeout_s = 1.0\n")
-        bare = [_bare_timer(seconds / 2, 1e-3)]
-        _demo("mavlink", ctrl1k, tmp / "rt1k",
-              ["--realtime", "--scenario", str(sc), "--config", str(cfg),
-               "--rig-config", str(rig_cfg)])  # fmt: skip
-        bare.append(_bare_timer(seconds / 2, 1e-3))
-        summary = json.loads((tmp / "rt1k" / "summary.json").read_text())
-        run = read_run(tmp / "rt1k")
-        period = run["period_s"][np.isfinite(run["period_s"])]
-        pacing = summary["counters"]["pacing"]
-        late, cycles = int(pacing["overruns"]), int(pacing["cycles"])
+        bare: list[dict] = []
+        loops: list[dict] = []
+        periods: list[np.ndarray] = []
+        for b in range(blocks):
+            for what in (("bare", "loop") if b % 2 == 0 else ("loop", "bare")):
+                if what == "bare":
+                    bare.append(_bare_timer(block_s, 1e-3))
+                    continue
+                d = tmp / f"rt1k_{b}"
+                _demo("mavlink", ctrl1k, d,
+                      ["--realtime", "--scenario", str(sc), "--config", str(cfg),
+                       "--rig-config", str(rig_cfg)])  # fmt: skip
+                summary = json.loads((d / "summary.json").read_text())
+                run = read_run(d)
+                periods.append(run["period_s"][np.isfinite(run["period_s"])])
+                loops.append(summary)
+        period = np.concatenate(periods)
+        pacings = [s["counters"]["pacing"] for s in loops]
+        late = sum(int(p["overruns"]) for p in pacings)
+        cycles = sum(int(p["cycles"]) for p in pacings)
         bare_late = sum(b["late"] for b in bare)
         bare_cycles = sum(b["cycles"] for b in bare)
         out["rt1k_late_vs_bare"] = round((late / cycles) / (max(bare_late, 1) / bare_cycles), 2)
@@ -164,11 +179,15 @@ def run(long: bool = False) -> dict:
         out["rt1k_cycles"] = cycles
         out["rt1k_bare_late"] = bare_late
         out["rt1k_bare_cycles"] = bare_cycles
+        out["rt1k_blocks"] = blocks
+        out["rt1k_late_per_block"] = [int(p["overruns"]) for p in pacings]
+        out["rt1k_bare_late_per_block"] = [int(b["late"]) for b in bare]
         out["rt1k_overruns"] = late
         out["rt1k_jitter_p99_us"] = round(float(np.percentile(np.abs(period - 1e-3), 99)) * 1e6, 1)
         out["rt1k_seconds"] = seconds
-        out["rt1k_max_lateness_ms"] = round(pacing["max_lateness_s"] * 1e3, 1)
+        out["rt1k_max_lateness_ms"] = round(max(p["max_lateness_s"] for p in pacings) * 1e3, 1)
         out["rt1k_bare_max_lateness_ms"] = round(max(b["max_lateness_s"] for b in bare) * 1e3, 1)
+        summary = next((s for s in loops if s["failsafe_reason"] != "NONE"), loops[-1])
         out["rt1k_failsafe"] = summary["failsafe_reason"]
         out["rt_privileges"] = summary.get("realtime", {}).get("text", "")
         # 100 Hz, fault-free, the default configuration: every failsafe is spurious

@@ -16,7 +16,7 @@ Keys (medians per frame unless stated):
   the core to another process.
 - ``udp_lockstep_roundtrips_per_s_adaptive``: polling as above, but a waiter sleeps in
   the kernel once a yield ran another task (:class:`firmware_iface.link.spin.SpinPolicy`,
-  what the service and ``trms-hil sim`` do in lockstep).
+  with ``contended_s`` 20 µs; off by default in the service and ``trms-hil sim``).
 - ``rig_lockstep_steps_per_s``: the same against the real virtual rig process
   (``trms-hil sim --lockstep``: plant RK4, sensor model, codec), the host answering.
 - ``load_average_1m``: the machine's load while measuring (2 cores, shared).
@@ -44,7 +44,7 @@ codec = MavlinkCodec(255, 190, peer_system=1, target_system=1)
 seq = 0
 spin_s = float(sys.argv[1])
 adaptive = sys.argv[2] == "1"
-policy = SpinPolicy(spin_s if adaptive else 0.0)
+policy = SpinPolicy(spin_s if adaptive else 0.0, contended_s=20e-6)
 until = time.perf_counter() + spin_s
 while True:
     spinning = time.perf_counter() < until
@@ -115,7 +115,7 @@ def _udp_roundtrips(
 
     proc = subprocess.Popen([sys.executable, "-c", HOST_SCRIPT, str(spin_s), str(int(adaptive))],
                             stdout=subprocess.PIPE, text=True)  # fmt: skip
-    policy = SpinPolicy(spin_s)
+    policy = SpinPolicy(spin_s, contended_s=20e-6)
     try:
         assert proc.stdout is not None
         port = int(proc.stdout.readline())

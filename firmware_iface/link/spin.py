@@ -21,8 +21,11 @@ import os
 import time
 from collections.abc import Callable
 
-#: A yield that took longer than this ran another task: the machine is contended.
-DEFAULT_CONTENDED_S = 20e-6
+#: A yield that took longer than this ran another task: the machine is contended. Off by
+#: default (infinite): a yield cannot tell the peer (which the yield is for, when both
+#: share a core) from a stranger; with 20 µs, measured on a quiet 2-core machine, the
+#: peer's own turns backed the waiters off and the lockstep demo ran at 0.43x.
+DEFAULT_CONTENDED_S = float("inf")
 #: After a contended yield, sleep in the kernel (no polling) for this long.
 DEFAULT_BACKOFF_S = 0.05
 

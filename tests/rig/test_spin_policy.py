@@ -46,8 +46,13 @@ def test_quiet_yields_keep_polling_a_contended_one_backs_off():
     assert sp.until(clock()) == pytest.approx(clock() + 0.002)
 
 
-def test_no_spin_never_polls():
+def test_no_spin_never_polls_and_the_default_never_backs_off():
     clock = Clock()
+
+    def slow() -> None:
+        clock.t += 1e-3
+
+    assert SpinPolicy(0.002, clock=clock, yield_=slow).pause() is True
     sp = SpinPolicy(0.0, clock=clock)
     assert sp.until(clock()) == clock()
     with pytest.raises(ValueError, match="spin_s"):
@@ -96,6 +101,7 @@ def test_the_lockstep_pacer_stops_polling_when_the_core_is_wanted(pair, contende
         clock.t += 1e-3 if contended else 1e-6
 
     p.spin.yield_ = yield_
+    p.spin.contended_s = 20e-6  # the back-off is off by default (DEFAULT_CONTENDED_S)
     tick = p.next_cycle(host)
     assert tick is not None and [f.seq for f in tick.frames if isinstance(f, SensorFrame)] == [0]
     assert waits[0] == 0.0  # it polled first

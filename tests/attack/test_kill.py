@@ -258,8 +258,10 @@ FLOOD = (
 )
 N_FLOOD = 100_000
 #: before the service locks to the rig (on the rig's first heartbeat, 1 Hz), the rig's
-#: samples are counted as not_peer too: at most a second of them
-PRE_LOCK = 110
+#: samples are counted as not_peer too: about a second of them, up to two on a loaded
+#: machine (seen: 165-190 in make test beside three other suites). A double count of the
+#: flood would exceed N by thousands, an uncounted datagram fall short of N.
+PRE_LOCK = 220
 #: A bare 100 Hz timer at the loop's priority (SCHED_FIFO 50 where permitted, as the
 #: service's loop thread asks for; else nice -10) beside the flood: its worst lateness
 #: is printed with the service's, what this machine did to any process meanwhile.

@@ -5,12 +5,10 @@ sending), so a Tick carries what the link really delivered."""
 from __future__ import annotations
 
 import itertools
-import os
 
 import pytest
 
-from firmware_iface.frames import Heartbeat, NodeRole, NodeState, SensorFrame
-from firmware_iface.link import open_link
+from firmware_iface.frames import SensorFrame
 from trms_hil.runtime.pacing import LockstepPacer, RealTimePacer, Tick
 
 T = 0.01
@@ -31,26 +29,6 @@ class Clock:
     def sleep(self, dt: float) -> None:
         self.slept.append(dt)
         self.t += dt
-
-
-@pytest.fixture
-def pair():
-    """A host link and the rig's end on a private virtual CAN channel, the host locked."""
-    channel = f"pacing-{os.getpid()}-{next(_ids)}"
-    host = open_link(f"can:virtual:{channel}", "host")
-    rig = open_link(f"can:virtual:{channel}", "rig")
-    rig.send(Heartbeat(1, 1, NodeRole.RIG, NodeState.ACTIVE, True))
-    for _ in range(100):
-        if host.peer is not None:
-            break
-        host.recv(0.01)
-    assert host.peer is not None
-    yield host, rig
-    host.close()
-    rig.close()
-
-
-_ids = itertools.count()
 
 
 def sample(seq: int, t_s: float) -> SensorFrame:

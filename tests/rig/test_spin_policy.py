@@ -4,13 +4,9 @@ and yield are injected: nothing here depends on how fast the machine is."""
 
 from __future__ import annotations
 
-import itertools
-import os
-
 import pytest
 
-from firmware_iface.frames import Heartbeat, NodeRole, NodeState, SensorFrame
-from firmware_iface.link import open_link
+from firmware_iface.frames import SensorFrame
 from firmware_iface.link.spin import SpinPolicy
 from trms_hil.runtime.pacing import LockstepPacer
 
@@ -57,26 +53,6 @@ def test_no_spin_never_polls_and_the_default_never_backs_off():
     assert sp.until(clock()) == clock()
     with pytest.raises(ValueError, match="spin_s"):
         SpinPolicy(float("nan"))
-
-
-_ids = itertools.count()
-
-
-@pytest.fixture
-def pair():
-    """A host link and the rig's end on a private virtual CAN channel, the host locked."""
-    channel = f"spin-{os.getpid()}-{next(_ids)}"
-    host = open_link(f"can:virtual:{channel}", "host")
-    rig = open_link(f"can:virtual:{channel}", "rig")
-    rig.send(Heartbeat(1, 1, NodeRole.RIG, NodeState.ACTIVE, True))
-    for _ in range(100):
-        if host.peer is not None:
-            break
-        host.recv(0.01)
-    assert host.peer is not None
-    yield host, rig
-    host.close()
-    rig.close()
 
 
 @pytest.mark.parametrize("contended", [False, True])

@@ -16,7 +16,6 @@ process); waits for the result read the live archive."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import os
 import signal
@@ -25,13 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
+from support.procs import PERIOD, start, stop, wait_running
 from trms_hil.telemetry.archive import read_run
-
-_spec = importlib.util.spec_from_file_location("attack_kill", Path(__file__).with_name("test_kill.py"))
-assert _spec is not None and _spec.loader is not None
-_kill = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(_kill)
-start, stop, wait_running, PERIOD = _kill.start, _kill.stop, _kill.wait_running, _kill.PERIOD
 
 TIMEOUT_PERIODS = 3  # the service's default sensor timeout: 30 ms at 100 Hz
 

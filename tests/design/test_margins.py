@@ -16,11 +16,11 @@ import math
 from collections import deque
 from pathlib import Path
 
-import control as ct
 import numpy as np
 import pytest
 import scipy.linalg as sla
 
+import control as ct
 from sim.model import Plant, TRMSParams, linearize
 from sim.sensors import Measurement
 from trms_hil.control.artifact import load_artifact

@@ -13,11 +13,11 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
-import control as ct
 import numpy as np
 import pytest
 import scipy.signal as sig
 
+import control as ct
 from sim.model import TRMSParams, linearize
 from trms_hil.control.artifact import load_artifact
 from trms_hil.design import margins as M

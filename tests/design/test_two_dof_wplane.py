@@ -10,11 +10,11 @@ from __future__ import annotations
 
 import math
 
-import control as ct
 import numpy as np
 import pytest
 import scipy.signal as sig
 
+import control as ct
 from trms_hil.core.errors import ConfigError
 from trms_hil.design.lti import StateSpace, freqresp
 from trms_hil.design.pipeline import (

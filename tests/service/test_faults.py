@@ -20,6 +20,7 @@ import pytest
 
 from sim.errors import ConfigError
 from sim.faults import parse_fault
+from support.runs import assert_never_armed, reached_running
 from trms_hil.cli import main
 from trms_hil.telemetry.archive import read_run
 
@@ -121,9 +122,9 @@ def test_realtime_loss_and_delay_keep_controlling(files, servo_artifact, baselin
     for attempt in range(3):
         code, run, res, summary = demo(files, servo_artifact, f"rt-lossy{attempt}", "can",
                                        "loss:p=0.05", "delay:ms=15,jitter_ms=5", realtime=True)  # fmt: skip
-        if any(t["to"] == "RUNNING" for t in summary["transitions"]):
+        if reached_running(summary):
             break
-        assert code == 1 and not any(a["accepted"] for a in summary["arm_results"]), summary
+        assert_never_armed(code, summary, summary)
     assert code == 0 and summary["failsafe_reason"] == "NONE", summary["transitions"]
     assert summary["final_state"] == "RUNNING"
     assert res["counters"]["loop"]["missed_periods"] > 0  # the lost samples

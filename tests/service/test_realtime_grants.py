@@ -24,6 +24,7 @@ import sys
 import termios
 from pathlib import Path
 
+from support.runs import assert_never_armed, reached_running
 from trms_hil.runtime.status import Snapshot, StatusLine, render_text
 
 CLI = [sys.executable, "-m", "trms_hil"]
@@ -101,9 +102,9 @@ def test_a_realtime_run_without_privileges_runs_says_so_and_draws_its_status_lin
         rc, out = _demo(tmp_path, servo_artifact, _scenario(tmp_path, 4.0), tty=True,
                         run=f"run{attempt}")  # fmt: skip
         summary = json.loads((tmp_path / f"run{attempt}" / "summary.json").read_text())
-        if any(t["to"] == "RUNNING" for t in summary["transitions"]):
+        if reached_running(summary):
             break
-        assert rc == 1 and not any(a["accepted"] for a in summary["arm_results"]), out[-2000:]
+        assert_never_armed(rc, summary, out[-2000:])
     assert rc == 0, out[-2000:]
     rt = summary["realtime"]
     assert rt["sched_fifo"] is False and rt["mlockall"] is False

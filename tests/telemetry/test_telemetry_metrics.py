@@ -10,13 +10,13 @@ from __future__ import annotations
 
 import math
 
-import control as ct
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from telemetry_helpers import scenario_run, second_order_step
 
+import control as ct
 from trms_hil.metrics import MetricsParams, compute_metrics, metrics_from_columns
 
 DT = 0.01

@@ -7,22 +7,12 @@ from __future__ import annotations
 
 import socket
 
-from firmware_iface.frames import Heartbeat, NodeRole, NodeState, SensorFrame
+from firmware_iface.frames import SensorFrame
 from firmware_iface.link import ReadBudget, open_link
 from firmware_iface.mavlink.codec import MavlinkCodec
+from support.net import lock_as_rig, udp_drops
 
 SIZE = 20_000
-
-
-def _udp_drops(port: int) -> int:
-    total = 0
-    with open("/proc/net/udp") as f:
-        next(f)
-        for line in f:
-            cols = line.split()
-            if int(cols[1].rsplit(":", 1)[1], 16) == port:
-                total += int(cols[-1])
-    return total
 
 
 def test_the_byte_budget_bounds_a_cycle_of_large_datagrams():
@@ -32,19 +22,16 @@ def test_the_byte_budget_bounds_a_cycle_of_large_datagrams():
     rig.bind(("127.0.0.1", 0))
     codec = MavlinkCodec(1, 1)
     try:
-        rig.sendto(codec.encode_heartbeat(Heartbeat(1, 1, NodeRole.RIG, NodeState.ACTIVE, False)),
-                   ("127.0.0.1", port))  # fmt: skip
-        host.recv(0.5)
-        assert host.peer is not None  # locked to the rig's address
+        lock_as_rig(host, rig, codec)
 
         def big(seq: int) -> bytes:
             frame = codec.encode_sensor(SensorFrame(seq, (seq + 1) * 10_000, 0.1, 0.2, 0, 0, 0, 0, 1))
             return frame + b"\x00" * (SIZE - len(frame))  # filler: no start marker
 
-        drops0 = _udp_drops(port)
+        drops0 = udp_drops(port)
         for seq in range(6):  # 120 KB queued (loopback: queued when sendto returns)
             rig.sendto(big(seq), ("127.0.0.1", port))
-        assert _udp_drops(port) == drops0  # the kernel kept them all
+        assert udp_drops(port) == drops0  # the kernel kept them all
         host.begin_cycle()
         got = [f.seq for f in host.recv(0.0) if isinstance(f, SensorFrame)]
         # 20 000 B each against 65 536 B: the fourth crosses the budget, the rest is dropped
@@ -68,9 +55,7 @@ def test_a_smaller_byte_budget_is_honoured():
     rig.bind(("127.0.0.1", 0))
     codec = MavlinkCodec(1, 1)
     try:
-        rig.sendto(codec.encode_heartbeat(Heartbeat(1, 1, NodeRole.RIG, NodeState.ACTIVE, False)),
-                   ("127.0.0.1", port))  # fmt: skip
-        host.recv(0.5)
+        lock_as_rig(host, rig, codec)
         for seq in range(3):
             f = codec.encode_sensor(SensorFrame(seq, (seq + 1) * 10_000, 0, 0, 0, 0, 0, 0, 1))
             rig.sendto(f + b"\x00" * (SIZE - len(f)), ("127.0.0.1", port))

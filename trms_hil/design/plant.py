@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from trms_hil.design.lti import StateSpace
-from trms_hil.design.weights import WeightSet
+from trms_hil.design.weights import WeightSet, diag_ss
 
 __all__ = [
     "GeneralizedPlant",
@@ -71,58 +71,7 @@ def build_generalized_plant(G: StateSpace, weights: WeightSet) -> GeneralizedPla
     GeneralizedPlant
         nw = 6 ([r; d; n]), nu = 2, nz = 4, ny = 4 ([r; y + Wn n]).
     """
-    if G.ninputs != 2 or G.noutputs != 2:
-        raise ValueError("build_generalized_plant: G must be 2x2")
-    W = weights.ss()
-    Wp, Wu, Wn, M = W["Wp"], W["Wu"], W["Wn"], W["M"]
-    gi, go = weights.gd_matrices()
-    Cg, Dg = G.C, G.D
-    ng, nm, np_, nuw, nn = G.nstates, M.nstates, Wp.nstates, Wu.nstates, Wn.nstates
-    # disturbance entry: y = G(u + gi d) + go d
-    Bd, Dd = G.B @ gi, Dg @ gi + go
-    # y = Cg xg + Dg u + Dd d ; ym = Cm xm + Dm r ; e = y - ym
-    # states [xg, xm, xp, xu, xn]; inputs [r, d, n | u]; outputs [z1 = Wp e, z2 = Wu u | r, y + Wn n]
-    g, m, q, u = 0, ng, ng + nm, ng + nm + np_
-    e = u + nuw
-    n = e + nn
-    xg, xm, xp = slice(g, m), slice(m, q), slice(q, u)
-    xu, xn = slice(u, e), slice(e, n)
-    r, d, w_n, uu = slice(0, 2), slice(2, 4), slice(4, 6), slice(6, 8)
-    z1, z2, ym_r, ym_y = slice(0, 2), slice(2, 4), slice(4, 6), slice(6, 8)
-    A = np.zeros((n, n))
-    A[xg, xg] = G.A
-    A[xm, xm] = M.A
-    A[xp, xg] = Wp.B @ Cg
-    A[xp, xm] = -Wp.B @ M.C
-    A[xp, xp] = Wp.A
-    A[xu, xu] = Wu.A
-    A[xn, xn] = Wn.A
-    B = np.zeros((n, 8))
-    B[xg, d] = Bd
-    B[xm, r] = M.B
-    B[xp, r] = -Wp.B @ M.D
-    B[xp, d] = Wp.B @ Dd
-    B[xn, w_n] = Wn.B
-    B[xg, uu] = G.B
-    B[xp, uu] = Wp.B @ Dg
-    B[xu, uu] = Wu.B
-    C = np.zeros((8, n))
-    C[z1, xg] = Wp.D @ Cg
-    C[z1, xm] = -Wp.D @ M.C
-    C[z1, xp] = Wp.C
-    C[z2, xu] = Wu.C
-    C[ym_y, xg] = Cg
-    C[ym_y, xn] = Wn.C
-    D = np.zeros((8, 8))
-    D[z1, r] = -Wp.D @ M.D
-    D[z1, d] = Wp.D @ Dd
-    D[z1, uu] = Wp.D @ Dg
-    D[z2, uu] = Wu.D
-    D[ym_r, r] = np.eye(2)
-    D[ym_y, d] = Dd
-    D[ym_y, w_n] = Wn.D
-    D[ym_y, uu] = Dg
-    return GeneralizedPlant(P=StateSpace(A, B, C, D), nw=6, nu=2, nz=4, ny=4, n_design=ng)
+    return _assemble(G, weights, reference=True)
 
 
 def build_feedback_plant(G: StateSpace, weights: WeightSet) -> GeneralizedPlant:
@@ -132,18 +81,77 @@ def build_feedback_plant(G: StateSpace, weights: WeightSet) -> GeneralizedPlant:
     ``w = [d; n]``, ``z = [Wp y; Wu u]``, ``y_m = y + Wn n``, ``u = K y_m``: four blocks
     ``Wp S G gd``, ``Wp T Wn`` (noise), ``Wu K S G gd``, ``Wu K S Wn`` (input disturbance
     and noise), the tracking left to the feedforward. nw = 4, nu = 2, nz = 4, ny = 2.
+
+    Assembled directly (M is not built): every entry is the same product as in
+    :func:`build_generalized_plant`, whose states, inputs and outputs of M and r it leaves
+    out, so the matrices equal that plant's sub-matrices bit for bit.
     """
-    gp = build_generalized_plant(G, weights)
-    P = gp.P
-    ng = G.nstates
-    nm = weights.ss()["M"].nstates
-    keep_x = [i for i in range(P.nstates) if not (ng <= i < ng + nm)]
-    keep_in = [2, 3, 4, 5, 6, 7]  # d, n | u
-    keep_out = [0, 1, 2, 3, 6, 7]  # z_p, z_u | y + Wn n
-    sub = StateSpace(
-        P.A[np.ix_(keep_x, keep_x)],
-        P.B[np.ix_(keep_x, keep_in)],
-        P.C[np.ix_(keep_out, keep_x)],
-        P.D[np.ix_(keep_out, keep_in)],
-    )
-    return GeneralizedPlant(P=sub, nw=4, nu=2, nz=4, ny=2, n_design=ng)
+    return _assemble(G, weights, reference=False)
+
+
+def _assemble(G: StateSpace, weights: WeightSet, reference: bool) -> GeneralizedPlant:
+    """Both plants from numpy blocks; ``reference`` adds M's states, the input r and the
+    measurement r (see the module docstring for the signal and state order)."""
+    if G.ninputs != 2 or G.noutputs != 2:
+        raise ValueError("build_generalized_plant: G must be 2x2")
+    names = ("Wp", "Wu", "Wn", "M") if reference else ("Wp", "Wu", "Wn")
+    W = {k: diag_ss([w.to_ss() for w in getattr(weights, k)]) for k in names}
+    Wp, Wu, Wn = W["Wp"], W["Wu"], W["Wn"]
+    gi, go = weights.gd_matrices()
+    Cg, Dg = G.C, G.D
+    nm = W["M"].nstates if reference else 0
+    ng, np_, nuw, nn = G.nstates, Wp.nstates, Wu.nstates, Wn.nstates
+    # disturbance entry: y = G(u + gi d) + go d
+    Bd, Dd = G.B @ gi, Dg @ gi + go
+    # y = Cg xg + Dg u + Dd d ; ym = Cm xm + Dm r ; e = y - ym
+    # states [xg, xm, xp, xu, xn]; inputs [r, d, n | u]; outputs [z1 = Wp e, z2 = Wu u | r, y + Wn n]
+    # (without the reference: no xm, no r among the inputs or the measurements)
+    g, m, q, u = 0, ng, ng + nm, ng + nm + np_
+    e = u + nuw
+    n = e + nn
+    xg, xm, xp = slice(g, m), slice(m, q), slice(q, u)
+    xu, xn = slice(u, e), slice(e, n)
+    o = 2 if reference else 0
+    d, w_n, uu = slice(o, o + 2), slice(o + 2, o + 4), slice(o + 4, o + 6)
+    z1, z2, ym_y = slice(0, 2), slice(2, 4), slice(o + 4, o + 6)
+    ni = no = o + 6
+    A = np.zeros((n, n))
+    A[xg, xg] = G.A
+    A[xp, xg] = Wp.B @ Cg
+    A[xp, xp] = Wp.A
+    A[xu, xu] = Wu.A
+    A[xn, xn] = Wn.A
+    B = np.zeros((n, ni))
+    B[xg, d] = Bd
+    B[xp, d] = Wp.B @ Dd
+    B[xn, w_n] = Wn.B
+    B[xg, uu] = G.B
+    B[xp, uu] = Wp.B @ Dg
+    B[xu, uu] = Wu.B
+    C = np.zeros((no, n))
+    C[z1, xg] = Wp.D @ Cg
+    C[z1, xp] = Wp.C
+    C[z2, xu] = Wu.C
+    C[ym_y, xg] = Cg
+    C[ym_y, xn] = Wn.C
+    D = np.zeros((no, ni))
+    D[z1, d] = Wp.D @ Dd
+    D[z1, uu] = Wp.D @ Dg
+    D[z2, uu] = Wu.D
+    D[ym_y, d] = Dd
+    D[ym_y, w_n] = Wn.D
+    D[ym_y, uu] = Dg
+    if reference:
+        M = W["M"]
+        r, ym_r = slice(0, 2), slice(4, 6)
+        A[xm, xm] = M.A
+        A[xp, xm] = -Wp.B @ M.C
+        B[xm, r] = M.B
+        B[xp, r] = -Wp.B @ M.D
+        C[z1, xm] = -Wp.D @ M.C
+        D[z1, r] = -Wp.D @ M.D
+        D[ym_r, r] = np.eye(2)
+    P = StateSpace(A, B, C, D)
+    if reference:
+        return GeneralizedPlant(P=P, nw=6, nu=2, nz=4, ny=4, n_design=ng)
+    return GeneralizedPlant(P=P, nw=4, nu=2, nz=4, ny=2, n_design=ng)

@@ -5,9 +5,9 @@ independent verification.
 (two Hamiltonian Riccati equations by ordered Schur form and the coupling condition
 ρ(XY) < γ²). The search runs on a fixed logarithmic grid γ_k = (1 + rtol)^k and returns
 the smallest feasible grid point whose lower neighbour is infeasible: the result depends
-on the plant and the grid only, not on the path of the root-finder (regula falsi on the
-coupling value, a secant while only the feasible side has one, bisection otherwise), so a
-faster search cannot move a shipped controller. A generalized plant that is block
+on the plant and the grid only, not on the path of the root-finder (interpolation of
+the coupling value against log γ, see :func:`_search_block`), so a faster search cannot
+move a shipped controller. A generalized plant that is block
 diagonal up to a permutation of states, inputs and outputs (the NDI design model with
 diagonal weights: one problem per axis) is split into its independent sub-problems: γ is
 feasible iff it is feasible for every one, their Riccati solutions are the diagonal
@@ -211,7 +211,15 @@ class _Parts:
     ky: np.ndarray
     cx: np.ndarray
     cy: np.ndarray
-    d11_bound: float  # γ must exceed max(σ̄(U12⊥' D11), σ̄(D11 V21⊥))
+    d11_upper: float  # ‖D11‖_F·(1 + 1e-12) >= _d11_bound(D11, D12, D21)
+    D11: np.ndarray
+    D12: np.ndarray
+    D21: np.ndarray
+
+    def d11_excludes(self, gamma: float) -> bool:
+        """γ <= max(σ̄(U12⊥' D11), σ̄(D11 V21⊥)) (:func:`_d11_bound`), which is evaluated
+        only when γ does not exceed its upper bound ‖D11‖_F (rarely: D11 is small or zero)."""
+        return gamma <= self.d11_upper and gamma <= _d11_bound(self.D11, self.D12, self.D21)
 
 
 def _d11_bound(D11: np.ndarray, D12: np.ndarray, D21: np.ndarray) -> float:
@@ -301,7 +309,10 @@ def _parts(P: StateSpace, ny: int, nu: int) -> _Parts:
         ky=ky,
         cx=np.searchsorted(kx, common),
         cy=np.searchsorted(ky, common),
-        d11_bound=_d11_bound(D11, D12, D21),
+        d11_upper=math.sqrt(float(np.sum(D11 * D11))) * (1.0 + 1e-12),
+        D11=D11,
+        D12=D12,
+        D21=D21,
     )
 
 
@@ -440,7 +451,7 @@ def _solve(p: _Parts, gamma: float) -> tuple[float | None, np.ndarray | None, np
     Feasible iff the value is < 0. X and Y are zero outside their states, so the nonzero
     eigenvalues of XY are those of the product of their blocks on the common states.
     """
-    if gamma <= p.d11_bound:
+    if p.d11_excludes(gamma):
         return None, None, None
     g2 = gamma * gamma
     X = _riccati(p.H0, p.L, p.R0 - g2 * p.Ew, p.Rr)
@@ -753,42 +764,67 @@ def _search_block(
     tests). ``hi_k`` is feasible (coupling value ``f_hi``), ``lo_k`` infeasible or the
     untested ``k_lo``; every proposal is a grid index strictly inside.
 
-    The estimate works on h = γ²/ρ(XY) − 1 = exp(−f) − 1, which is nearly linear in γ
-    near γ_opt (ρ has a pole just below it): > 0 feasible, in (−1, 0] at an infeasible γ
-    where X, Y exist. Regula falsi (Illinois) where both ends have a value; a secant
-    through the two latest feasible points while only that side has one (the secant of a
-    convex h stays above γ_opt); bisection on log γ otherwise.
+    The estimate works on the coupling value f = log(ρ(XY)/γ²) against u = log γ: f is
+    smooth and decreasing through γ_opt where the coupling condition decides (ρ stays
+    finite there), and for large γ, where X and Y tend to their H2 values, it is a line
+    of slope −2. Where both ends have a value: inverse quadratic interpolation through
+    the three latest values when it lands inside the bracket, else regula falsi
+    (Illinois); a secant through the two latest feasible points while only that side has
+    one (f being convex there, the secant lands at or below γ_opt and brackets it); with
+    a single value, the line of slope −2 through it; bisection on u otherwise. An
+    estimate from the feasible side only is kept at least 5 % of the bracket away from
+    its infeasible end. Only the number of tests depends on these estimates, not the
+    grid point returned.
     """
     its = 0
-    prev: tuple[float, float] | None = None  # an earlier feasible (γ, f)
+    prev: tuple[float, float] | None = None  # an earlier feasible (u, f)
     side = 0
+    u_min = math.log(gamma_min)
+    pts: list[tuple[float, float]] = []
+    if f_lo is not None and lo_tested:
+        pts.append((lo_k * step, f_lo))
+    if f_hi is not None:
+        pts.append((math.log(grid(hi_k)), f_hi))
     while hi_k - lo_k > 1:
-        glo = gamma_min if lo_k == k_lo else grid(lo_k)
-        ghi = grid(hi_k)
+        ulo = u_min if lo_k == k_lo else lo_k * step
+        uhi = math.log(grid(hi_k))
         if f_lo is not None and f_hi is not None:
-            h_lo, h_hi = math.expm1(-f_lo), math.expm1(-f_hi)
-            g = (glo * h_hi - ghi * h_lo) / (h_hi - h_lo)
-        elif prev is not None and f_hi is not None and prev[1] != f_hi:
-            gp, fp = prev
-            h_hi, h_p = math.expm1(-f_hi), math.expm1(-fp)
-            g = ghi - h_hi * (ghi - gp) / (h_hi - h_p)
-            g = max(g, glo + 0.05 * (ghi - glo))  # a poor secant: not to the far end
+            u = (ulo * f_hi - uhi * f_lo) / (f_hi - f_lo)
+            if len(pts) >= 3:
+                (u0, f0), (u1, f1), (u2, f2) = pts[-3:]
+                if f0 != f1 and f1 != f2 and f0 != f2:
+                    q = (
+                        u0 * f1 * f2 / ((f0 - f1) * (f0 - f2))
+                        + u1 * f0 * f2 / ((f1 - f0) * (f1 - f2))
+                        + u2 * f0 * f1 / ((f2 - f0) * (f2 - f1))
+                    )
+                    if ulo < q < uhi:
+                        u = q
         else:
-            g = math.sqrt(glo * ghi)
-        k = min(max(round(math.log(g) / step), lo_k + 1), hi_k - 1)
+            if f_hi is not None and prev is not None and prev[1] != f_hi:
+                up, fp = prev
+                u = uhi - f_hi * (uhi - up) / (f_hi - fp)
+            elif f_hi is not None:
+                u = uhi + 0.5 * f_hi
+            else:
+                u = 0.5 * (ulo + uhi)
+            u = max(u, ulo + 0.05 * (uhi - ulo))  # a poor estimate: not to the far end
+        k = min(max(round(u / step), lo_k + 1), hi_k - 1)
         its += 1
         f = solve(k)
+        if f is not None:
+            pts.append((k * step, f))
         if _feasible(f):
             if f_hi is not None:
-                prev = (ghi, f_hi)
+                prev = (uhi, f_hi)
             hi_k, f_hi = k, f
             if side == 1 and f_lo is not None:
-                f_lo = -math.log1p(0.5 * math.expm1(-f_lo))  # Illinois: halve h at lo
+                f_lo *= 0.5  # Illinois: halve the value kept twice
             side = 1
         else:
             lo_k, lo_tested, f_lo = k, True, f
             if side == -1 and f_hi is not None:
-                f_hi = -math.log1p(0.5 * math.expm1(-f_hi))
+                f_hi *= 0.5
             side = -1
     return lo_k, hi_k, lo_tested, its
 

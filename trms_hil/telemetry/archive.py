@@ -40,6 +40,7 @@ import errno
 import json
 import os
 import platform
+import struct
 import sys
 import time
 import zlib
@@ -144,14 +145,24 @@ _EOS = _IPC_CONTINUATION + b"\x00\x00\x00\x00"
 def batch_crc(schema_bytes: bytes, batch: Any) -> int:
     """CRC-32 of a record batch: the schema message, the row count, and for every column
     its length, null count, offset and buffers."""
-    crc = zlib.crc32(schema_bytes)
-    crc = zlib.crc32(batch.num_rows.to_bytes(8, "little"), crc)
-    for col in batch.columns:
-        head = (len(col), col.null_count, col.offset)
-        crc = zlib.crc32(b"".join(v.to_bytes(8, "little", signed=True) for v in head), crc)
+    return _batch_crc_from(zlib.crc32(schema_bytes), batch.num_rows, batch.columns)
+
+
+_HEAD = struct.Struct("<qqq")  # a column's length, null count, offset (8-byte signed LE)
+
+
+def _batch_crc_from(schema_crc: int, num_rows: int, columns: Any) -> int:
+    """:func:`batch_crc` continued from the CRC of the schema message (the writer computes
+    that once per file), over the batch's ``columns`` (the arrays it was built from: a
+    batch's ``.columns`` wraps every array anew, ~1 µs each). One ``crc32`` over the
+    pieces joined: the same value as one call per piece."""
+    parts = [num_rows.to_bytes(8, "little")]
+    add, head = parts.append, _HEAD.pack
+    for col in columns:
+        add(head(len(col), col.null_count, col.offset))
         for buf in col.buffers():
-            crc = zlib.crc32(b"\0" if buf is None else buf, crc)
-    return crc
+            add(b"\0" if buf is None else buf)
+    return zlib.crc32(b"".join(parts), schema_crc)
 
 
 class _Collector:
@@ -191,6 +202,42 @@ def _serialize(schema: Any, batch: Any = None, metadata: dict[str, str] | None =
     return data[: -len(_EOS)] if data.endswith(_EOS) else data
 
 
+def _bare_schema(schema: Any) -> Any:
+    """``schema`` without its metadata (schema and fields): a record batch message does not
+    refer to them, so it serialises to the same bytes under either."""
+    import pyarrow as pa
+
+    return pa.schema([pa.field(f.name, f.type, nullable=f.nullable) for f in schema])
+
+
+class _BatchSerializer:
+    """The IPC message bytes of a record batch (with its custom metadata), as they follow
+    the schema message in a stream.
+
+    pyarrow writes them into a native buffer under the metadata-free schema (the run
+    metadata, tens of kB, is not serialised again for every batch, and no Python file
+    object is called back for every piece); the bytes are those that a stream writer on
+    the full schema writes after its schema message (tests/telemetry check it)."""
+
+    def __init__(self, schema: Any) -> None:
+        import pyarrow as pa
+
+        self._pa = pa
+        self._bare = _bare_schema(schema)
+        sink = pa.BufferOutputStream()
+        pa.ipc.new_stream(sink, self._bare).close()
+        self._skip = sink.getvalue().size - len(_EOS)  # the bare schema message
+
+    def __call__(self, batch: Any, metadata: dict[str, str]) -> Any:
+        pa = self._pa
+        sink = pa.BufferOutputStream()
+        w = pa.ipc.new_stream(sink, self._bare)
+        w.write_batch(batch, custom_metadata=metadata)
+        w.close()
+        buf = sink.getvalue()
+        return buf.slice(self._skip, buf.size - self._skip - len(_EOS))
+
+
 class _StreamFile:
     """One Arrow IPC stream file written with ``write(2)``: every batch whole, or cut off.
 
@@ -203,6 +250,8 @@ class _StreamFile:
         self._fd = fd
         self.schema = schema
         self.schema_bytes = _serialize(schema)
+        self._schema_crc = zlib.crc32(self.schema_bytes)
+        self._batch_bytes = _BatchSerializer(schema)
         self._good = 0
         self._fsync_period_s = fsync_period_s
         self._last_sync = time.monotonic()
@@ -210,7 +259,7 @@ class _StreamFile:
         self.errors = 0
         self._write_all(self.schema_bytes)  # an error here is an error at open
 
-    def _write_all(self, data: bytes) -> None:
+    def _write_all(self, data: Any) -> None:
         view = memoryview(data)
         try:
             while view:
@@ -226,10 +275,11 @@ class _StreamFile:
             raise
         self._good += len(data)
 
-    def write(self, batch: Any) -> None:
-        crc = batch_crc(self.schema_bytes, batch)
-        data = _serialize(self.schema, batch, {CRC_KEY: f"{crc:08x}"})
-        self._write_all(data[len(self.schema_bytes) :])
+    def write(self, batch: Any, columns: Any = None) -> None:
+        """Append ``batch`` (``columns``: the arrays it was built from, if at hand)."""
+        cols = batch.columns if columns is None else columns
+        crc = _batch_crc_from(self._schema_crc, batch.num_rows, cols)
+        self._write_all(self._batch_bytes(batch, {CRC_KEY: f"{crc:08x}"}))
         if self._fsync_period_s is not None:
             now = time.monotonic()
             if now - self._last_sync >= self._fsync_period_s:
@@ -283,6 +333,7 @@ class ArchiveSink:
         self.run_dir = self.dir.path
         self.schema = schema
         self._arrow_schema = schema.arrow_schema(metadata)
+        self._column_types = [(c.name, c.arrow_type()) for c in schema]
         self._event_arrow_schema = _event_schema()
         try:
             self._telemetry = _StreamFile(self.dir.open_fd(TELEMETRY_FILE),
@@ -306,11 +357,11 @@ class ArchiveSink:
 
     def write_batch(self, columns: dict[str, np.ndarray]) -> None:
         """Append one batch (one Arrow record batch) and flush it to the kernel."""
-        pa = self._pa
-        arrays = [pa.array(columns[c.name], type=c.arrow_type()) for c in self.schema]
-        batch = pa.RecordBatch.from_arrays(arrays, schema=self._arrow_schema)
+        array = self._pa.array
+        arrays = [array(columns[name], type=t) for name, t in self._column_types]
+        batch = self._pa.RecordBatch.from_arrays(arrays, schema=self._arrow_schema)
         try:
-            self._telemetry.write(batch)
+            self._telemetry.write(batch, arrays)
         except OSError:
             self.rows_lost += batch.num_rows
             raise

@@ -8,8 +8,13 @@ consumer under the GIL). When the queue is full the row is dropped and counted: 
 newest row is dropped rather than the oldest, so the archive has no silent holes before
 the drop counter starts.
 
-A writer thread wakes every ``flush_period_s`` (default 50 ms, at most 100 ms), drains
-the queue, converts the batch to typed numpy columns and hands it to every sink:
+A writer thread drains the queue every ``flush_period_s`` (default 50 ms, at most 100 ms),
+converts the batch to typed numpy columns and hands it to every sink. It does so right
+after the loop's next :meth:`Recorder.record`, i.e. after a cycle's write, in the slack
+before the loop's next deadline: the conversion holds the GIL (~0.1-1 ms a batch), and
+while it ran into the loop's wake-up, the loop waited for the GIL and started late (at
+1 kHz most of the late cycles fell inside a flush). When the loop records nothing for
+another period (it stopped, or is stalled) the writer drains anyway. A sink has
 
     sink.write_batch(columns: dict[str, np.ndarray]) -> None
     sink.write_events(events: list[Event]) -> None
@@ -180,6 +185,9 @@ class Recorder:
         self._drain_lock = threading.Lock()
         self._event_lock = threading.Lock()
         self._stop = threading.Event()
+        # the writer's period has passed: the next record() wakes it (see _run)
+        self._due = False
+        self._kick = threading.Event()
         self._closed = False
         self._thread: threading.Thread | None = None
         if start:
@@ -203,6 +211,9 @@ class Recorder:
             return False
         rows.append(row)
         self._recorded += 1
+        if self._due:  # the writer waits for this: it drains now, in the cycle's slack
+            self._due = False
+            self._kick.set()
         return True
 
     def record_event(self, t_s: float, kind: str, text: str = "") -> bool:
@@ -221,7 +232,14 @@ class Recorder:
 
     # ---------------------------------------------------------------- consumer side
     def _run(self) -> None:
-        while not self._stop.wait(self._flush_period_s):
+        period = self._flush_period_s
+        stop, kick = self._stop, self._kick
+        while not stop.wait(period):
+            # wait for the loop's next row (the end of a cycle), at most another period
+            self._due = True
+            kick.wait(period)
+            self._due = False
+            kick.clear()
             try:
                 self.flush()
             except Exception as exc:  # the writer thread must survive anything
@@ -303,6 +321,7 @@ class Recorder:
             return self.stats()
         self._closed = True
         self._stop.set()
+        self._kick.set()
         if self._thread is not None:
             self._thread.join()
         try:

@@ -1,0 +1,129 @@
+"""The recorder's and the archive's fast paths write what the plain paths wrote.
+
+The archive serialises a batch under the metadata-free schema and computes its CRC in one
+``crc32`` call; the file must stay byte for byte what a pyarrow stream writer on the full
+schema writes, with the CRC of the format's definition (computed here piece by piece, as
+``docs/telemetry.md`` states it). The writer drains right after the loop's next row once
+its period has passed (in the cycle's slack), and on its own when no row comes.
+"""
+
+from __future__ import annotations
+
+import struct
+import threading
+import time
+import zlib
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+
+from trms_hil.telemetry.archive import TELEMETRY_FILE, ArchiveSink, read_run, run_metadata
+from trms_hil.telemetry.recorder import Event, Recorder
+from trms_hil.telemetry.schema import LOOP_SCHEMA
+
+
+def _rows(n: int, k0: int = 0) -> list[tuple]:
+    return [
+        LOOP_SCHEMA.make_row(t_s=(k0 + k) * 1e-3, pitch_rad=np.sin(k0 + k), sensor_seq=k0 + k,
+                             latency_s=float("nan") if k % 5 == 0 else 1e-4,
+                             rx_frames=2**40 + k, failsafe_reason=-1 if k == 2 else 0)
+        for k in range(n)
+    ]  # fmt: skip
+
+
+def _crc_by_definition(schema_msg: bytes, batch: pa.RecordBatch) -> int:
+    """The format's CRC: the schema message, the row count, and per column its length,
+    null count, offset (8-byte signed little-endian each) and buffers (a missing one as
+    one zero byte), each fed to crc32 in turn."""
+    crc = zlib.crc32(schema_msg)
+    crc = zlib.crc32(struct.pack("<q", batch.num_rows), crc)
+    for col in batch.columns:
+        for v in (len(col), col.null_count, col.offset):
+            crc = zlib.crc32(struct.pack("<q", v), crc)
+        for buf in col.buffers():
+            crc = zlib.crc32(b"\0" if buf is None else buf.to_pybytes(), crc)
+    return crc
+
+
+def test_archive_bytes_are_a_full_schema_stream_with_the_defined_crc(tmp_path: Path):
+    meta = run_metadata(config={"loop": {"rate_hz": 1000}}, controller={"big": "x" * 20000})
+    batches = [_rows(50), _rows(1, 50), _rows(333, 51)]
+    with Recorder(LOOP_SCHEMA, [ArchiveSink(tmp_path, LOOP_SCHEMA, meta)], start=False) as rec:
+        for b in batches:
+            for r in b:
+                rec.record(r)
+            rec.flush()
+    data = (tmp_path / TELEMETRY_FILE).read_bytes()
+    # the same stream, written the plain way: a pyarrow stream writer on the full schema
+    schema = LOOP_SCHEMA.arrow_schema(meta)
+    head = pa.BufferOutputStream()
+    pa.ipc.new_stream(head, schema).close()
+    schema_msg = head.getvalue().to_pybytes()[:-8]  # without the end-of-stream marker
+    want = pa.BufferOutputStream()
+    w = pa.ipc.new_stream(want, schema)
+    for b in batches:
+        cols = LOOP_SCHEMA.rows_to_columns(b)
+        batch = pa.RecordBatch.from_arrays(
+            [pa.array(cols[c.name], type=c.arrow_type()) for c in LOOP_SCHEMA], schema=schema)
+        w.write_batch(batch, custom_metadata={"trms.crc32": f"{_crc_by_definition(schema_msg, batch):08x}"})
+    w.close()
+    assert data == want.getvalue().to_pybytes()
+    run = read_run(tmp_path)
+    assert run.n_rows == 384 and run.corrupt_batches == 0 and not run.truncated
+    np.testing.assert_array_equal(run["sensor_seq"], np.arange(384))
+
+
+def test_a_flipped_byte_in_the_fast_path_archive_is_reported(tmp_path: Path):
+    with Recorder(LOOP_SCHEMA, [ArchiveSink(tmp_path, LOOP_SCHEMA)], start=False) as rec:
+        for k in range(2):
+            for r in _rows(40, 40 * k):
+                rec.record(r)
+            rec.flush()
+    path = tmp_path / TELEMETRY_FILE
+    data = bytearray(path.read_bytes())
+    data[-200] ^= 0x10  # inside the second batch's body
+    path.write_bytes(bytes(data))
+    run = read_run(tmp_path)
+    assert run.corrupt_batches == 1 and run.n_rows == 40
+
+
+class _Sink:
+    def __init__(self) -> None:
+        self.rows = 0
+        self.events: list[Event] = []
+        self.got = threading.Event()
+
+    def write_batch(self, columns: dict[str, np.ndarray]) -> None:
+        self.rows += len(columns["t_s"])
+        self.got.set()
+
+    def write_events(self, events: list[Event]) -> None:
+        self.events.extend(events)
+        self.got.set()
+
+    def close(self) -> None:
+        pass
+
+
+def test_the_row_after_the_writers_period_wakes_it():
+    sink = _Sink()
+    rec = Recorder(LOOP_SCHEMA, [sink], start=False)
+    row = _rows(1)[0]
+    rec.record(row)
+    assert not rec._kick.is_set()  # the period has not passed: nothing to wake
+    rec._due = True  # what the writer thread sets when its period has passed
+    rec.record(row)
+    assert rec._kick.is_set() and not rec._due
+    assert rec.flush() == 2 and sink.rows == 2
+    rec.close()
+
+
+def test_the_writer_drains_without_rows_too():
+    sink = _Sink()
+    with Recorder(LOOP_SCHEMA, [sink], flush_period_s=0.01) as rec:
+        rec.record_event(0.0, "state", "DISARMED -> ARMED")  # an event, no row: no kick
+        deadline = time.monotonic() + 10.0  # a bound for a loaded machine, not a timing
+        while not sink.got.wait(0.05) and time.monotonic() < deadline:
+            pass
+        assert [e.text for e in sink.events] == ["DISARMED -> ARMED"]

@@ -15,6 +15,7 @@ interconnection is assembled from matrices.
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass
 from typing import Any
 
@@ -45,7 +46,10 @@ def blas_single_thread() -> Any:
 
     ``threadpool_limits(1)`` rescans the loaded libraries on every call (~0.5 ms, more
     than a Riccati solve); here one ``threadpoolctl.ThreadpoolController`` is kept per set
-    of loaded BLAS-carrying packages (numpy, scipy, slycot, numba) and reused.
+    of loaded BLAS-carrying packages (numpy, scipy, slycot, numba) and reused. When every
+    pool it controls already runs one thread (inside an outer limit: the service, the
+    benches, a search), nothing is changed (a do-nothing context; the limiter's
+    bookkeeping costs ~50 µs per use, a tenth of a synthesis).
     """
     import sys
 
@@ -55,6 +59,8 @@ def blas_single_thread() -> Any:
         from threadpoolctl import ThreadpoolController
 
         pool = _POOLS[key] = ThreadpoolController()
+    if all(lib.get_num_threads() == 1 for lib in pool.lib_controllers):
+        return contextlib.nullcontext()
     return pool.limit(limits=1)
 
 
@@ -229,9 +235,18 @@ def feedback_lft(P: StateSpace, K: StateSpace, ny: int, nu: int) -> StateSpace:
     Y_x = C2 + D22 @ Uu_x
     Y_k = D22 @ Uu_k
     Y_w = D21 + D22 @ Uu_w
-    A = np.block([[P.A + B2 @ Uu_x, B2 @ Uu_k], [Bk @ Y_x, Ak + Bk @ Y_k]])
-    B = np.vstack([B1 + B2 @ Uu_w, Bk @ Y_w])
-    C = np.hstack([C1 + D12 @ Uu_x, D12 @ Uu_k])
+    n, nk = P.nstates, K.nstates
+    A = np.empty((n + nk, n + nk))
+    A[:n, :n] = P.A + B2 @ Uu_x
+    A[:n, n:] = B2 @ Uu_k
+    A[n:, :n] = Bk @ Y_x
+    A[n:, n:] = Ak + Bk @ Y_k
+    B = np.empty((n + nk, nw))
+    B[:n] = B1 + B2 @ Uu_w
+    B[n:] = Bk @ Y_w
+    C = np.empty((nz, n + nk))
+    C[:, :n] = C1 + D12 @ Uu_x
+    C[:, n:] = D12 @ Uu_k
     D = D11 + D12 @ Uu_w
     return StateSpace(A, B, C, D, P.dt)
 

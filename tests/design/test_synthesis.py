@@ -337,3 +337,31 @@ def test_reduced_riccati_equals_the_full_one() -> None:
         assert np.all(np.abs(Yf[drop]) <= 1e-12 * scale)
         rho = np.max(np.abs(np.linalg.eigvals(Xf @ Yf)))
         assert f == pytest.approx(np.log(rho / g**2), rel=1e-9, abs=1e-12)
+
+
+def test_max_norm_bounds_only_the_blocks_below_the_largest(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """The verification's norm is the largest full-accuracy ab13dd norm of the closed
+    loop's blocks; a block whose coarse ab13dd bound is below it is not recomputed, and
+    a wrong guess of which block is largest changes the cost only, not the value."""
+    from trms_hil.design import synthesis as S
+
+    gp = build_generalized_plant(design_model("ndi").G, _weights((5.0, 1.0)))
+    r = hinf_synthesize(gp.P, 4, 2)
+    subs = [S._sub(r.closed_loop, *c) for c in S.components(r.closed_loop)]
+    assert len(subs) == 2
+    full = [S._ab13dd(s) for s in subs]  # (norm, peak) to 1e-6 on every block
+    big = max(range(2), key=lambda i: full[i][0])
+    assert full[1 - big][0] < 0.9 * full[big][0]  # the axes are far apart
+    exact: list[StateSpace] = []
+    norm_of = S._norm_of
+    monkeypatch.setattr(S, "_norm_of", lambda s: exact.append(s) or norm_of(s))
+    assert S._max_norm(subs) == full[big]
+    assert [id(s) for s in exact] == [id(subs[big])]  # the other one: only the coarse bound
+    assert r.verification.norm == full[big][0] and r.verification.peak_w_rad_s == full[big][1]
+    exact.clear()
+    dc_gain = S._dc_gain
+    monkeypatch.setattr(S, "_dc_gain", lambda s: -dc_gain(s))  # the wrong block first
+    assert S._max_norm(subs) == full[big]
+    assert len(exact) == 2

@@ -184,7 +184,8 @@ def _psd(X: np.ndarray) -> bool:
     ev, _v, info = lapack.dsyevd(X, compute_v=0)
     if info != 0:
         return False
-    return bool(ev[0] >= -1e-9 * max(1.0, float(np.abs(ev).max())))
+    lo, hi = float(ev[0]), float(ev[-1])  # ascending: max |ev| = max(-lo, hi)
+    return lo >= -1e-9 * max(1.0, -lo, hi)
 
 
 @dataclass(frozen=True)
@@ -193,7 +194,7 @@ class _Parts:
 
     ``H(γ) = H0 − L·R(γ)⁻¹·Rr`` with ``R(γ) = R0 − γ²·E`` (E selects the w block), and
     likewise ``J(γ) = J0 − Lt·Rt(γ)⁻¹·Rrt``. H is built on the states ``kx`` only and J
-    on ``ky`` (see :func:`_reduce`); ``cx``, ``cy`` are the positions of the states in
+    on ``ky`` (see :func:`_reduce_pattern`); ``cx``, ``cy`` are the positions of the states in
     both within ``kx`` and ``ky``.
     """
 
@@ -211,6 +212,8 @@ class _Parts:
     ky: np.ndarray
     cx: np.ndarray
     cy: np.ndarray
+    cxx: tuple[Any, ...]  # np.ix_(cx, cx)
+    cyy: tuple[Any, ...]
     d11_upper: float  # ‖D11‖_F·(1 + 1e-12) >= _d11_bound(D11, D12, D21)
     D11: np.ndarray
     D12: np.ndarray
@@ -235,22 +238,17 @@ def _d11_bound(D11: np.ndarray, D12: np.ndarray, D21: np.ndarray) -> float:
     return max(a, b)
 
 
-def _reduce(A: np.ndarray, out: np.ndarray) -> np.ndarray:
+def _reduce_pattern(nz: np.ndarray, onz: np.ndarray, neg: np.ndarray) -> np.ndarray:
     """States the Riccati solution needs (the others are exact zero rows and columns).
 
     A state j is dropped when it drives no other kept state (column j of A zero off the
     diagonal), does not reach the outputs of the equation (``out[:, j] = 0``: C1 for X)
     and is stable on its own (A[j, j] < 0). Then X[j, :] = 0 solves the Riccati equation
     and keeps its closed loop stable (block triangular, eigenvalue A[j, j]), so it is the
-    stabilizing solution. Repeated until no state drops. For Y pass A' and B1'. In the
+    stabilizing solution. Repeated until no state drops. ``nz``, ``onz``, ``neg``: the
+    patterns A != 0, out != 0, diag(A) < 0; for Y pass those of A' and B1'. In the
     model-matching plant this drops the Wn states from X and the Wu states from Y.
     """
-    nz, onz, neg = A != 0, out != 0, np.diagonal(A) < 0
-    key = b"r%d,%d:" % out.shape + b"".join(np.packbits(k).tobytes() for k in (nz, onz, neg))
-    return _pattern_cached(key, lambda: _reduce_pattern(nz, onz, neg))
-
-
-def _reduce_pattern(nz: np.ndarray, onz: np.ndarray, neg: np.ndarray) -> np.ndarray:
     off = nz.copy()
     np.fill_diagonal(off, False)
     candidate = ~np.any(onz, axis=0) & neg
@@ -262,14 +260,41 @@ def _reduce_pattern(nz: np.ndarray, onz: np.ndarray, neg: np.ndarray) -> np.ndar
         keep &= ~drop
 
 
+def _structure(A: np.ndarray, B1: np.ndarray, C1: np.ndarray, m: int, p: int) -> tuple[Any, ...]:
+    """(kx, ky, cx, cy, Ew, Ez, cxx, cyy) of :class:`_Parts`: they depend on the sparsity
+    pattern of A, B1, C1 and the sizes only (cached per pattern; the arrays are read-only)."""
+    nz, bnz, cnz, neg = A != 0, B1 != 0, C1 != 0, np.diagonal(A) < 0
+    key = b"s%d,%d,%d,%d:" % (*B1.shape, m, p) + b"".join(
+        np.packbits(k).tobytes() for k in (nz, bnz, cnz, neg)
+    )
+    return _pattern_cached(key, lambda: _structure_pattern(nz, bnz, cnz, neg, m, p))
+
+
+def _structure_pattern(
+    nz: np.ndarray, bnz: np.ndarray, cnz: np.ndarray, neg: np.ndarray, m: int, p: int
+) -> tuple[Any, ...]:
+    kx = _reduce_pattern(nz, cnz, neg)  # X: A, C1
+    ky = _reduce_pattern(nz.T, bnz.T, neg)  # Y: A', B1'
+    common = np.intersect1d(kx, ky)
+    nw, nzo = bnz.shape[1], cnz.shape[0]
+    Ew = np.zeros((m, m))
+    Ew[:nw, :nw] = np.eye(nw)
+    Ez = np.zeros((p, p))
+    Ez[:nzo, :nzo] = np.eye(nzo)
+    cx, cy = np.searchsorted(kx, common), np.searchsorted(ky, common)
+    out = (kx, ky, cx, cy, Ew, Ez)
+    for a in out:
+        a.flags.writeable = False
+    return (*out, np.ix_(cx, cx), np.ix_(cy, cy))
+
+
 def _parts(P: StateSpace, ny: int, nu: int) -> _Parts:
     nw, nz = P.ninputs - nu, P.noutputs - ny
     A, B, C, D = P.A, P.B, P.C, P.D
     B1, C1 = B[:, :nw], C[:nz]
     D1dot, Ddot1 = D[:nz, :], D[:, :nw]
     D11, D12, D21 = D[:nz, :nw], D[:nz, nw:], D[nz:, :nw]
-    kx = _reduce(A, C1)
-    ky = _reduce(A.T, B1.T)
+    kx, ky, cx, cy, Ew, Ez, cxx, cyy = _structure(A, B1, C1, P.ninputs, P.noutputs)
     # X: H = [A 0; -C1'C1 -A'] - [B; -C1'D1.] R^-1 [D1.'C1  B']   (states kx)
     Ax, Bx, C1x = A[np.ix_(kx, kx)], B[kx], C1[:, kx]
     nx = kx.size
@@ -284,16 +309,6 @@ def _parts(P: StateSpace, ny: int, nu: int) -> _Parts:
     J0[:nyy, :nyy] = Ay.T
     J0[nyy:, :nyy] = -B1y @ B1y.T
     J0[nyy:, nyy:] = -Ay
-    Ew = np.zeros((P.ninputs, P.ninputs))
-    Ew[:nw, :nw] = np.eye(nw)
-    Ez = np.zeros((P.noutputs, P.noutputs))
-    Ez[:nz, :nz] = np.eye(nz)
-    both = np.zeros(A.shape[0], dtype=bool)
-    both[kx] = True
-    inx = both.copy()
-    both[:] = False
-    both[ky] = True
-    common = np.flatnonzero(inx & both)
     return _Parts(
         H0=H0,
         L=np.vstack([Bx, -C1x.T @ D1dot]),
@@ -307,8 +322,10 @@ def _parts(P: StateSpace, ny: int, nu: int) -> _Parts:
         Ez=Ez,
         kx=kx,
         ky=ky,
-        cx=np.searchsorted(kx, common),
-        cy=np.searchsorted(ky, common),
+        cx=cx,
+        cy=cy,
+        cxx=cxx,
+        cyy=cyy,
         d11_upper=math.sqrt(float(np.sum(D11 * D11))) * (1.0 + 1e-12),
         D11=D11,
         D12=D12,
@@ -374,7 +391,10 @@ def _components(
 
 def _sub(sys: StateSpace, xs: np.ndarray, ins: np.ndarray, outs: np.ndarray) -> StateSpace:
     """The subsystem on states ``xs``, inputs ``ins``, outputs ``outs``."""
-    return StateSpace(sys.A[xs][:, xs], sys.B[xs][:, ins], sys.C[outs][:, xs], sys.D[outs][:, ins])
+    return StateSpace(
+        sys.A[np.ix_(xs, xs)], sys.B[np.ix_(xs, ins)], sys.C[np.ix_(outs, xs)],
+        sys.D[np.ix_(outs, ins)],
+    )  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -460,7 +480,7 @@ def _solve(p: _Parts, gamma: float) -> tuple[float | None, np.ndarray | None, np
     Y = _riccati(p.J0, p.Lt, p.Rt0 - g2 * p.Ez, p.Rrt)
     if Y is None:
         return None, X, None
-    XY = X[p.cx][:, p.cx] @ Y[p.cy][:, p.cy]
+    XY = X[p.cxx] @ Y[p.cyy]
     if XY.size == 0:
         return math.log(1e-300 / g2), X, Y
     wr, wi, _vl, _vr, info = lapack.dgeev(XY, compute_vl=0, compute_vr=0)
@@ -580,13 +600,22 @@ def _controller(
     return StateSpace(Ak, Bk, Ck, Dk), rcond
 
 
+def _rank(M: np.ndarray) -> int:
+    """``numpy.linalg.matrix_rank(M)`` (same singular values, same tolerance), without
+    its argument handling."""
+    if M.size == 0:
+        return 0
+    sv = np.linalg.svd(M, compute_uv=False)
+    return int(np.count_nonzero(sv > sv.max() * max(M.shape) * np.finfo(float).eps))
+
+
 def _check_ranks(P: StateSpace, ny: int, nu: int) -> None:
     nw, nz = P.ninputs - nu, P.noutputs - ny
     D12 = P.D[:nz, nw:]
     D21 = P.D[nz:, :nw]
-    if np.linalg.matrix_rank(D12) < nu:
+    if _rank(D12) < nu:
         raise SynthesisError(f"H-infinity synthesis: {_SB10_INFO[3]}")
-    if np.linalg.matrix_rank(D21) < ny:
+    if _rank(D21) < ny:
         raise SynthesisError(f"H-infinity synthesis: {_SB10_INFO[4]}")
     for name, M in (("A", P.A), ("B", P.B), ("C", P.C), ("D", P.D)):
         if not np.isfinite(M).all():
@@ -595,11 +624,15 @@ def _check_ranks(P: StateSpace, ny: int, nu: int) -> None:
             )
 
 
-def _ab13dd(sys: StateSpace) -> tuple[float, float]:
+_AB13DD_TOL = 1e-6  # the norm's accuracy (relative)
+_BOUND_TOL = 1e-3  # ab13dd's tolerance where only an upper bound below the maximum is needed
+
+
+def _ab13dd(sys: StateSpace, tol: float = _AB13DD_TOL) -> tuple[float, float]:
     n = sys.nstates
     norm, fpeak = slycot.ab13dd(
         "C", "I", "N", "D", n, sys.ninputs, sys.noutputs,
-        sys.A, np.eye(n), sys.B, sys.C, sys.D, tol=1e-6,
+        sys.A, np.eye(n), sys.B, sys.C, sys.D, tol=tol,
     )  # fmt: skip
     return float(norm), float(fpeak)
 
@@ -618,8 +651,8 @@ def verify_controller(
     The closed loop Fl(P, K) is formed from the whole plant and controller; its poles and
     its norm are computed per independent block of it (:func:`components`: the poles are
     the union, the norm the maximum), the norm by slycot ``ab13dd`` (a separate routine
-    from the synthesis); ``trms_hil.design.lti.hinf_norm`` (numpy) is its cross-check in
-    the tests.
+    from the synthesis; see :func:`_max_norm` for how the blocks below the largest are
+    bounded); ``trms_hil.design.lti.hinf_norm`` (numpy) is its cross-check in the tests.
 
     Returns
     -------
@@ -637,27 +670,73 @@ def verify_controller(
         if xs.size:
             mpr = max(mpr, float(np.linalg.eigvals(sub.A).real.max()))
     stable = mpr < 0.0
-    norm, fpeak = 0.0, 0.0
-    if stable:
-        for sub in subs:
-            if sub.ninputs == 0 or sub.noutputs == 0:
-                continue
-            if sub.nstates == 0:
-                nb, fb = float(np.linalg.norm(sub.D, 2)), math.inf
-            else:
-                try:
-                    nb, fb = _ab13dd(sub)
-                except Exception:  # pragma: no cover - fall back to the numpy iteration
-                    from trms_hil.design.lti import hinf_norm
-
-                    h = hinf_norm(sub)
-                    nb, fb = h.norm, h.peak_w_rad_s
-            if nb > norm:
-                norm, fpeak = nb, fb
-    else:
-        norm, fpeak = math.inf, 0.0
+    norm, fpeak = _max_norm(subs) if stable else (math.inf, 0.0)
     ok = stable and norm <= gamma * (1.0 + rtol) and norm >= gamma_lower * (1.0 - rtol)
     return Verification(stable, mpr, norm, fpeak, float(gamma), bool(ok)), cl
+
+
+def _norm_of(sub: StateSpace) -> tuple[float, float]:
+    """(H∞ norm, peak frequency) of one stable block: slycot ``ab13dd`` to ``_AB13DD_TOL``."""
+    if sub.nstates == 0:
+        return float(np.linalg.norm(sub.D, 2)), math.inf
+    try:
+        return _ab13dd(sub)
+    except Exception:  # pragma: no cover - fall back to the numpy iteration
+        from trms_hil.design.lti import hinf_norm
+
+        h = hinf_norm(sub)
+        return h.norm, h.peak_w_rad_s
+
+
+def _max_norm(subs: list[StateSpace]) -> tuple[float, float]:
+    """The largest H∞ norm of the stable blocks and its peak frequency: the same values as
+    ``ab13dd`` to ``_AB13DD_TOL`` on every block, the maximum taken in block order.
+
+    Only the blocks that can hold the maximum get that accuracy. The blocks are visited
+    by decreasing DC gain (Frobenius; a guess of the order of their norms); the first gets the full
+    accuracy; each further one first gets ``ab13dd`` to ``_BOUND_TOL`` (Bruinsma-
+    Steinbuch stops at a lower bound g with no imaginary-axis Hamiltonian eigenvalue at
+    (1 + tol)·g, so the norm is at most (1 + tol)·g), and when that bound is below the
+    largest full-accuracy norm so far (with a 1e-3 margin) the block cannot hold the
+    maximum (its full-accuracy value, a lower bound of its norm, is below it too) and is
+    done; otherwise it gets the full accuracy as well. In a split design the axis that
+    did not set γ is far below it and costs about half an ``ab13dd``.
+    """
+    live = [(i, s) for i, s in enumerate(subs) if s.ninputs and s.noutputs]
+    if len(live) > 1:
+        live.sort(key=lambda it: -_dc_gain(it[1]))
+    exact: list[tuple[float, int, float]] = []  # (norm, -block index, peak frequency)
+    best = 0.0
+    for rank, (i, sub) in enumerate(live):
+        if rank and sub.nstates and best > 0.0:
+            bound = _ab13dd_bound(sub)
+            if bound is not None and bound * (1.0 + _BOUND_TOL) < best * (1.0 - 1e-3):
+                continue
+        nb, fb = _norm_of(sub)
+        exact.append((nb, -i, fb))
+        best = max(best, nb)
+    nb, _i, fb = max(exact, key=lambda e: (e[0], e[1]), default=(0.0, 0, 0.0))
+    return (nb, fb) if nb > 0.0 else (0.0, 0.0)  # ties: the first block in block order
+
+
+def _dc_gain(sub: StateSpace) -> float:
+    """Frobenius norm of the DC gain of a stable block (an ordering guess only)."""
+    g = sub.D
+    if sub.nstates:
+        _lu, _piv, x, info = lapack.dgesv(sub.A, sub.B)
+        if info != 0:
+            return 0.0
+        g = g - sub.C @ x
+    v = float(np.sum(g * g))
+    return v if math.isfinite(v) else 0.0
+
+
+def _ab13dd_bound(sub: StateSpace) -> float | None:
+    """ab13dd's norm to ``_BOUND_TOL`` (None if it fails)."""
+    try:
+        return _ab13dd(sub, _BOUND_TOL)[0]
+    except Exception:
+        return None
 
 
 def _feasible(f: float | None) -> bool:

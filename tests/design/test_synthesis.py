@@ -365,3 +365,33 @@ def test_max_norm_bounds_only_the_blocks_below_the_largest(
     monkeypatch.setattr(S, "_dc_gain", lambda s: -dc_gain(s))  # the wrong block first
     assert S._max_norm(subs) == full[big]
     assert len(exact) == 2
+
+
+@pytest.mark.parametrize(("wb", "searches"), [((5.0, 3.0), 1), ((1.0, 5.0), 2)])
+def test_other_axis_checked_at_the_final_gamma_by_the_verification(
+    monkeypatch: pytest.MonkeyPatch, wb: tuple[float, float], searches: int
+) -> None:
+    """With D11 != 0 (sb10fd's controllers) the axis that did not lead the search gets no
+    Riccati test at the final γ when the verification bounds its closed loop below γ (a
+    controller achieving less than γ exists); when it cannot (wb (1, 5): the midpoint
+    picks the wrong axis to lead, whose γ is infeasible for the other one) the test runs
+    and so does the search again. Either way γ and K are those of the search that tests
+    every block (verify=False defers nothing)."""
+    from trms_hil.design import synthesis as S
+
+    gp = build_generalized_plant(design_model("ndi").G, _weights(wb, 0.05, "both"))
+    ref = hinf_synthesize(gp.P, 4, 2, verify=False)
+    calls: list[object] = []
+    search = S._gamma_search
+    monkeypatch.setattr(S, "_gamma_search", lambda *a: calls.append(a) or search(*a))
+    tests: list[tuple[int, float]] = []
+    solve = S._solve
+    monkeypatch.setattr(S, "_solve", lambda p, g: tests.append((id(p), g)) or solve(p, g))
+    r = hinf_synthesize(gp.P, 4, 2)
+    assert len(calls) == searches
+    if searches == 1:  # at the final γ only the lead was tested
+        assert len({p for p, g in tests if g == r.gamma}) == 1
+    assert (r.gamma, r.gamma_lower, r.iterations) == (ref.gamma, ref.gamma_lower, ref.iterations)
+    for k in "ABCD":
+        assert np.array_equal(getattr(r.K, k), getattr(ref.K, k))
+    assert r.verification.ok

@@ -12,7 +12,9 @@ diagonal up to a permutation of states, inputs and outputs (the NDI design model
 diagonal weights: one problem per axis) is split into its independent sub-problems: γ is
 feasible iff it is feasible for every one, their Riccati solutions are the diagonal
 blocks of the whole problem's, and the central controller is the block-diagonal
-combination of the sub-problems' central controllers at the common γ. The controller at
+combination of the sub-problems' central controllers at the common γ (a sub-problem
+that did not lead the search is shown feasible at the final γ by its verified closed
+loop when its controller comes from sb10fd, see :func:`_certified`). The controller at
 the final γ comes from slycot's ``sb10fd`` (which itself does not check the coupling
 condition: it returns a destabilizing controller below γ_opt, so it is no feasibility test
 on its own). Every controller is then verified independently on the whole closed loop
@@ -212,8 +214,6 @@ class _Parts:
     ky: np.ndarray
     cx: np.ndarray
     cy: np.ndarray
-    cxx: tuple[Any, ...]  # np.ix_(cx, cx)
-    cyy: tuple[Any, ...]
     d11_upper: float  # ‖D11‖_F·(1 + 1e-12) >= _d11_bound(D11, D12, D21)
     D11: np.ndarray
     D12: np.ndarray
@@ -261,8 +261,8 @@ def _reduce_pattern(nz: np.ndarray, onz: np.ndarray, neg: np.ndarray) -> np.ndar
 
 
 def _structure(A: np.ndarray, B1: np.ndarray, C1: np.ndarray, m: int, p: int) -> tuple[Any, ...]:
-    """(kx, ky, cx, cy, Ew, Ez, cxx, cyy) of :class:`_Parts`: they depend on the sparsity
-    pattern of A, B1, C1 and the sizes only (cached per pattern; the arrays are read-only)."""
+    """(kx, ky, cx, cy, Ew, Ez) of :class:`_Parts`: they depend on the sparsity pattern of
+    A, B1, C1 and the sizes only (cached per pattern; the arrays are read-only)."""
     nz, bnz, cnz, neg = A != 0, B1 != 0, C1 != 0, np.diagonal(A) < 0
     key = b"s%d,%d,%d,%d:" % (*B1.shape, m, p) + b"".join(
         np.packbits(k).tobytes() for k in (nz, bnz, cnz, neg)
@@ -285,7 +285,7 @@ def _structure_pattern(
     out = (kx, ky, cx, cy, Ew, Ez)
     for a in out:
         a.flags.writeable = False
-    return (*out, np.ix_(cx, cx), np.ix_(cy, cy))
+    return out
 
 
 def _parts(P: StateSpace, ny: int, nu: int) -> _Parts:
@@ -294,16 +294,16 @@ def _parts(P: StateSpace, ny: int, nu: int) -> _Parts:
     B1, C1 = B[:, :nw], C[:nz]
     D1dot, Ddot1 = D[:nz, :], D[:, :nw]
     D11, D12, D21 = D[:nz, :nw], D[:nz, nw:], D[nz:, :nw]
-    kx, ky, cx, cy, Ew, Ez, cxx, cyy = _structure(A, B1, C1, P.ninputs, P.noutputs)
+    kx, ky, cx, cy, Ew, Ez = _structure(A, B1, C1, P.ninputs, P.noutputs)
     # X: H = [A 0; -C1'C1 -A'] - [B; -C1'D1.] R^-1 [D1.'C1  B']   (states kx)
-    Ax, Bx, C1x = A[np.ix_(kx, kx)], B[kx], C1[:, kx]
+    Ax, Bx, C1x = A.take(kx, 0).take(kx, 1), B.take(kx, 0), C1.take(kx, 1)
     nx = kx.size
     H0 = np.zeros((2 * nx, 2 * nx))
     H0[:nx, :nx] = Ax
     H0[nx:, :nx] = -C1x.T @ C1x
     H0[nx:, nx:] = -Ax.T
     # Y: J = [A' 0; -B1B1' -A] - [C'; -B1D.1'] Rt^-1 [D.1B1'  C]   (states ky)
-    Ay, B1y, Cy = A[np.ix_(ky, ky)], B1[ky], C[:, ky]
+    Ay, B1y, Cy = A.take(ky, 0).take(ky, 1), B1.take(ky, 0), C.take(ky, 1)
     nyy = ky.size
     J0 = np.zeros((2 * nyy, 2 * nyy))
     J0[:nyy, :nyy] = Ay.T
@@ -324,8 +324,6 @@ def _parts(P: StateSpace, ny: int, nu: int) -> _Parts:
         ky=ky,
         cx=cx,
         cy=cy,
-        cxx=cxx,
-        cyy=cyy,
         d11_upper=math.sqrt(float(np.sum(D11 * D11))) * (1.0 + 1e-12),
         D11=D11,
         D12=D12,
@@ -355,10 +353,16 @@ def components(sys: StateSpace) -> list[tuple[np.ndarray, np.ndarray, np.ndarray
     component, every matrix is block diagonal, exactly (zeros are tested as zeros).
     Components are ordered by their smallest node (states first, then inputs, outputs).
     """
+    key, masks = _pattern_key(sys)
     n, m, p = sys.nstates, sys.ninputs, sys.noutputs
+    return _pattern_cached(b"c" + key, lambda: _components(n, m, p, *masks))
+
+
+def _pattern_key(sys: StateSpace) -> tuple[bytes, tuple[np.ndarray, ...]]:
+    """The sparsity pattern of a system as a dict key, and its masks (A, B, C, D != 0)."""
     masks = (sys.A != 0, sys.B != 0, sys.C != 0, sys.D != 0)
-    key = b"c%d,%d,%d:" % (n, m, p) + b"".join(np.packbits(k).tobytes() for k in masks)
-    return _pattern_cached(key, lambda: _components(n, m, p, *masks))
+    key = b"%d,%d,%d:" % (sys.nstates, sys.ninputs, sys.noutputs)
+    return key + b"".join(np.packbits(k).tobytes() for k in masks), masks
 
 
 def _components(
@@ -391,9 +395,10 @@ def _components(
 
 def _sub(sys: StateSpace, xs: np.ndarray, ins: np.ndarray, outs: np.ndarray) -> StateSpace:
     """The subsystem on states ``xs``, inputs ``ins``, outputs ``outs``."""
+    A, B, C, D = sys.A, sys.B, sys.C, sys.D
     return StateSpace(
-        sys.A[np.ix_(xs, xs)], sys.B[np.ix_(xs, ins)], sys.C[np.ix_(outs, xs)],
-        sys.D[np.ix_(outs, ins)],
+        A.take(xs, 0).take(xs, 1), B.take(xs, 0).take(ins, 1), C.take(outs, 0).take(xs, 1),
+        D.take(outs, 0).take(ins, 1),
     )  # fmt: skip
 
 
@@ -413,6 +418,8 @@ class _Block:
     ny: int
     nu: int
     parts: _Parts
+    yi: np.ndarray | None = None  # its measurements among the whole plant's y
+    ui: np.ndarray | None = None  # its controls among the whole plant's u
 
 
 def _blocks(P: StateSpace, ny: int, nu: int) -> list[_Block]:
@@ -421,6 +428,20 @@ def _blocks(P: StateSpace, ny: int, nu: int) -> list[_Block]:
     A split is used only when every component has states, exogenous inputs, controls,
     errors and measurements; otherwise the whole plant is one block.
     """
+    if P.nstates > 0:
+        key, _masks = _pattern_key(P)
+        plan = _pattern_cached(b"b%d,%d;" % (ny, nu) + key, lambda: _split_plan(P, ny, nu))
+    else:
+        plan = _split_plan(P, ny, nu)
+    blocks = []
+    for xs, ins, outs, bny, bnu, yi, ui in plan:
+        sub = P if len(plan) == 1 else _sub(P, xs, ins, outs)
+        blocks.append(_Block(xs, ins, outs, sub, bny, bnu, _parts(sub, bny, bnu), yi, ui))
+    return blocks
+
+
+def _split_plan(P: StateSpace, ny: int, nu: int) -> list[tuple[Any, ...]]:
+    """The blocks of :func:`_blocks` as index arrays (they depend on the pattern only)."""
     nw, nz = P.ninputs - nu, P.noutputs - ny
     whole = [(np.arange(P.nstates), np.arange(P.ninputs), np.arange(P.noutputs))]
     comps = components(P) if P.nstates > 0 else whole
@@ -435,12 +456,11 @@ def _blocks(P: StateSpace, ny: int, nu: int) -> list[_Block]:
             ):
                 comps = whole
                 break
-    blocks = []
+    plan = []
     for xs, ins, outs in comps:
-        sub = P if len(comps) == 1 else _sub(P, xs, ins, outs)
         bny, bnu = int(np.count_nonzero(outs >= nz)), int(np.count_nonzero(ins >= nw))
-        blocks.append(_Block(xs, ins, outs, sub, bny, bnu, _parts(sub, bny, bnu)))
-    return blocks
+        plan.append((xs, ins, outs, bny, bnu, outs[outs >= nz] - nz, ins[ins >= nw] - nw))
+    return plan
 
 
 def gamma_feasible(P: StateSpace, ny: int, nu: int, gamma: float) -> bool:
@@ -480,7 +500,7 @@ def _solve(p: _Parts, gamma: float) -> tuple[float | None, np.ndarray | None, np
     Y = _riccati(p.J0, p.Lt, p.Rt0 - g2 * p.Ez, p.Rrt)
     if Y is None:
         return None, X, None
-    XY = X[p.cxx] @ Y[p.cyy]
+    XY = X.take(p.cx, 0).take(p.cx, 1) @ Y.take(p.cy, 0).take(p.cy, 1)
     if XY.size == 0:
         return math.log(1e-300 / g2), X, Y
     wr, wi, _vl, _vr, info = lapack.dgeev(XY, compute_vl=0, compute_vr=0)
@@ -538,6 +558,13 @@ def _central(
     return StateSpace(Ak, -ZL, F, np.zeros((nu, ny))), (float(rc),)
 
 
+def _central_applies(b: _Block) -> bool:
+    """:func:`_central` gives this block's controller (D11 = 0 and D22 = 0), else sb10fd."""
+    nw, nz = b.P.ninputs - b.nu, b.P.noutputs - b.ny
+    D = b.P.D
+    return not (np.any(D[:nz, :nw]) or np.any(D[nz:, nw:]))
+
+
 def _sb10fd(P: StateSpace, ny: int, nu: int, gamma: float):
     from slycot.exceptions import SlycotError
 
@@ -572,6 +599,9 @@ def _controller(
     nw, nz = P.ninputs - nu, P.noutputs - ny
     parts = []
     for i, b in enumerate(blocks):
+        if not _central_applies(b):
+            parts.append((b, *_sb10fd(b.P, b.ny, b.nu, gamma)))
+            continue
         sol = sols.get(i)
         if sol is None or sol[0] != gamma:
             f, X, Y = _solve(b.parts, gamma)
@@ -587,13 +617,13 @@ def _controller(
     Ck, Dk = np.zeros((nu, nk)), np.zeros((nu, ny))
     off = 0
     for b, K, _r in parts:
-        yi = b.out[b.out >= nz] - nz
-        ui = b.inp[b.inp >= nw] - nw
+        yi = b.out[b.out >= nz] - nz if b.yi is None else b.yi
+        ui = b.inp[b.inp >= nw] - nw if b.ui is None else b.ui
         s = slice(off, off + K.nstates)
         Ak[s, s] = K.A
         Bk[s, yi] = K.B
         Ck[ui, s] = K.C
-        Dk[np.ix_(ui, yi)] = K.D
+        Dk[ui[:, None], yi] = K.D
         off += K.nstates
     m = min(len(r) for _b, _K, r in parts)
     rcond = tuple(float(min(r[i] for _b, _K, r in parts)) for i in range(m))
@@ -660,6 +690,21 @@ def verify_controller(
         The check and the closed loop Fl(P, K).
     """
 
+    v, cl, _comps, _bounds = _verify(P, K, ny, nu, gamma, gamma_lower, rtol)
+    return v, cl
+
+
+def _verify(
+    P: StateSpace,
+    K: StateSpace,
+    ny: int,
+    nu: int,
+    gamma: float,
+    gamma_lower: float,
+    rtol: float,
+) -> tuple[Verification, StateSpace, list[Any], list[float] | None]:
+    """:func:`verify_controller`, and the closed loop's blocks (:func:`components`) with
+    an upper bound of each one's H∞ norm (None when the loop is not stable)."""
     cl = feedback_lft(P, K, ny, nu)
     comps = components(cl) if cl.nstates else []
     mpr = -math.inf
@@ -670,9 +715,14 @@ def verify_controller(
         if xs.size:
             mpr = max(mpr, float(np.linalg.eigvals(sub.A).real.max()))
     stable = mpr < 0.0
-    norm, fpeak = _max_norm(subs) if stable else (math.inf, 0.0)
+    bounds: list[float] | None = None
+    if stable:
+        bounds = []
+        norm, fpeak = _max_norm(subs, bounds)
+    else:
+        norm, fpeak = math.inf, 0.0
     ok = stable and norm <= gamma * (1.0 + rtol) and norm >= gamma_lower * (1.0 - rtol)
-    return Verification(stable, mpr, norm, fpeak, float(gamma), bool(ok)), cl
+    return Verification(stable, mpr, norm, fpeak, float(gamma), bool(ok)), cl, comps, bounds
 
 
 def _norm_of(sub: StateSpace) -> tuple[float, float]:
@@ -688,7 +738,7 @@ def _norm_of(sub: StateSpace) -> tuple[float, float]:
         return h.norm, h.peak_w_rad_s
 
 
-def _max_norm(subs: list[StateSpace]) -> tuple[float, float]:
+def _max_norm(subs: list[StateSpace], bounds: list[float] | None = None) -> tuple[float, float]:
     """The largest H∞ norm of the stable blocks and its peak frequency: the same values as
     ``ab13dd`` to ``_AB13DD_TOL`` on every block, the maximum taken in block order.
 
@@ -700,21 +750,27 @@ def _max_norm(subs: list[StateSpace]) -> tuple[float, float]:
     largest full-accuracy norm so far (with a 1e-3 margin) the block cannot hold the
     maximum (its full-accuracy value, a lower bound of its norm, is below it too) and is
     done; otherwise it gets the full accuracy as well. In a split design the axis that
-    did not set γ is far below it and costs about half an ``ab13dd``.
+    did not set γ is far below it and costs about half an ``ab13dd``. ``bounds``, if
+    given, receives an upper bound of every block's norm (block order).
     """
     live = [(i, s) for i, s in enumerate(subs) if s.ninputs and s.noutputs]
     if len(live) > 1:
         live.sort(key=lambda it: -_dc_gain(it[1]))
     exact: list[tuple[float, int, float]] = []  # (norm, -block index, peak frequency)
+    upper = [0.0] * len(subs)  # blocks without inputs or outputs: norm 0
     best = 0.0
     for rank, (i, sub) in enumerate(live):
         if rank and sub.nstates and best > 0.0:
             bound = _ab13dd_bound(sub)
             if bound is not None and bound * (1.0 + _BOUND_TOL) < best * (1.0 - 1e-3):
+                upper[i] = bound * (1.0 + _BOUND_TOL)
                 continue
         nb, fb = _norm_of(sub)
         exact.append((nb, -i, fb))
+        upper[i] = nb * (1.0 + _AB13DD_TOL) if sub.nstates else nb
         best = max(best, nb)
+    if bounds is not None:
+        bounds[:] = upper
     nb, _i, fb = max(exact, key=lambda e: (e[0], e[1]), default=(0.0, 0, 0.0))
     return (nb, fb) if nb > 0.0 else (0.0, 0.0)  # ties: the first block in block order
 
@@ -739,25 +795,70 @@ def _ab13dd_bound(sub: StateSpace) -> float | None:
         return None
 
 
+def _certified(
+    pending: list[int],
+    blocks: list[_Block],
+    P: StateSpace,
+    comps: list[Any],
+    bounds: list[float] | None,
+    gamma: float,
+) -> bool:
+    """Every pending block is feasible at γ by construction: its closed loop (the
+    closed-loop blocks on its plant states) is stable, which the verification found, and
+    its H∞ norm is bounded below γ·(1 − 1e-2): a stabilizing controller with
+    ‖Fl(P_i, K_i)‖∞ < γ exists, which is what the Glover-Doyle test at γ decides. So its
+    Riccati test at γ, the last test of the search, is not run; the axis that did not
+    set γ of a split design is far below it."""
+    if bounds is None:
+        return False
+    n = P.nstates
+    owner = np.empty(n, dtype=np.intp)
+    for i, b in enumerate(blocks):
+        owner[b.x] = i
+    limit = gamma * (1.0 - 1e-2)
+    seen = set()
+    for (xs, _ins, _outs), ub in zip(comps, bounds, strict=True):
+        px = xs[xs < n]
+        if px.size == 0:
+            continue
+        mine = owner.take(px)
+        i = int(mine[0])
+        if not (mine == i).all():
+            return False  # a closed-loop block over several plant blocks: no per-block bound
+        if i in pending:
+            if not ub < limit:
+                return False
+            seen.add(i)
+    return len(seen) == len(pending)
+
+
 def _feasible(f: float | None) -> bool:
     return f is not None and f < 0.0
 
 
 def _gamma_search(
-    blocks: list[_Block], gamma_min: float, gamma_max: float, rtol: float
-) -> tuple[float, float, int, dict[int, tuple[float, np.ndarray, np.ndarray]]] | None:
+    blocks: list[_Block],
+    gamma_min: float,
+    gamma_max: float,
+    rtol: float,
+    defer: frozenset[int] = frozenset(),
+) -> tuple[float, float, int, dict[int, tuple[float, np.ndarray, np.ndarray]], list[int]] | None:
     """The smallest feasible γ of the grid (see :func:`hinf_synthesize`), or None if
     ``gamma_max`` is infeasible.
 
-    Returns (γ, γ_lower, tests, solutions): γ_lower the infeasible grid point below γ (0
-    if none was tested), ``solutions[i] = (γ_i, X, Y)`` of block i at the last γ_i it
-    was found feasible.
+    Returns (γ, γ_lower, tests, solutions, pending): γ_lower the infeasible grid point
+    below γ (0 if none was tested), ``solutions[i] = (γ_i, X, Y)`` of block i at the last
+    γ_i it was found feasible, ``pending`` the blocks of ``defer`` whose test at γ was
+    left to the caller (γ is the answer if they are feasible there; else the search
+    must run again without ``defer``).
 
     γ is feasible iff it is for every block. The first test is the bracket's midpoint on
     log γ (when feasible, ``gamma_max`` is too: feasibility is monotone in γ, and it is
     not tested), every block evaluated. Then one block leads: the search runs on it
     alone, and the others are checked only at the γ it returns (where their X, Y are
-    needed for the controller anyway). If one of them fails there, that γ is a lower
+    needed for the controller anyway; those in ``defer``, whose controller comes from
+    sb10fd, are left to the verification, :func:`_certified`). If one of them fails
+    there, that γ is a lower
     bound for all and the search goes on above it with that block leading. A block found
     feasible at a γ that is infeasible for another one is feasible at every γ the search
     can still return and is not tested again.
@@ -810,21 +911,29 @@ def _gamma_search(
             lo_vals.get(lead), hi_vals[lead], gamma_min, step,
         )  # fmt: skip
         its += n
-        failing = []
+        failing, pending = [], []
         for i in undecided:
             if i != lead and not (i in sols and sols[i][0] == grid(hi_k)):
+                if i in defer:
+                    pending.append(i)
+                    continue
                 f = solve(i, hi_k)
                 if not _feasible(f):
                     failing.append((i, f))
         if not failing:
             break
+        for i in pending:  # the search goes on: they are tested as the others
+            f = solve(i, hi_k)
+            if not _feasible(f):
+                failing.append((i, f))
+        defer, pending = frozenset(), []
         # hi_k is infeasible for all: go on above it with a failing block leading
         lo_k, lo_tested = hi_k, True
         lo_vals = dict(failing)
         undecided = [i for i, _f in failing]
         lead = max(undecided, key=badness)
         hi_k = k_all
-    return grid(hi_k), (grid(lo_k) if lo_tested else 0.0), its, sols
+    return grid(hi_k), (grid(lo_k) if lo_tested else 0.0), its, sols, pending
 
 
 def _search_block(
@@ -958,7 +1067,9 @@ def hinf_synthesize(
     with blas_single_thread():
         _check_ranks(P, ny, nu)
         blocks = _blocks(P, ny, nu)
-        found = _gamma_search(blocks, gamma_min, gamma_max, rtol)
+        # the other blocks' last test can come from the verification: see _certified
+        defer = frozenset(i for i, b in enumerate(blocks) if not _central_applies(b))
+        found = _gamma_search(blocks, gamma_min, gamma_max, rtol, defer if verify else frozenset())
         if found is None:
             _sb10fd(P, ny, nu, gamma_max)  # raises the structural cause, if there is one
             raise SynthesisError(
@@ -966,11 +1077,20 @@ def hinf_synthesize(
                 f"{gamma_max:g} (the weights ask for more than the plant can do: lower Wp "
                 "bandwidth, raise A, or lower Wu/Wn)"
             )
-        hi, g_lower, its, sols = found
+        hi, g_lower, its, sols, pending = found
         g_use = hi * (1.0 + backoff)
         K, rcond = _controller(P, blocks, ny, nu, g_use, sols)
         if verify:
-            v, cl = verify_controller(P, K, ny, nu, g_use, g_lower, rtol=max(rtol, 1e-6))
+            vtol = max(rtol, 1e-6)
+            v, cl, comps, bounds = _verify(P, K, ny, nu, g_use, g_lower, vtol)
+            if pending and not (v.ok and _certified(pending, blocks, P, comps, bounds, hi)):
+                if not all(_feasible(_solve(blocks[i].parts, hi)[0]) for i in pending):
+                    found = _gamma_search(blocks, gamma_min, gamma_max, rtol)
+                    assert found is not None  # gamma_max was feasible
+                    hi, g_lower, its, sols, _p = found
+                    g_use = hi * (1.0 + backoff)
+                    K, rcond = _controller(P, blocks, ny, nu, g_use, sols)
+                    v, cl, comps, bounds = _verify(P, K, ny, nu, g_use, g_lower, vtol)
             if not v.ok:
                 raise SynthesisError(
                     "H-infinity synthesis: verification failed "

@@ -35,9 +35,10 @@ def rob(moi):  # type: ignore[no-untyped-def]
 def test_no_unstable_plant_in_a_corner_including_campaign(moi, variant: int) -> None:  # type: ignore[no-untyped-def]
     """0 diverged or limit-cycling loops over 16 corners (slow and fast first) and 16
     interior plants; the nominal 6-state plant (the demo's) meets the spec (2.0/2.5 s,
-    2 %). (The nominal 7-state truth plant does not: its Coulomb friction, absent from the
-    design model, holds the yaw off the reference for seconds; docs/design.md, "What moves
-    the box".)"""
+    2 %). (The nominal 7-state truth plant is not asserted: its Coulomb friction, absent
+    from the design model, holds the yaw near the band's edge; the session-5 yaw weights
+    settle it within 2.15 s on the full campaign's nominal, 202f14e's took 4.8 s;
+    docs/design.md, "What moves the box".)"""
     sc = dataclasses.replace(load_scenario("default"), duration_s=30.0, plant_variant=variant)
     spec = CampaignSpec(sc, plants=16, corners=16, seed=21)
     res = run_campaign([moi], ["moi"], spec)

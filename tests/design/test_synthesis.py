@@ -367,7 +367,7 @@ def test_max_norm_bounds_only_the_blocks_below_the_largest(
     assert len(exact) == 2
 
 
-@pytest.mark.parametrize(("wb", "searches"), [((5.0, 3.0), 1), ((1.0, 5.0), 2)])
+@pytest.mark.parametrize(("wb", "searches"), [((1.0, 3.0), 1), ((1.0, 5.0), 2)])
 def test_other_axis_checked_at_the_final_gamma_by_the_verification(
     monkeypatch: pytest.MonkeyPatch, wb: tuple[float, float], searches: int
 ) -> None:
@@ -395,3 +395,31 @@ def test_other_axis_checked_at_the_final_gamma_by_the_verification(
     for k in "ABCD":
         assert np.array_equal(getattr(r.K, k), getattr(ref.K, k))
     assert r.verification.ok
+
+
+def test_sb10fd_failing_on_the_deferred_axis_falls_back_to_its_test(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """sb10fd raising for the axis whose test was deferred (its Riccati equation has no
+    solution at the leading axis's γ) is not an error by itself: that axis is tested,
+    and the controller formed again (here the test passes, so the second sb10fd call,
+    which succeeds, gives the same controller as the search that tests every block)."""
+    from trms_hil.design import synthesis as S
+
+    gp = build_generalized_plant(design_model("ndi").G, _weights((1.0, 3.0), 0.05, "both"))
+    ref = hinf_synthesize(gp.P, 4, 2, verify=False)
+    sb10fd = S._sb10fd
+    raised: list[float] = []
+
+    def once(P: StateSpace, ny: int, nu: int, gamma: float) -> object:
+        if len(raised) == 0 and P.nstates < gp.P.nstates:
+            raised.append(gamma)
+            raise SynthesisError("sb10fd: the Y-Riccati equation has no stabilizing solution")
+        return sb10fd(P, ny, nu, gamma)
+
+    monkeypatch.setattr(S, "_sb10fd", once)
+    r = hinf_synthesize(gp.P, 4, 2)
+    assert raised == [ref.gamma]
+    assert (r.gamma, r.gamma_lower) == (ref.gamma, ref.gamma_lower)
+    for k in "ABCD":
+        assert np.array_equal(getattr(r.K, k), getattr(ref.K, k))

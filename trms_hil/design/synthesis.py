@@ -296,14 +296,14 @@ def _parts(P: StateSpace, ny: int, nu: int) -> _Parts:
     D11, D12, D21 = D[:nz, :nw], D[:nz, nw:], D[nz:, :nw]
     kx, ky, cx, cy, Ew, Ez = _structure(A, B1, C1, P.ninputs, P.noutputs)
     # X: H = [A 0; -C1'C1 -A'] - [B; -C1'D1.] R^-1 [D1.'C1  B']   (states kx)
-    Ax, Bx, C1x = A.take(kx, 0).take(kx, 1), B.take(kx, 0), C1.take(kx, 1)
+    Ax, Bx, C1x = A[np.ix_(kx, kx)], B[kx], C1[:, kx]  # (layouts: see _sub)
     nx = kx.size
     H0 = np.zeros((2 * nx, 2 * nx))
     H0[:nx, :nx] = Ax
     H0[nx:, :nx] = -C1x.T @ C1x
     H0[nx:, nx:] = -Ax.T
     # Y: J = [A' 0; -B1B1' -A] - [C'; -B1D.1'] Rt^-1 [D.1B1'  C]   (states ky)
-    Ay, B1y, Cy = A.take(ky, 0).take(ky, 1), B1.take(ky, 0), C.take(ky, 1)
+    Ay, B1y, Cy = A[np.ix_(ky, ky)], B1[ky], C[:, ky]
     nyy = ky.size
     J0 = np.zeros((2 * nyy, 2 * nyy))
     J0[:nyy, :nyy] = Ay.T
@@ -395,11 +395,9 @@ def _components(
 
 def _sub(sys: StateSpace, xs: np.ndarray, ins: np.ndarray, outs: np.ndarray) -> StateSpace:
     """The subsystem on states ``xs``, inputs ``ins``, outputs ``outs``."""
-    A, B, C, D = sys.A, sys.B, sys.C, sys.D
-    return StateSpace(
-        A.take(xs, 0).take(xs, 1), B.take(xs, 0).take(ins, 1), C.take(outs, 0).take(xs, 1),
-        D.take(outs, 0).take(ins, 1),
-    )  # fmt: skip
+    # (this indexing, not take(): its results are F-ordered, which fixes the BLAS paths of
+    # the products formed from them, so the bits of X, Y and the central controller)
+    return StateSpace(sys.A[xs][:, xs], sys.B[xs][:, ins], sys.C[outs][:, xs], sys.D[outs][:, ins])
 
 
 @dataclass(frozen=True)
@@ -500,7 +498,7 @@ def _solve(p: _Parts, gamma: float) -> tuple[float | None, np.ndarray | None, np
     Y = _riccati(p.J0, p.Lt, p.Rt0 - g2 * p.Ez, p.Rrt)
     if Y is None:
         return None, X, None
-    XY = X.take(p.cx, 0).take(p.cx, 1) @ Y.take(p.cy, 0).take(p.cy, 1)
+    XY = X[p.cx][:, p.cx] @ Y[p.cy][:, p.cy]
     if XY.size == 0:
         return math.log(1e-300 / g2), X, Y
     wr, wi, _vl, _vr, info = lapack.dgeev(XY, compute_vl=0, compute_vr=0)
@@ -702,9 +700,12 @@ def _verify(
     gamma: float,
     gamma_lower: float,
     rtol: float,
+    first: np.ndarray | None = None,
 ) -> tuple[Verification, StateSpace, list[Any], list[float] | None]:
     """:func:`verify_controller`, and the closed loop's blocks (:func:`components`) with
-    an upper bound of each one's H∞ norm (None when the loop is not stable)."""
+    an upper bound of each one's H∞ norm (None when the loop is not stable). ``first``:
+    plant states whose closed-loop blocks are likely to hold the norm (those of the block
+    that set γ), visited first by :func:`_max_norm`."""
     cl = feedback_lft(P, K, ny, nu)
     comps = components(cl) if cl.nstates else []
     mpr = -math.inf
@@ -718,7 +719,13 @@ def _verify(
     bounds: list[float] | None = None
     if stable:
         bounds = []
-        norm, fpeak = _max_norm(subs, bounds)
+        order = None
+        if first is not None and len(comps) > 1:
+            mark = np.zeros(cl.nstates, dtype=bool)
+            mark[first] = True
+            lead = [bool(mark.take(xs).any()) for xs, _i, _o in comps]
+            order = sorted(range(len(comps)), key=lambda j: not lead[j])
+        norm, fpeak = _max_norm(subs, bounds, order)
     else:
         norm, fpeak = math.inf, 0.0
     ok = stable and norm <= gamma * (1.0 + rtol) and norm >= gamma_lower * (1.0 - rtol)
@@ -738,13 +745,15 @@ def _norm_of(sub: StateSpace) -> tuple[float, float]:
         return h.norm, h.peak_w_rad_s
 
 
-def _max_norm(subs: list[StateSpace], bounds: list[float] | None = None) -> tuple[float, float]:
+def _max_norm(
+    subs: list[StateSpace], bounds: list[float] | None = None, order: list[int] | None = None
+) -> tuple[float, float]:
     """The largest H∞ norm of the stable blocks and its peak frequency: the same values as
     ``ab13dd`` to ``_AB13DD_TOL`` on every block, the maximum taken in block order.
 
     Only the blocks that can hold the maximum get that accuracy. The blocks are visited
-    by decreasing DC gain (Frobenius; a guess of the order of their norms); the first gets the full
-    accuracy; each further one first gets ``ab13dd`` to ``_BOUND_TOL`` (Bruinsma-
+    in ``order`` if given, else by decreasing DC gain (Frobenius; a guess of the order of
+    their norms); the first gets the full accuracy; each further one first gets ``ab13dd`` to ``_BOUND_TOL`` (Bruinsma-
     Steinbuch stops at a lower bound g with no imaginary-axis Hamiltonian eigenvalue at
     (1 + tol)·g, so the norm is at most (1 + tol)·g), and when that bound is below the
     largest full-accuracy norm so far (with a 1e-3 margin) the block cannot hold the
@@ -753,9 +762,12 @@ def _max_norm(subs: list[StateSpace], bounds: list[float] | None = None) -> tupl
     did not set γ is far below it and costs about half an ``ab13dd``. ``bounds``, if
     given, receives an upper bound of every block's norm (block order).
     """
-    live = [(i, s) for i, s in enumerate(subs) if s.ninputs and s.noutputs]
-    if len(live) > 1:
-        live.sort(key=lambda it: -_dc_gain(it[1]))
+    if order is not None:
+        live = [(i, subs[i]) for i in order if subs[i].ninputs and subs[i].noutputs]
+    else:
+        live = [(i, s) for i, s in enumerate(subs) if s.ninputs and s.noutputs]
+        if len(live) > 1:
+            live.sort(key=lambda it: -_dc_gain(it[1]))
     exact: list[tuple[float, int, float]] = []  # (norm, -block index, peak frequency)
     upper = [0.0] * len(subs)  # blocks without inputs or outputs: norm 0
     best = 0.0
@@ -957,15 +969,17 @@ def _search_block(
     finite there), and for large γ, where X and Y tend to their H2 values, it is a line
     of slope −2. Where both ends have a value: inverse quadratic interpolation through
     the three latest values when it lands inside the bracket, else regula falsi
-    (Illinois); a secant through the two latest feasible points while only that side has
-    one (f being convex there, the secant lands at or below γ_opt and brackets it); with
-    a single value, the line of slope −2 through it; bisection on u otherwise. An
-    estimate from the feasible side only is kept at least 5 % of the bracket away from
-    its infeasible end. Only the number of tests depends on these estimates, not the
+    (Illinois). While only the feasible side has values: a secant through the two
+    latest on h = γ²/ρ(XY) − 1 = exp(−f) − 1 against γ, nearly linear where ρ has a pole
+    just below (X or Y blowing up where they cease to exist: then the edge is theirs
+    and f does not cross 0 there); with a single value and the infeasible end untested,
+    the line of slope −2 through it; bisection on u otherwise. An estimate from the
+    feasible side only is kept at least 5 % of the bracket away from its infeasible
+    end. Only the number of tests depends on these estimates, not the
     grid point returned.
     """
     its = 0
-    prev: tuple[float, float] | None = None  # an earlier feasible (u, f)
+    prev: tuple[float, float] | None = None  # an earlier feasible (γ, f)
     side = 0
     u_min = math.log(gamma_min)
     pts: list[tuple[float, float]] = []
@@ -988,15 +1002,22 @@ def _search_block(
                     )
                     if ulo < q < uhi:
                         u = q
-        else:
-            if f_hi is not None and prev is not None and prev[1] != f_hi:
-                up, fp = prev
-                u = uhi - f_hi * (uhi - up) / (f_hi - fp)
-            elif f_hi is not None:
-                u = uhi + 0.5 * f_hi
+        elif f_hi is not None and prev is not None and prev[1] != f_hi:
+            # secant on h = γ²/ρ(XY) − 1 = exp(−f) − 1 against γ: nearly linear where ρ
+            # has a pole just below (X or Y blowing up at the edge of their existence)
+            glo, ghi, (gp, fp) = math.exp(ulo), math.exp(uhi), prev
+            h_hi, h_p = math.expm1(-f_hi), math.expm1(-fp)
+            g = ghi - h_hi * (ghi - gp) / (h_hi - h_p)
+            if lo_tested and f_lo is None:  # X or Y does not exist at lo
+                u = math.log(g) if glo < g < ghi else 0.5 * (ulo + uhi)
             else:
-                u = 0.5 * (ulo + uhi)
-            u = max(u, ulo + 0.05 * (uhi - ulo))  # a poor estimate: not to the far end
+                u = math.log(max(g, glo + 0.05 * (ghi - glo)))  # not to the far end
+        elif lo_tested and f_lo is None:
+            u = 0.5 * (ulo + uhi)
+        elif f_hi is not None and not lo_tested:
+            u = max(uhi + 0.5 * f_hi, ulo + 0.05 * (uhi - ulo))  # the line of slope −2
+        else:
+            u = 0.5 * (ulo + uhi)
         k = min(max(round(u / step), lo_k + 1), hi_k - 1)
         its += 1
         f = solve(k)
@@ -1004,7 +1025,7 @@ def _search_block(
             pts.append((k * step, f))
         if _feasible(f):
             if f_hi is not None:
-                prev = (uhi, f_hi)
+                prev = (math.exp(uhi), f_hi)
             hi_k, f_hi = k, f
             if side == 1 and f_lo is not None:
                 f_lo *= 0.5  # Illinois: halve the value kept twice
@@ -1079,16 +1100,30 @@ def hinf_synthesize(
             )
         hi, g_lower, its, sols, pending = found
         g_use = hi * (1.0 + backoff)
-        K, rcond = _controller(P, blocks, ny, nu, g_use, sols)
+        try:
+            K, rcond = _controller(P, blocks, ny, nu, g_use, sols)
+            failed = False
+        except SynthesisError:  # sb10fd: a pending block may be infeasible at hi
+            if not pending:
+                raise
+            failed = True
         if verify:
             vtol = max(rtol, 1e-6)
-            v, cl, comps, bounds = _verify(P, K, ny, nu, g_use, g_lower, vtol)
-            if pending and not (v.ok and _certified(pending, blocks, P, comps, bounds, hi)):
+            certified = False
+            if not failed:
+                led = [b.x for i, b in enumerate(blocks) if i not in pending]
+                first = np.concatenate(led) if pending and led else None
+                v, cl, comps, bounds = _verify(P, K, ny, nu, g_use, g_lower, vtol, first)
+                certified = v.ok and _certified(pending, blocks, P, comps, bounds, hi)
+            if pending and not certified:
+                # the deferred tests; if one fails, the search that tests every block
                 if not all(_feasible(_solve(blocks[i].parts, hi)[0]) for i in pending):
                     found = _gamma_search(blocks, gamma_min, gamma_max, rtol)
                     assert found is not None  # gamma_max was feasible
                     hi, g_lower, its, sols, _p = found
                     g_use = hi * (1.0 + backoff)
+                    failed = True
+                if failed:  # (sb10fd's error, if any, is raised here as without deferring)
                     K, rcond = _controller(P, blocks, ny, nu, g_use, sols)
                     v, cl, comps, bounds = _verify(P, K, ny, nu, g_use, g_lower, vtol)
             if not v.ok:

@@ -36,6 +36,7 @@ from sim.validate import (
 )
 from trms_hil.core.errors import ConfigError, LinkError
 from trms_hil.links.base import Link
+from trms_hil.runtime.gcpolicy import CycleCollector
 from trms_hil.runtime.loop import ServiceLoop
 from trms_hil.runtime.pacing import LockstepPacer, RealTimePacer
 from trms_hil.runtime.state import SafetyLimits, State, max_timeout_periods
@@ -380,6 +381,9 @@ def run_service(
     t_sim = 0.0
     exit_reason = "duration reached"
     error: LinkError | None = None
+    # the run's garbage is collected at a fixed point of the cycle, after its write,
+    # instead of inside whichever cycle crosses the threshold (runtime/gcpolicy.py)
+    collector = CycleCollector()
     try:
         beats.poll()  # the rig locks to this service on its heartbeat
         if not lockstep:
@@ -407,6 +411,7 @@ def run_service(
                 break
             loop.ingest(tick.frames)
             loop.cycle(tick.now_s, tick.t_read)
+            collector.poll()
             beats.poll()
             if alarm is not None and alarm.count:
                 alarm.drain(gcs)
@@ -430,6 +435,7 @@ def run_service(
                 link.send(ArmCommand(arm=False))
         except Exception:  # the link may be gone; the rig cuts its motors on timeout
             pass
+        collector.close()
         if privileges is not None:
             privileges.release()
             sys.setswitchinterval(switch_interval)
@@ -450,6 +456,7 @@ def run_service(
         "link": link.all_counters(),
         "codec": link.codec_counters(),
         "pacing": asdict(pacer.stats),
+        "gc": {"collections": list(collector.collections)},
     }
     if rec_stats is not None:
         counters["telemetry"] = rec_stats.to_json()

@@ -76,7 +76,7 @@ class SensorModel:
     def measure(self, x: Sequence[float]) -> Measurement:
         """Sample the state ``x``; returns the measurement as delayed by the spec."""
         s = self.spec
-        n = self.rng.standard_normal(6)
+        n = self.rng.standard_normal(6).tolist()  # plain floats: the same IEEE operations, cheaper
         res = s.encoder_resolution_rad
         m = Measurement(
             pitch_rad=quantize(x[0] + s.noise_std_rad[0] * n[0], res),

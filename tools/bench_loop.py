@@ -6,6 +6,10 @@ cycle_us_median, cycle_us_p99 : decode-to-encode compute time of one cycle insid
     service (the archive's ``compute_s``), lockstep run over MAVLink UDP.
 lockstep_rtf_mavlink, lockstep_rtf_inproc : simulated seconds per wall second of the
     default 80 s scenario (rig process over MAVLink UDP loopback / rig core in-process).
+    The wall time is the service's (summary ``wall_s``): it includes the wait for the
+    rig's first sample (the rig process starting up). Beside them
+    ``lockstep_first_sample_ms_mavlink`` (that wait) and ``lockstep_rtf_mavlink_stepping``
+    (simulated seconds per wall second without it: the loop's own speed).
 rt1k_late_vs_bare : late cycles of the service loop at 1 kHz (real-time demos over UDP
     loopback, ``RT1K_S`` seconds in all, default 30) over those of a bare timer loop (the
     same pacer, the same privileges, nothing else) in the same run: the two alternate in
@@ -132,6 +136,10 @@ def run(long: bool = False) -> dict:
             # the service's own wall time (summary), without process start-up
             summary = json.loads((tmp / link / "summary.json").read_text())
             out[f"lockstep_rtf_{link}"] = round(sim_s / summary["wall_s"], 1)
+            if link == "mavlink":
+                first = summary["counters"]["pacing"].get("first_sample_wait_s", 0.0)
+                out["lockstep_first_sample_ms_mavlink"] = round(first * 1e3, 1)
+                out["lockstep_rtf_mavlink_stepping"] = round(sim_s / (summary["wall_s"] - first), 1)
             if link == "mavlink":
                 c = run["compute_s"][np.isfinite(run["compute_s"])] * 1e6
                 out["cycle_us_median"] = round(float(np.median(c)), 1)

@@ -136,3 +136,24 @@ def test_lockstep_waits_startup_s_for_the_first_sample(pair):
     p = LockstepPacer(T, spin_s=0.0, timeout_s=0.005, silent_s=0.1, startup_s=1.0, clock=clock)
     assert p.next_cycle(host) is None
     assert clock.t - 100.0 >= 1.0  # silent_s does not apply before the first sample
+
+
+def test_lockstep_counts_the_wait_for_the_first_sample_once(pair):
+    """The wall time the first cycle waited for the rig's first sample (a rig process
+    starting up) is in the stats, apart from the stepping (bench loop's figures)."""
+    host, rig = pair
+    clock = Clock(step=0.001)  # each reading is 1 ms on
+    resends: list[float] = []
+
+    def resend() -> None:  # the rig comes up after the host's third resend
+        resends.append(clock.t)
+        if len(resends) == 3:
+            rig.send(sample(0, 0.0))
+
+    p = LockstepPacer(T, resend, spin_s=0.0, timeout_s=0.003, startup_s=10.0, clock=clock)
+    t0 = clock.t
+    assert p.next_cycle(host) is not None
+    first = p.stats.first_sample_wait_s
+    assert resends[2] - t0 <= first <= clock.t - t0
+    rig.send(sample(1, T))
+    assert p.next_cycle(host) is not None and p.stats.first_sample_wait_s == first

@@ -46,6 +46,9 @@ class PacingStats:
     #: lockstep: waits that stopped polling because the core was wanted by another
     #: task (:class:`~firmware_iface.link.spin.SpinPolicy`)
     spin_backoffs: int = 0
+    #: lockstep: wall time the first cycle waited for the rig's first sample (a rig
+    #: process starting up), part of the run's wall time
+    first_sample_wait_s: float = 0.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -268,7 +271,10 @@ class LockstepPacer:
                 got.extend(frames)
                 for f in reversed(frames):
                     if type(f) is SensorFrame:
-                        self.stats.cycles += 1
+                        st = self.stats
+                        if st.cycles == 0:
+                            st.first_sample_wait_s = clock() - start
+                        st.cycles += 1
                         return Tick(self._now_s(f), got, time.perf_counter())
             elif spinning and not spin.pause():  # the core is wanted: sleep from now on
                 spin_until = now

@@ -753,9 +753,10 @@ def _max_norm(
 
     Only the blocks that can hold the maximum get that accuracy. The blocks are visited
     in ``order`` if given, else by decreasing DC gain (Frobenius; a guess of the order of
-    their norms); the first gets the full accuracy; each further one first gets ``ab13dd`` to ``_BOUND_TOL`` (Bruinsma-
-    Steinbuch stops at a lower bound g with no imaginary-axis Hamiltonian eigenvalue at
-    (1 + tol)·g, so the norm is at most (1 + tol)·g), and when that bound is below the
+    their norms); the first gets the full accuracy; each further one first gets
+    ``ab13dd`` to ``_BOUND_TOL`` (Bruinsma-Steinbuch stops at a lower bound g with no
+    imaginary-axis Hamiltonian eigenvalue at (1 + tol)·g, so the norm is at most
+    (1 + tol)·g), and when that bound is below the
     largest full-accuracy norm so far (with a 1e-3 margin) the block cannot hold the
     maximum (its full-accuracy value, a lower bound of its norm, is below it too) and is
     done; otherwise it gets the full accuracy as well. In a split design the axis that
@@ -973,10 +974,11 @@ def _search_block(
     latest on h = γ²/ρ(XY) − 1 = exp(−f) − 1 against γ, nearly linear where ρ has a pole
     just below (X or Y blowing up where they cease to exist: then the edge is theirs
     and f does not cross 0 there); with a single value and the infeasible end untested,
-    the line of slope −2 through it; bisection on u otherwise. An estimate from the
-    feasible side only is kept at least 5 % of the bracket away from its infeasible
-    end. Only the number of tests depends on these estimates, not the
-    grid point returned.
+    the line of slope −2 through it; bisection on u otherwise, and when that secant
+    leaves the bracket while the tested infeasible end has no value (X or Y does not
+    exist there). An estimate from the feasible side only is otherwise kept at least
+    5 % of the bracket away from its infeasible end. Only the number of tests depends on
+    these estimates, not the grid point returned.
     """
     its = 0
     prev: tuple[float, float] | None = None  # an earlier feasible (γ, f)

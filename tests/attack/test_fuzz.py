@@ -218,9 +218,10 @@ def test_mavlink_rig_link_fuzz(servo_artifact, tmp_path, signed):
     # again one byte on, could otherwise (a CRC matches 1 in 65536) run into them
     framed = [f for f, kd in zip(frames, kind_of) if kd in WELL_FRAMED]
     broken_frames = [f for f, kd in zip(frames, kind_of) if kd not in WELL_FRAMED]
-    tap = FuzzTap(batches(framed, 250) + batches(broken_frames, 250))
+    broken_batches = batches(broken_frames, 250)
+    tap = FuzzTap(batches(framed, 250) + broken_batches)
     kinds = collections.Counter(kind_of)
-    summary, _link = run_against_rig(
+    summary, link = run_against_rig(
         "mavlink:udpin:127.0.0.1:0",
         lambda lk: f"mavlink:udpout:127.0.0.1:{lk.endpoint.local_address[1]}",
         tap, servo_artifact, tmp_path, duration_s=5.0, rig_cfg=rig_cfg, host_opts=host_opts,
@@ -232,18 +233,34 @@ def test_mavlink_rig_link_fuzz(servo_artifact, tmp_path, signed):
     codec = c["codec"]
     lk = c["link"]
     assert lk["budget_dropped"] == 0  # every fuzz datagram was decoded
+    # Chance frames: the resynchronising scan of a corrupted frame (one byte on, at every
+    # 0xFD) meets a header whose CRC matches by chance (1 in 65536): a frame as well framed
+    # as the hostile ones, counted in their counters. Which ones is fixed by the bytes, and
+    # in the signed case the bytes change from run to run (the signatures' timestamps): the
+    # same broken datagrams through a decoder of the host's identity, apart, count them.
+    hc = link.codec
+    apart = MavlinkCodec(hc.system_id, hc.component_id, peer_system=hc.peer_system,
+                         signing=signing)  # fmt: skip
+    for b in broken_batches:
+        apart.decode(b)
+    chance = {f: getattr(apart.counters, f) for f in
+              ("bad_length", "wrong_system", "out_of_range", "unsigned_refused",
+               "bad_signature", "replayed")}  # fmt: skip
+    assert sum(chance.values()) <= 20, chance  # rare: ~10^5 candidates, 1 in 65536 each
     k = kinds.get
     # exact: each well-framed hostile frame is skipped whole, counted once, in its counter
     # (signed: the unsigned ones are refused before their other fault is seen)
-    assert codec["bad_length"] == k(6, 0)
+    assert codec["bad_length"] == k(6, 0) + chance["bad_length"]
     if not signed:
-        assert codec["wrong_system"] == k(4, 0) and codec["out_of_range"] == k(5, 0)
+        assert codec["wrong_system"] == k(4, 0) + chance["wrong_system"]
+        assert codec["out_of_range"] == k(5, 0) + chance["out_of_range"]
         assert codec["unsigned_refused"] == codec["bad_signature"] == codec["replayed"] == 0
     else:
-        assert codec["unsigned_refused"] == k(4, 0) + k(5, 0) + k(10, 0)
+        assert codec["unsigned_refused"] == k(4, 0) + k(5, 0) + k(10, 0) + chance["unsigned_refused"]
         assert codec["wrong_system"] == codec["out_of_range"] == 0
         # a wrong key, a changed signature, a capture from 30 s ago: refused by the signature
-        assert codec["bad_signature"] + codec["replayed"] == k(9, 0) + k(-1, 0) + k(11, 0)
+        assert codec["bad_signature"] + codec["replayed"] == (
+            k(9, 0) + k(-1, 0) + k(11, 0) + chance["bad_signature"] + chance["replayed"])
         assert codec["bad_signature"] > 0 and codec["replayed"] > 0
     # the corrupted ones: at least once each, in the counters of a broken frame (the scan
     # resynchronises one byte on, so one corrupted frame may count more than once)

@@ -5,7 +5,7 @@ VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test lint bench clean venv
+.PHONY: demo test lint bench clean venv bytecode
 
 $(BIN)/python:
 	$(PYTHON) -c 'import sys; assert sys.version_info >= (3, 11), "Python 3.11+ required"'
@@ -18,7 +18,15 @@ $(STAMP): $(BIN)/python pyproject.toml constraints.txt
 
 venv: $(STAMP)
 
-demo: $(STAMP)
+# The project's own modules compiled ahead (the editable install imports them from the
+# tree): where PYTHONDONTWRITEBYTECODE is set, every process would otherwise compile them
+# at start, the 1.7 MB generated MAVLink dialect among them (the demo's rig process:
+# ~40 ms of a lockstep run's ~0.7 s). Up-to-date files are skipped; a stale .pyc is
+# never used (Python checks the source's mtime).
+bytecode: $(STAMP)
+	$(BIN)/python -m compileall -q firmware_iface sim trms_hil
+
+demo: bytecode
 	$(BIN)/trms-hil demo
 
 lint: $(STAMP)
@@ -26,10 +34,10 @@ lint: $(STAMP)
 	$(BIN)/mypy firmware_iface sim trms_hil
 	$(BIN)/lint-imports
 
-test: lint
+test: lint bytecode
 	OPENBLAS_NUM_THREADS=1 $(BIN)/python -m pytest -q
 
-bench: $(STAMP)
+bench: bytecode
 	$(BIN)/python tools/bench.py sim --json
 
 clean:

@@ -270,6 +270,7 @@ def _live_write_error_run(tmp: Path) -> dict:
 
     from firmware_iface.mavlink.codec import MAV
 
+    tmp.mkdir()
     out = tmp / "run"
     sc = tmp / "sc.toml"
     sc.write_text(SHORT.replace("duration_s = 3.0", "duration_s = 4.0"))

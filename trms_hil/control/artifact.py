@@ -77,6 +77,10 @@ SCHEMA_VERSION = 1
 KINDS = ("hinf_moi", "hinf_lsc", "hinf_mixsyn", "pid", "lqi")
 STRUCTURES = ("ndi", "linear")
 N_IN = 4  # [r_pitch, r_yaw, y_pitch, y_yaw]
+#: with rate feedback (branch ``rate``): [r_pitch, r_yaw, y_pitch, y_yaw, pitch_rate, yaw_rate];
+#: the design plant then has the outputs [θ, φ, θ̇, φ̇]
+N_IN_RATE = 6
+N_INS = (N_IN, N_IN_RATE)
 N_OUT = 2  # [u1, u2]
 TS_RTOL = 1e-9
 #: Largest controller and design-plant order accepted (the shipped ones have 4..16).
@@ -275,10 +279,16 @@ def artifact_from_dict(
     n = A.shape[0]
     if A.shape != (n, n):
         raise ArtifactError(f"{where}: field 'A': shape {A.shape} is not square")
-    B = _matrix(data["B"], where, "B", (n, N_IN))
+    D = _matrix(data["D"], where, "D", (N_OUT, None))
+    n_in = D.shape[1]
+    if n_in not in N_INS:
+        raise ArtifactError(
+            f"{where}: field 'D': shape {D.shape}, expected ({N_OUT}, {N_IN}) or "
+            f"({N_OUT}, {N_IN_RATE})"
+        )
+    B = _matrix(data["B"], where, "B", (n, n_in))
     C = _matrix(data["C"], where, "C", (N_OUT, n))
-    D = _matrix(data["D"], where, "D", (N_OUT, N_IN))
-    B = B.reshape(n, N_IN)
+    B = B.reshape(n, n_in)
     C = C.reshape(N_OUT, n)
 
     dp_raw = data["design_plant"]
@@ -293,8 +303,9 @@ def artifact_from_dict(
     if pA.shape != (m, m):
         raise ArtifactError(f"{where}: field 'design_plant.A': shape {pA.shape} is not square")
     pB = _matrix(dp_raw["B"], where, "design_plant.B", (m, 2)).reshape(m, 2)
-    pC = _matrix(dp_raw["C"], where, "design_plant.C", (2, m)).reshape(2, m)
-    pD = _matrix(dp_raw["D"], where, "design_plant.D", (2, 2))
+    ny = n_in - 2
+    pC = _matrix(dp_raw["C"], where, "design_plant.C", (ny, m)).reshape(ny, m)
+    pD = _matrix(dp_raw["D"], where, "design_plant.D", (ny, 2))
     plant = DesignPlant(
         A=pA, B=pB, C=pC, D=pD, extra={k: v for k, v in dp_raw.items() if k not in "ABCD"}
     )
@@ -398,6 +409,10 @@ def closed_loop_matrices(
                            StateSpace(P.A, P.B, P.C, P.D, art.Ts))  # fmt: skip
     except IllPosedLoop:
         raise ArtifactError("controller and design plant form an ill-posed algebraic loop") from None
+    ny = P.C.shape[0]
+    if ny != 2:  # rate feedback: keep the outputs [θ, φ, u1, u2]
+        rows = [0, 1, ny, ny + 1]
+        return cl.A, cl.B, cl.C[rows], cl.D[rows]
     return cl.A, cl.B, cl.C, cl.D
 
 
@@ -419,19 +434,21 @@ def validate_artifact(
             f"{expected_Ts!r} s (re-discretize the controller)"
         )
     n = art.A.shape[0] if art.A.ndim == 2 else -1
+    n_in = art.D.shape[1] if art.D.ndim == 2 and art.D.shape[1] in N_INS else N_IN
+    ny = n_in - 2
     shapes = {
         "A": (art.A, (n, n)),
-        "B": (art.B, (n, N_IN)),
+        "B": (art.B, (n, n_in)),
         "C": (art.C, (N_OUT, n)),
-        "D": (art.D, (N_OUT, N_IN)),
+        "D": (art.D, (N_OUT, n_in)),
     }
     m = art.design_plant.A.shape[0] if art.design_plant.A.ndim == 2 else -1
     shapes.update(
         {
             "design_plant.A": (art.design_plant.A, (m, m)),
             "design_plant.B": (art.design_plant.B, (m, 2)),
-            "design_plant.C": (art.design_plant.C, (2, m)),
-            "design_plant.D": (art.design_plant.D, (2, 2)),
+            "design_plant.C": (art.design_plant.C, (ny, m)),
+            "design_plant.D": (art.design_plant.D, (ny, 2)),
         }
     )
     if art.antiwindup.L is not None:

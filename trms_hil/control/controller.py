@@ -160,7 +160,10 @@ class Controller:
                 )
             self.ss = DiscreteStateSpace(artifact.A, artifact.B, artifact.C, artifact.D, L)
             self.n_states = self.ss.n_states
-        self._e = np.zeros(4)
+        # e = [r; y] (4) or, with rate feedback, [r; y; θ̇, φ̇] (6: the artifact's B, D columns)
+        self.n_e = int(np.asarray(artifact.D).shape[1])
+        self.rate_feedback = self.n_e == 6
+        self._e = np.zeros(self.n_e)
         self._v = np.zeros(2)
         self._vr = np.zeros(2)
 
@@ -227,6 +230,8 @@ class Controller:
         else:
             v_start = (u_start[0] - self.u0[0], u_start[1] - self.u0[1])
         e = np.array([ref[0], ref[1], meas.pitch_rad, meas.yaw_rad], dtype=float)
+        if self.rate_feedback:
+            e = np.append(e, [meas.pitch_rate_rad_s, meas.yaw_rate_rad_s])
         if self.pids is not None:
             s_p = self.pids[0].initial_state(e[0], e[2], v_start[0])
             s_y = self.pids[1].initial_state(e[1], e[3], v_start[1])
@@ -267,6 +272,9 @@ class Controller:
         e[1] = r2
         e[2] = th
         e[3] = ph
+        if self.rate_feedback:
+            e[4] = thd
+            e[5] = phd
         x = state.x
         # ---- controller output v
         if self.pids is not None:

@@ -259,6 +259,11 @@ class EngineController:
     def n_states(self) -> int:
         return int(self.AW.shape[0])
 
+    @property
+    def n_e(self) -> int:
+        """Controller inputs: 4 ``[r; y]`` or 6 ``[r; y; θ̇, φ̇]`` (rate feedback)."""
+        return int(self.CD.shape[1]) - self.n_states
+
     @staticmethod
     def build(artifact: ControllerArtifact, saturation_v: float,
               nominal: TRMSParams | None = None) -> EngineController:  # fmt: skip
@@ -385,6 +390,7 @@ class Engine:
         self._aw_off = np.cumsum([0] + [ec.AW.size for ec in ecs])[:-1].astype(np.int64)
         self._cd_off = np.cumsum([0] + [ec.CD.size for ec in ecs])[:-1].astype(np.int64)
         self._nxc = np.array([ec.n_states for ec in ecs], dtype=np.int64)
+        self._nec = np.array([ec.n_e for ec in ecs], dtype=np.int64)
         self._is_ndi = np.array([ec.ndi for ec in ecs], dtype=np.bool_)
         self._u0 = np.array([ec.u0 for ec in ecs], dtype=float)
         self._q = ndi_constants(self.nominal)
@@ -444,7 +450,8 @@ class Engine:
         yf = np.zeros((n, 2))
         head = (sch.cycle, sch.phase, sch.enabled, sch.dt_s, sch.dist_v, sch.dist_torque,
                 sch.ref, self.variant, sch.substeps)  # fmt: skip
-        ctl = (self._AW, self._aw_off, self._CD, self._cd_off, self._nxc, self._is_ndi,
+        ctl = (self._AW, self._aw_off, self._CD, self._cd_off, self._nxc, self._nec,
+               self._is_ndi,
                self._u0, self._q, self.scenario.actuators.saturation_v, self._limits,
                self._wire)  # fmt: skip
         S = sch.n_samples
@@ -554,7 +561,8 @@ class Engine:
                 for j, g in groups:
                     ec = self.controllers[j]
                     m_ = ec.n_states
-                    Z = np.hstack([xc[g, :m_], E[g]])
+                    Eg = E[g] if ec.n_e == 4 else np.hstack([E[g], meas[g][:, 2:4]])
+                    Z = np.hstack([xc[g, :m_], Eg])
                     V[g] = Z @ ec.CD.T
                     if ec.ndi:
                         u1c, u2c = ndi.voltages_batch(th[g], thd[g], phd[g], t1[g], t2[g],

@@ -136,7 +136,7 @@ def run_loops(
     # actuator path (sim.model.ActuatorPath): command delay [samples], filter coefficients
     adelay, filt, fa, fm,
     # controllers
-    cidx, AW, aw_off, CD, cd_off, nxc, is_ndi, u0, q, sat, limits, wire,
+    cidx, AW, aw_off, CD, cd_off, nxc, nec, is_ndi, u0, q, sat, limits, wire,
     # per-loop state, updated in place
     x, xc, urig, fsr, fault, hist, meas, uhist, yf,
     # outputs per cycle
@@ -155,7 +155,7 @@ def run_loops(
     """
     n = x.shape[0]
     nx = xc.shape[1]
-    z = np.empty(nx + 6)
+    z = np.empty(nx + 8)
     tm = np.empty(6)
     vv = np.empty(2)
     xn = np.empty(max(nx, 1))
@@ -165,13 +165,14 @@ def run_loops(
         nci = nxc[ci]
         c = pc[i]
         xi = x[i]
-        # this loop's controller matrices and the stacked vector [x; r; y; v_real]
-        zc = z[: nci + 6]
-        ze = zc[: nci + 4]
+        # this loop's controller matrices and the stacked vector [x; r; y; (rates;) v_real]
+        ne = nec[ci]
+        zc = z[: nci + ne + 2]
+        ze = zc[: nci + ne]
         o0 = cd_off[ci]
-        CDi = CD[o0 : o0 + 2 * (nci + 4)].reshape((2, nci + 4))
+        CDi = CD[o0 : o0 + 2 * (nci + ne)].reshape((2, nci + ne))
         o1 = aw_off[ci]
-        AWi = AW[o1 : o1 + nci * (nci + 6)].reshape((nci, nci + 6))
+        AWi = AW[o1 : o1 + nci * (nci + ne + 2)].reshape((nci, nci + ne + 2))
         xo = xn[:nci]
         for k in range(k_from, k_to):
             if not (resume and k == k_from):
@@ -325,6 +326,9 @@ def run_loops(
                 zc[nci + 1] = r2
                 zc[nci + 2] = th
                 zc[nci + 3] = ph
+                if ne == 6:  # rate feedback: the measured rates follow the angles
+                    zc[nci + 4] = thd
+                    zc[nci + 5] = phd
                 np.dot(CDi, ze, vv)
                 v1 = vv[0]
                 v2 = vv[1]
@@ -362,8 +366,8 @@ def run_loops(
                 else:
                     vr1 = v1
                     vr2 = v2
-                zc[nci + 4] = vr1
-                zc[nci + 5] = vr2
+                zc[nci + ne] = vr1
+                zc[nci + ne + 1] = vr2
                 if nci > 0:
                     np.dot(AWi, zc, xo)
                     for r in range(nci):

@@ -146,6 +146,13 @@ class Controller:
         self._w2 = 1.0 / self.params.omega2_per_tau
         self.pids: tuple[PID, PID] | None = None
         self.ss: DiscreteStateSpace | None = None
+        # e = [r; y] (4) or, with rate feedback, [r; y; θ̇, φ̇] (6: the artifact's B, D columns)
+        B, D = np.asarray(artifact.B), np.asarray(artifact.D)
+        if D.shape[1] == 6 and not (np.any(B[:, 4:] != 0.0) or np.any(D[:, 4:] != 0.0)):
+            # rate columns that are all zero read nothing: run the 4-input controller, so
+            # the result is bit for bit the angle-only one (a 6-wide product sums in
+            # another order and moves the last bit)
+            B, D = B[:, :4], D[:, :4]
         if artifact.pid is not None:
             self.pids = (PID(artifact.pid[0], artifact.Ts), PID(artifact.pid[1], artifact.Ts))
             self.n_states = 4
@@ -158,10 +165,9 @@ class Controller:
                     if aw.L is not None
                     else antiwindup_gain(artifact.A, artifact.C, aw.q, aw.r)
                 )
-            self.ss = DiscreteStateSpace(artifact.A, artifact.B, artifact.C, artifact.D, L)
+            self.ss = DiscreteStateSpace(artifact.A, B, artifact.C, D, L)
             self.n_states = self.ss.n_states
-        # e = [r; y] (4) or, with rate feedback, [r; y; θ̇, φ̇] (6: the artifact's B, D columns)
-        self.n_e = int(np.asarray(artifact.D).shape[1])
+        self.n_e = int(D.shape[1])
         self.rate_feedback = self.n_e == 6
         self._e = np.zeros(self.n_e)
         self._v = np.zeros(2)

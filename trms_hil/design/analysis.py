@@ -252,10 +252,17 @@ def plot_artifact(art: Any, out_dir: str | Path, saturation_v: float = 2.5,
     Gf = freqresp(G, w)
     Kyf = freqresp(Ky, w)
     Krf = freqresp(Kr, w)
+    # the loop at the measurements: [θ, φ] or, with rate feedback, [θ, φ, θ̇, φ̇]
+    ny = Gf.shape[1]
+    meas = "angles" if ny == 2 else "[θ, φ, θ̇, φ̇]"
     L = -np.einsum("wij,wjk->wik", Gf, Kyf)  # output loop
-    So = np.linalg.inv(np.eye(2)[None] + L)
-    T_ref = np.einsum("wij,wjk,wkl->wil", So, Gf, Krf)  # r -> y
+    So = np.linalg.inv(np.eye(ny)[None] + L)
+    T_ref = np.einsum("wij,wjk,wkl->wil", So, Gf, Krf)[:, :2]  # r -> y (the angles)
     KS = np.einsum("wij,wjk->wik", Kyf, So)
+    # with rate feedback the 4x4 loop at the measurements has rank 2 (σ̲ = 0): the open loop
+    # is drawn at the plant input (−Ky·G, 2x2) and S, T at the angles (S's angle block)
+    L_plot, L_name = (L, "G·Ky") if ny == 2 else (-np.einsum("wij,wjk->wik", Kyf, Gf), "Ky·G")
+    S_plot = So[:, :2, :2]
     vin = "v (NDI virtual input)" if art.structure == "ndi" else "u"
     files = []
 
@@ -275,11 +282,12 @@ def plot_artifact(art: Any, out_dir: str | Path, saturation_v: float = 2.5,
     fig, axs = plt.subplots(1, 2, figsize=(12, 4.5))
     _sv_panel(axs[0], w, Gf, "C0", "G")
     _nyquist(axs[0], art.Ts)
-    finish(axs[0], "gain (dB re 1 rad/V)", f"Design plant G: {vin} → angles (cf. Fig. 11)")
-    dbL = _sv_panel(axs[1], w, L, "C1", "G·Ky")
+    finish(axs[0], "gain (dB re 1 rad/V)", f"Design plant G: {vin} → {meas} (cf. Fig. 11)")
+    dbL = _sv_panel(axs[1], w, L_plot, "C1", L_name)
     _mark_crossovers(axs[1], w, dbL, "L")
     _nyquist(axs[1], art.Ts)
-    finish(axs[1], "gain (dB, rad/rad)", "Loop at the output L = −G·Ky")
+    where = "output" if ny == 2 else "input (rate feedback)"
+    finish(axs[1], "gain (dB, rad/rad)", f"Loop at the {where} L = −{L_name}")
     save(fig, "sv_open_loop.png")
 
     fig, ax = plt.subplots(figsize=(7, 4.5))
@@ -295,8 +303,8 @@ def plot_artifact(art: Any, out_dir: str | Path, saturation_v: float = 2.5,
     save(fig, "sv_reference.png")
 
     fig, axs = plt.subplots(1, 2, figsize=(12, 4.5))
-    _sv_panel(axs[0], w, So, "C0", "S")
-    _sv_panel(axs[0], w, np.eye(2)[None] - So, "C2", "T")
+    _sv_panel(axs[0], w, S_plot, "C0", "S")
+    _sv_panel(axs[0], w, np.eye(2)[None] - S_plot, "C2", "T")
     wp = None
     if isinstance(art.weights, dict):  # the MOI's Wp, or mixed sensitivity's W1 (the same form)
         wp = art.weights.get("Wp") or (art.weights.get("W1") if art.kind == "hinf_mixsyn" else None)
@@ -309,10 +317,10 @@ def plot_artifact(art: Any, out_dir: str | Path, saturation_v: float = 2.5,
                         label="1/σ̄(W1)" if art.kind == "hinf_mixsyn" else "1/σ̄(Wp)")  # fmt: skip
     axs[0].axhline(0.0, color="k", lw=0.6)
     _nyquist(axs[0], art.Ts)
-    finish(axs[0], "gain (dB, rad/rad)", "Output sensitivity S and T = I − S (cf. Fig. 13)")
+    finish(axs[0], "gain (dB, rad/rad)", "Output sensitivity S and T = I − S at the angles (cf. Fig. 13)")
     _sv_panel(axs[1], w, KS, "C3", "Ky·S")
     _nyquist(axs[1], art.Ts)
-    finish(axs[1], "gain (dB re 1 V/rad)", f"Noise to control Ky·S: angle → {vin} (cf. Fig. 15)")
+    finish(axs[1], "gain (dB re 1 V/rad)", f"Noise to control Ky·S: {meas} → {vin} (cf. Fig. 15)")
     save(fig, "sv_closed_loop.png")
 
     wn = art.weights.get("Wn") if isinstance(art.weights, dict) else None

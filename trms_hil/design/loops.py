@@ -88,6 +88,11 @@ def _classic(l: np.ndarray, w: np.ndarray) -> tuple[float, float]:
 
 
 def _parts(art: Any) -> tuple[StateSpace, StateSpace, StateSpace]:
+    """The design plant G, the measurement part Ky and the reference part Kr of ``art``.
+
+    Ky is every column after the references: [y] (4-input artifact) or, with rate
+    feedback, [y; ẏ] against the design plant's outputs [θ, φ, θ̇, φ̇]; -Ky·G is the 2x2
+    loop at the plant input either way."""
     Ts = art.Ts
     G = StateSpace(
         art.design_plant.A, art.design_plant.B, art.design_plant.C, art.design_plant.D, Ts

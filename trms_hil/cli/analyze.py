@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 from typing import Any
@@ -83,6 +84,11 @@ def _print_one(res: dict[str, Any]) -> None:
         print(f"  Ms {_fmt(r['ms_input'])}/{_fmt(r['ms_output'])} (in/out), Mt "
               f"{_fmt(r['mt_input'])}/{_fmt(r['mt_output'])}; noise {n['noise_std_rad']:.3g} rad -> "
               f"u1 {_fmt(n['u_rms_v'][0])} V rms, u2 {_fmt(n['u_rms_v'][1])} V rms")  # fmt: skip
+        ur = n.get("u_rms_rate_v")
+        if ur is not None:
+            tot = [math.hypot(a, b) for a, b in zip(n["u_rms_v"], ur)]
+            print(f"  rate noise {n['rate_noise_std_rad_s']:.3g} rad/s -> u1 {_fmt(ur[0])} V rms, "
+                  f"u2 {_fmt(ur[1])} V rms; both noises -> u1 {_fmt(tot[0])}, u2 {_fmt(tot[1])} V rms")  # fmt: skip
     box = res.get("box")
     if box:
         for v in (6, 7):

@@ -112,6 +112,7 @@ __all__ = [
 FloatArray = NDArray[np.float64]
 DEG = math.pi / 180.0
 PAPER_NOISE_RAD = 0.1 * DEG  # the paper's sensor noise (0.1°)
+RATE_NOISE_RAD_S = 0.003  # the default scenario's rate-sensor noise (sim/scenarios/default.toml)
 _CHANNELS = {"input": ("u1", "u2"), "output": ("pitch", "yaw")}
 
 
@@ -825,6 +826,11 @@ class NoiseToControl:
     y_rms_per_rad : (2,) array
         rms of the true angles per rad of sensor noise std (noise that reaches the
         plant).
+    rate_u_rms_per_rad_s : (2,) array or None
+        rms of (u1, u2) [V] per rad/s of white noise std on both measured rates (what the
+        NDI reads and, with rate feedback, the controller), independent of the angle noise.
+    rate_noise_std_rad_s : float
+        The rate-noise level of :attr:`u_rms_rate_v` (default the default scenario's).
     """
 
     per_rad: FloatArray
@@ -832,14 +838,26 @@ class NoiseToControl:
     noise_std_rad: float
     u_rms_v: FloatArray
     y_rms_per_rad: FloatArray
+    rate_u_rms_per_rad_s: FloatArray | None = None
+    rate_noise_std_rad_s: float = RATE_NOISE_RAD_S
+
+    @property
+    def u_rms_rate_v(self) -> FloatArray | None:
+        """rms of (u1, u2) [V] at ``rate_noise_std_rad_s`` on both measured rates."""
+        if self.rate_u_rms_per_rad_s is None:
+            return None
+        return self.rate_u_rms_per_rad_s * self.rate_noise_std_rad_s
 
     def as_dict(self) -> dict[str, Any]:
+        ur = self.u_rms_rate_v
         return {
             "noise_std_rad": self.noise_std_rad,
             "u_rms_v": [_j(x) for x in self.u_rms_v],
             "u_rms_per_rad": [_j(x) for x in self.u_rms_per_rad],
             "per_rad": [[_j(x) for x in row] for row in self.per_rad],
             "y_rms_per_rad": [_j(x) for x in self.y_rms_per_rad],
+            "rate_noise_std_rad_s": self.rate_noise_std_rad_s,
+            "u_rms_rate_v": None if ur is None else [_j(x) for x in ur],
         }
 
 
@@ -850,8 +868,10 @@ def _j(x: Any) -> Any:
     return round(x, 9) if math.isfinite(x) else None
 
 
-def noise_to_control(loop: RuntimeLoop, noise_std_rad: float = PAPER_NOISE_RAD) -> NoiseToControl:
-    """u rms from white angle-sensor noise by the discrete Lyapunov equation.
+def noise_to_control(loop: RuntimeLoop, noise_std_rad: float = PAPER_NOISE_RAD,
+                     rate_noise_std_rad_s: float = RATE_NOISE_RAD_S) -> NoiseToControl:  # fmt: skip
+    """u rms from white angle-sensor noise by the discrete Lyapunov equation (and, apart,
+    from white noise on the measured rates: ``rate_u_rms_per_rad_s``).
 
     With noise ``n[k]`` (covariance W) entering at ``y_m = y + n``, the closed loop
     ``ξ[k+1] = A ξ + B n``, ``u = C ξ + D n`` has the stationary covariance
@@ -863,6 +883,8 @@ def noise_to_control(loop: RuntimeLoop, noise_std_rad: float = PAPER_NOISE_RAD) 
         Must be stable.
     noise_std_rad : float
         Noise std per sample and sensor for :attr:`NoiseToControl.u_rms_v`.
+    rate_noise_std_rad_s : float
+        Rate-noise std per sample and rate for :attr:`NoiseToControl.u_rms_rate_v`.
     """
     if loop.spectral_radius() >= 1.0:
         raise ValueError("noise_to_control: the loop is unstable")
@@ -877,7 +899,11 @@ def noise_to_control(loop: RuntimeLoop, noise_std_rad: float = PAPER_NOISE_RAD) 
     both = np.sqrt(per[:, 0] ** 2 + per[:, 1] ** 2)
     P = sla.solve_discrete_lyapunov(sy.A, sy.B @ sy.B.T)
     yr = np.sqrt(np.maximum(np.diag(sy.C @ P @ sy.C.T + sy.D @ sy.D.T), 0.0))
-    return NoiseToControl(per, both, float(noise_std_rad), both * noise_std_rad, yr)
+    sr = loop.transfer("d_r", "u_p")
+    P = sla.solve_discrete_lyapunov(sr.A, sr.B @ sr.B.T)
+    rr = np.sqrt(np.maximum(np.diag(sr.C @ P @ sr.C.T + sr.D @ sr.D.T), 0.0))
+    return NoiseToControl(per, both, float(noise_std_rad), both * noise_std_rad, yr, rr,
+                          float(rate_noise_std_rad_s))  # fmt: skip
 
 
 def _crossings(l: NDArray[np.complex128], w: FloatArray, fun: Any) -> tuple[float, float, float]:

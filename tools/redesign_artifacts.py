@@ -54,6 +54,10 @@ def main() -> int:
     for name in args.names:
         path = CONTROLLERS / f"{name}.json"
         art = load_artifact(path, expected_Ts=0.01)
+        if art.B.shape[1] != 4:
+            print(f"{name}: a rate-feedback artifact (no spec): use tools/rate_design.py "
+                  f"--check {path}", file=sys.stderr)  # fmt: skip
+            return 2
         spec = parse_spec(copy.deepcopy(art.spec), path.name)
         point = dict(art.spec["optimum"])
         again, gamma = design_from_spec(spec, point)

@@ -49,7 +49,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import scipy.linalg as sla
 
 ROOT = Path(__file__).resolve().parents[1]
 SPEC = ROOT / "trms_hil" / "controllers" / "moi.toml"
@@ -149,33 +148,6 @@ def generator_rate(G: Any, models: Any) -> Any:
     return StateSpace(gen.A, gen.B, np.vstack([gen.C, Cy @ gen.A]), np.vstack([gen.D, Dyd]))
 
 
-def two_dof_rate(Kfb: Any, generator: Any, Ts: float) -> Any:
-    """Discrete [r; y; ẏ] -> u of u = u_ff + Kfb([y; ẏ] − [y_ref; ẏ_ref]).
-
-    ``two_dof_controller`` of the pipeline with the rate rows: the generator ZOH-sampled,
-    u_ff read at the half sample.
-    """
-    from trms_hil.design.discretize import c2d
-    from trms_hil.design.lti import StateSpace
-
-    F = c2d(generator, Ts, "zoh")
-    n = generator.nstates
-    E = np.zeros((n + 2, n + 2))
-    E[:n, :n] = generator.A * (Ts / 2)
-    E[:n, n:] = generator.B * (Ts / 2)
-    X = sla.expm(E)
-    rows = [0, 1, 4, 5]  # y_ref, ẏ_ref
-    Cy, Dy = F.C[rows], F.D[rows]
-    Cu = generator.C[2:4] @ X[:n, :n]
-    Du = generator.C[2:4] @ X[:n, n:] + generator.D[2:4]
-    nK = Kfb.nstates
-    Ac = np.block([[F.A, np.zeros((n, nK))], [-Kfb.B @ Cy, Kfb.A]])
-    Bc = np.block([[F.B, np.zeros((n, 4))], [-Kfb.B @ Dy, Kfb.B]])
-    Cc = np.hstack([Cu - Kfb.D @ Cy, Kfb.C])
-    Dc = np.hstack([Du - Kfb.D @ Dy, Kfb.D])
-    return StateSpace(Ac, Bc, Cc, Dc, Ts)
-
-
 def design(
     variables: dict[str, float] | None = None,
     weight_paths: dict[str, Any] | None = None,
@@ -221,7 +193,9 @@ def design(
     if wn_rate is None:
         Kd = two_dof_controller(Kfb, feedforward_generator(model.G, ws.M), opts.Ts)
     else:
-        Kd = two_dof_rate(Kfb, generator_rate(model.G, ws.M), opts.Ts)
+        # u_ff rows 2, 3; the feedback compares [y; ẏ] with [y_ref; ẏ_ref] (rows 0, 1, 4, 5)
+        Kd = two_dof_controller(Kfb, generator_rate(model.G, ws.M), opts.Ts,
+                                ref_rows=(0, 1, 4, 5), uff_rows=(2, 3))
     Gd = c2d(G, opts.Ts, "zoh")
     chk = check_discrete_loop(Kd, Gd)
     if not chk.stable:

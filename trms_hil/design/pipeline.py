@@ -11,6 +11,7 @@ from __future__ import annotations
 import datetime as _dt
 import importlib.metadata as _md
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -266,13 +267,22 @@ def feedforward_generator(G: StateSpace, models: Any) -> StateSpace:
     return StateSpace(AF, BF, np.vstack([Cy, Cu]), np.vstack([np.zeros((2, 2)), Du]))
 
 
-def two_dof_controller(Kfb: StateSpace, generator: StateSpace, Ts: float) -> StateSpace:
+def two_dof_controller(
+    Kfb: StateSpace,
+    generator: StateSpace,
+    Ts: float,
+    ref_rows: Sequence[int] = (0, 1),
+    uff_rows: Sequence[int] = (2, 3),
+) -> StateSpace:
     """Discrete ``[r; y] -> u`` of ``u = u_ff + Kfb (y − y_ref)``.
 
     The generator (:func:`feedforward_generator`) is sampled exactly for a reference held
     between samples (ZOH); its ``u_ff`` is read half a period ahead, the mean of the
     continuous feedforward over the period the voltage is held. ``Kfb`` (discrete, from
     the regulation problem) maps the measurement to u with its sign included.
+    ``ref_rows`` / ``uff_rows``: the generator's outputs that are the measurement's
+    reference (``y_ref``; with rate feedback ``[y_ref; ẏ_ref]``, ``tools/rate_design.py``)
+    and ``u_ff``.
     """
     import scipy.linalg as sla
 
@@ -282,12 +292,13 @@ def two_dof_controller(Kfb: StateSpace, generator: StateSpace, Ts: float) -> Sta
     E[:n, :n] = generator.A * (Ts / 2)
     E[:n, n:] = generator.B * (Ts / 2)
     X = sla.expm(E)
-    Cy, Dy = F.C[:2], F.D[:2]
-    Cu = generator.C[2:] @ X[:n, :n]
-    Du = generator.C[2:] @ X[:n, n:] + generator.D[2:]
+    ry, ru = list(ref_rows), list(uff_rows)
+    Cy, Dy = F.C[ry], F.D[ry]
+    Cu = generator.C[ru] @ X[:n, :n]
+    Du = generator.C[ru] @ X[:n, n:] + generator.D[ru]
     nK = Kfb.nstates
     Ac = np.block([[F.A, np.zeros((n, nK))], [-Kfb.B @ Cy, Kfb.A]])
-    Bc = np.block([[F.B, np.zeros((n, 2))], [-Kfb.B @ Dy, Kfb.B]])
+    Bc = np.block([[F.B, np.zeros((n, Kfb.B.shape[1]))], [-Kfb.B @ Dy, Kfb.B]])
     Cc = np.hstack([Cu - Kfb.D @ Cy, Kfb.C])
     Dc = np.hstack([Du - Kfb.D @ Dy, Kfb.D])
     return StateSpace(Ac, Bc, Cc, Dc, Ts)

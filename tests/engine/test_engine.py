@@ -52,11 +52,18 @@ def test_engine_equals_harness_on_20_box_plants(moi, name):
     sc = load_scenario(name)  # default: 6-state plant; perturbed: the 7-state truth plant
     box = ParameterBox(relative=0.1)
     plants = box.sample(plants=8, corners=2, seed=5, nominal=False)[:10]
-    params = [p.params for p in plants]
-    seeds = [100 + i for i in range(len(params))]
-    b = simulate_batch([moi], sc, params, seeds=seeds)
+    assert_engine_equals_harness(moi, sc, [p.params for p in plants])
+
+
+def assert_engine_equals_harness(artifact, sc, params, seed0: int = 100) -> None:
+    """The batched engine against the single-run harness (the service loop on the inproc
+    link), plant ``params[i]`` with seed ``seed0 + i``: the same time line and states,
+    true angles and voltages within 1e-9, every Table 5 time within one sample, no
+    failsafe."""
+    seeds = [seed0 + i for i in range(len(params))]
+    b = simulate_batch([artifact], sc, params, seeds=seeds)
     for i, p in enumerate(params):
-        h = run_harness(moi, sc, p, seed=seeds[i])
+        h = run_harness(artifact, sc, p, seed=seeds[i])
         assert h.t_s.shape == b.t_s.shape
         np.testing.assert_array_equal(h.t_s, b.t_s)
         assert np.max(np.abs(h.y_true - b.y_true[i])) <= 1e-9

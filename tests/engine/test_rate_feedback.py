@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from test_engine import _max_dev_samples, _metrics
+from test_engine import assert_engine_equals_harness
 
 from sim.model import TRMSParams
 from sim.scenario import load_scenario
@@ -66,16 +66,4 @@ def test_zero_rate_columns_run_bit_for_bit_as_the_angle_only_controller(moi):
 def test_rate_controller_engine_equals_harness_on_box_plants(moi_rate, name):
     assert moi_rate.B.shape[1] == 6
     sc = load_scenario(name)  # default: 6-state plant; perturbed: the 7-state truth plant
-    params = _plants(3)
-    seeds = [100 + i for i in range(len(params))]
-    b = simulate_batch([moi_rate], sc, params, seeds=seeds)
-    for i, p in enumerate(params):
-        h = run_harness(moi_rate, sc, p, seed=seeds[i])
-        np.testing.assert_array_equal(h.t_s, b.t_s)
-        assert np.max(np.abs(h.y_true - b.y_true[i])) <= 1e-9
-        assert np.max(np.abs(h.u - b.u[i])) <= 1e-9
-        np.testing.assert_array_equal(h.state, b.state[i])
-        dev = _max_dev_samples(_metrics(h.t_s, h.ref, h.y, h.u),
-                               _metrics(b.t_s, b.ref, b.y[i], b.u[i]), sc.period_s)  # fmt: skip
-        assert dev <= 1.0
-        assert b.failsafe_reason[i] == 0 and h.failsafe_reason == "NONE"
+    assert_engine_equals_harness(moi_rate, sc, _plants(3))

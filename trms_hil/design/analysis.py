@@ -349,11 +349,16 @@ def plot_artifact(art: Any, out_dir: str | Path, saturation_v: float = 2.5,
             top.axvline(ts, color="C2", lw=1.0, label=f"settled {ts:.3g} s")
         top.set(title=f"{name} step {amp} rad, linear runtime loop (NDI, nominal plant)",
                 ylabel="angle (rad)")  # fmt: skip
-        bot.plot(t, u[:, 0], "C0", label="u1 applied (main rotor)")
-        bot.plot(t, u[:, 1], "C1", label="u2 applied (tail rotor)")
+        # the linear loop has no saturation: a command beyond the rails is drawn as it is
+        # and said (the nonlinear loop would clip it; e.g. moi_rate.json's pitch step)
+        bot.plot(t, u[:, 0], "C0", label="u1 (main rotor)")
+        bot.plot(t, u[:, 1], "C1", label="u2 (tail rotor)")
         for v in (saturation_v, -saturation_v):
             bot.axhline(v, color="r", lw=1.0, ls="--", label=f"±{saturation_v:g} V rails")
+        peak = float(np.max(np.abs(u)))
+        note = f"peak {peak:.3g} V" + (" > rails: clipped in the real loop" if peak > saturation_v else "")
         bot.set(xlabel="t (s)", ylabel="voltage (V)")
+        bot.set_title(f"u, linear loop (unclipped): {note}", fontsize=10)
         for a in (top, bot):
             a.grid(True, alpha=0.3)
             _dedupe_legend(a)

@@ -282,12 +282,14 @@ def plot_artifact(art: Any, out_dir: str | Path, saturation_v: float = 2.5,
     fig, axs = plt.subplots(1, 2, figsize=(12, 4.5))
     _sv_panel(axs[0], w, Gf, "C0", "G")
     _nyquist(axs[0], art.Ts)
-    finish(axs[0], "gain (dB re 1 rad/V)", f"Design plant G: {vin} → {meas} (cf. Fig. 11)")
+    g_unit = "dB re 1 rad/V; rates: rad/s/V" if Gf.shape[1] == 4 else "dB re 1 rad/V"
+    finish(axs[0], f"gain ({g_unit})", f"Design plant G: {vin} → {meas} (cf. Fig. 11)")
     dbL = _sv_panel(axs[1], w, L_plot, "C1", L_name)
     _mark_crossovers(axs[1], w, dbL, "L")
     _nyquist(axs[1], art.Ts)
     where = "output" if ny == 2 else "input (rate feedback)"
-    finish(axs[1], "gain (dB, rad/rad)", f"Loop at the {where} L = −{L_name}")
+    l_unit = "rad/rad" if ny == 2 else "V/V"  # at the angles, or at the (virtual) input
+    finish(axs[1], f"gain (dB, {l_unit})", f"Loop at the {where} L = −{L_name}")
     save(fig, "sv_open_loop.png")
 
     fig, ax = plt.subplots(figsize=(7, 4.5))

@@ -19,6 +19,15 @@ Keys (medians per frame unless stated):
   with ``contended_s`` 20 µs; off by default in the service and ``trms-hil sim``).
 - ``rig_lockstep_steps_per_s``: the same against the real virtual rig process
   (``trms-hil sim --lockstep``: plant RK4, sensor model, codec), the host answering.
+- ``link_recv_us_host`` / ``link_recv_us_rig`` / ``link_send_us_host`` /
+  ``link_send_us_rig``: one lockstep step's link calls, in one process on real UDP
+  loopback sockets (``firmware_iface.link`` MAVLink links, host udpin locked to the rig
+  udpout): the rig sends a TRMS_SENSOR, the host reads it once ``input_waiting()`` says
+  so and answers a TRMS_ACTUATOR, which the rig reads; median µs per call of ``recv(0.0)``
+  (peer lock, read budget, sequence tracking, decode) and ``send`` (encode and the
+  ``sendto``, which delivers on loopback). Nothing waits inside the timed calls, so these
+  vary far less than the round trips (±0.3 µs between runs here) and say where a
+  lockstep step's own cost goes.
 - ``load_average_1m``: the machine's load while measuring (2 cores, shared).
 """
 
@@ -219,6 +228,56 @@ def _rig_steps(n: int = 5_000) -> float:
     return round(rate, 1)
 
 
+def _link_call_costs(n: int = 20_000) -> dict[str, float]:
+    """Median µs of the link calls of one lockstep step (see the module docstring)."""
+    from firmware_iface.frames import ActuatorFrame, ModeFlags, NodeState, SensorFrame, StatusFlags
+    from firmware_iface.link import open_link
+
+    host = open_link("mavlink:udpin:127.0.0.1:0")
+    rig = open_link(f"mavlink:udpout:127.0.0.1:{host.endpoint.local_address[1]}", "rig")
+
+    def wait(link: Any) -> None:
+        end = time.perf_counter() + 1.0
+        while not link.input_waiting():
+            if time.perf_counter() > end:
+                raise RuntimeError("link_call_costs: nothing arrived within 1 s")
+
+    t: dict[str, list[float]] = {k: [] for k in ("recv_host", "recv_rig", "send_host", "send_rig")}
+    pc = time.perf_counter
+    try:
+        rig.send(rig.heartbeat(NodeState.STANDBY, False))  # each locks to the other
+        wait(host)
+        host.recv(0.0)
+        host.send(host.heartbeat(NodeState.ACTIVE, True))
+        wait(rig)
+        rig.recv(0.0)
+        status = StatusFlags.ARMED | StatusFlags.LOCKSTEP
+        for k in range(1, n + 1):
+            f = SensorFrame(k, k * 10_000, 0.1, 0.2, 0.01, 0.02, 100.0, 50.0, status)
+            t0 = pc()
+            rig.send(f)
+            t["send_rig"].append(pc() - t0)
+            wait(host)
+            t0 = pc()
+            got = host.recv(0.0)
+            t["recv_host"].append(pc() - t0)
+            a = ActuatorFrame(k, k, 0.5, -0.5, ModeFlags.ARMED)
+            t0 = pc()
+            host.send(a)
+            t["send_host"].append(pc() - t0)
+            wait(rig)
+            t0 = pc()
+            back = rig.recv(0.0)
+            t["recv_rig"].append(pc() - t0)
+            if len(got) != 1 or len(back) != 1:
+                raise RuntimeError(f"link_call_costs: step {k} lost a frame")
+    finally:
+        host.close()
+        rig.close()
+    return {f"link_{k.split('_')[0]}_us_{k.split('_')[1]}": round(statistics.median(v) * 1e6, 2)
+            for k, v in t.items()}  # fmt: skip
+
+
 def run() -> dict[str, float]:
     """Run every wire benchmark; return the figures (see the module docstring)."""
     from threadpoolctl import threadpool_limits
@@ -231,6 +290,7 @@ def run() -> dict[str, float]:
         out["udp_lockstep_roundtrips_per_s_adaptive"] = _udp_roundtrips(spin_s=0.002,
                                                                         adaptive=True)  # fmt: skip
         out["rig_lockstep_steps_per_s"] = _rig_steps()
+        out.update(_link_call_costs())
     # context: these machines are shared; figures drop when other jobs hold the cores
     out["load_average_1m"] = round(os.getloadavg()[0], 2)
     return out

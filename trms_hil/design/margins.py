@@ -571,11 +571,7 @@ class _Parts:
     Dcy: FloatArray
     Dcz: FloatArray
     Ts: float
-    Bkz: FloatArray | None = None  # controller state from the measured rates (rate feedback)
-
-    @property
-    def Bkz_(self) -> FloatArray:
-        return self.Bkz if self.Bkz is not None else np.zeros((self.Ak.shape[0], 2))
+    Bkz: FloatArray  # controller state from the measured rates (zeros without rate feedback)
 
 
 def _parts(artifact: Any, nominal: Any = None) -> _Parts:
@@ -588,7 +584,7 @@ def _parts(artifact: Any, nominal: Any = None) -> _Parts:
     Dcy = Nv @ Dk[:, 2:4]
     Dcy[:, 0] += Nm[:, 0]  # the NDI reads the measured pitch (gravity compensation)
     Dcz = Nm[:, 1:].copy()  # z = [θ̇, φ̇, τ1, τ2]
-    Bkz = None
+    Bkz = np.zeros((Ak.shape[0], 2))
     if Dk.shape[1] == 6:  # rate feedback: K reads the measured rates too (the NDI's own)
         Dcz[:, :2] += Nv @ Dk[:, 4:6]
         Bkz = Bk[:, 4:6].copy()
@@ -628,7 +624,7 @@ def _close_A(
     A = np.empty((N + nk, N + nk))
     A[:N, :N] = Ad + Bd @ Ux
     A[:N, N:] = Bd @ parts.Cc
-    A[N:, :N] = parts.Bky @ Cy + parts.Bkz_ @ Cz[:2]
+    A[N:, :N] = parts.Bky @ Cy + parts.Bkz @ Cz[:2]
     A[N:, N:] = parts.Ak
     return A, Cy, Cz, Ux
 
@@ -643,7 +639,7 @@ def _close(parts: _Parts, Ad: FloatArray, Bd: FloatArray, n_plant: int) -> State
     B = np.block(
         [
             [Bd @ parts.Dcr, Bd, Bd @ parts.Dcy, Bd @ Dcr_],
-            [parts.Bkr, np.zeros((nk, 2)), parts.Bky, parts.Bkz_],
+            [parts.Bkr, np.zeros((nk, 2)), parts.Bky, parts.Bkz],
         ]
     )
     Zk = np.zeros((2, nk))
@@ -1474,7 +1470,7 @@ def close_batch(
     A = np.zeros((K, N + nk, N + nk))
     A[:, :N, :N] = Ad + Bd @ Ux
     A[:, :N, N:] = Bd @ parts.Cc
-    A[:, N:, :N] = parts.Bky @ Cy + parts.Bkz_ @ Cz[:2]
+    A[:, N:, :N] = parts.Bky @ Cy + parts.Bkz @ Cz[:2]
     A[:, N:, N:] = parts.Ak
     Br = np.concatenate([Bd @ parts.Dcr, np.broadcast_to(parts.Bkr, (K, nk, 2))], axis=1)
     Cyy = np.hstack([Cy, np.zeros((2, nk))])

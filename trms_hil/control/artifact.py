@@ -77,7 +77,7 @@ SCHEMA_VERSION = 1
 KINDS = ("hinf_moi", "hinf_lsc", "hinf_mixsyn", "pid", "lqi")
 STRUCTURES = ("ndi", "linear")
 N_IN = 4  # [r_pitch, r_yaw, y_pitch, y_yaw]
-#: with rate feedback (branch ``rate``): [r_pitch, r_yaw, y_pitch, y_yaw, pitch_rate, yaw_rate];
+#: with rate feedback (moi_rate.json): [r_pitch, r_yaw, y_pitch, y_yaw, pitch_rate, yaw_rate];
 #: the design plant then has the outputs [θ, φ, θ̇, φ̇]
 N_IN_RATE = 6
 N_INS = (N_IN, N_IN_RATE)

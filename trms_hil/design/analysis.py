@@ -282,7 +282,7 @@ def plot_artifact(art: Any, out_dir: str | Path, saturation_v: float = 2.5,
     fig, axs = plt.subplots(1, 2, figsize=(12, 4.5))
     _sv_panel(axs[0], w, Gf, "C0", "G")
     _nyquist(axs[0], art.Ts)
-    g_unit = "dB re 1 rad/V; rates: rad/s/V" if Gf.shape[1] == 4 else "dB re 1 rad/V"
+    g_unit = "dB re 1 rad/V" if ny == 2 else "dB re 1 rad/V; rates: rad/s/V"
     finish(axs[0], f"gain ({g_unit})", f"Design plant G: {vin} → {meas} (cf. Fig. 11)")
     dbL = _sv_panel(axs[1], w, L_plot, "C1", L_name)
     _mark_crossovers(axs[1], w, dbL, "L")

@@ -15,6 +15,7 @@ import dataclasses
 import pytest
 
 from sim.scenario import load_scenario
+from support.musts import assert_margin_musts
 from trms_hil.control.artifact import load_artifact
 from trms_hil.design import margins as M
 from trms_hil.engine.campaign import CampaignSpec, run_campaign
@@ -54,16 +55,7 @@ def test_no_unstable_plant_in_a_corner_including_campaign(moi, variant: int) -> 
 def test_margins_and_noise_musts(moi, rob) -> None:  # type: ignore[no-untyped-def]
     """Simultaneous disk margin >= 0.5 at the input and the sensors, >= 0.6 per loop,
     delay margin >= 60 ms per motor, u rms at 0.1° noise <= 0.25/0.15 V, γ < 1."""
-    assert rob.stable
-    assert moi.gamma is not None and moi.gamma < 1.0
-    for point in ("input", "sensor"):
-        assert rob.simultaneous_at(point).alpha >= 0.5, point
-    for c in rob.channels:
-        if c.point in ("input", "sensor"):
-            assert c.disk_alpha >= 0.6, (c.point, c.channel)
-        if c.point == "input":
-            assert c.delay_margin_s >= 0.06, c.channel
-    assert rob.common_delay_margin_s >= 0.06
+    assert_margin_musts(moi, rob)
     assert rob.noise is not None
     assert rob.noise.u_rms_v[0] <= 0.25 and rob.noise.u_rms_v[1] <= 0.15
 

@@ -20,6 +20,7 @@ import math
 import pytest
 
 from sim.scenario import load_scenario
+from support.musts import assert_margin_musts
 from support.rate import RATE_CONTROLLER
 from trms_hil.control.artifact import load_artifact
 from trms_hil.design import margins as M
@@ -56,16 +57,7 @@ def test_margins_and_noise_musts(moi_rate) -> None:  # type: ignore[no-untyped-d
     on the angles and the default scenario's 0.003 rad/s on the rates together (the rate
     channel carries most of it: 0.242 of 0.244 V on u1)."""
     rob = M.robustness(moi_rate)
-    assert rob.stable
-    assert moi_rate.gamma is not None and moi_rate.gamma < 1.0
-    for point in ("input", "sensor"):
-        assert rob.simultaneous_at(point).alpha >= 0.5, point
-    for c in rob.channels:
-        if c.point in ("input", "sensor"):
-            assert c.disk_alpha >= 0.6, (c.point, c.channel)
-        if c.point == "input":
-            assert c.delay_margin_s >= 0.06, c.channel
-    assert rob.common_delay_margin_s >= 0.06
+    assert_margin_musts(moi_rate, rob)
     n = rob.noise
     assert n is not None and n.u_rms_rate_v is not None
     both = [math.hypot(a, r) for a, r in zip(n.u_rms_v, n.u_rms_rate_v)]

@@ -244,6 +244,13 @@ def _link_call_costs(n: int = 20_000) -> dict[str, float]:
 
     t: dict[str, list[float]] = {k: [] for k in ("recv_host", "recv_rig", "send_host", "send_rig")}
     pc = time.perf_counter
+
+    def timed(key: str, call: Callable[..., Any], *args: Any) -> Any:
+        t0 = pc()
+        out = call(*args)
+        t[key].append(pc() - t0)
+        return out
+
     try:
         rig.send(rig.heartbeat(NodeState.STANDBY, False))  # each locks to the other
         wait(host)
@@ -253,22 +260,13 @@ def _link_call_costs(n: int = 20_000) -> dict[str, float]:
         rig.recv(0.0)
         status = StatusFlags.ARMED | StatusFlags.LOCKSTEP
         for k in range(1, n + 1):
-            f = SensorFrame(k, k * 10_000, 0.1, 0.2, 0.01, 0.02, 100.0, 50.0, status)
-            t0 = pc()
-            rig.send(f)
-            t["send_rig"].append(pc() - t0)
+            timed("send_rig", rig.send,
+                  SensorFrame(k, k * 10_000, 0.1, 0.2, 0.01, 0.02, 100.0, 50.0, status))  # fmt: skip
             wait(host)
-            t0 = pc()
-            got = host.recv(0.0)
-            t["recv_host"].append(pc() - t0)
-            a = ActuatorFrame(k, k, 0.5, -0.5, ModeFlags.ARMED)
-            t0 = pc()
-            host.send(a)
-            t["send_host"].append(pc() - t0)
+            got = timed("recv_host", host.recv, 0.0)
+            timed("send_host", host.send, ActuatorFrame(k, k, 0.5, -0.5, ModeFlags.ARMED))
             wait(rig)
-            t0 = pc()
-            back = rig.recv(0.0)
-            t["recv_rig"].append(pc() - t0)
+            back = timed("recv_rig", rig.recv, 0.0)
             if len(got) != 1 or len(back) != 1:
                 raise RuntimeError(f"link_call_costs: step {k} lost a frame")
     finally:

@@ -165,40 +165,14 @@ def _batch_crc_from(schema_crc: int, num_rows: int, columns: Any) -> int:
     return zlib.crc32(b"".join(parts), schema_crc)
 
 
-class _Collector:
-    """A write-only file object collecting what pyarrow writes (in memory)."""
-
-    closed = False
-
-    def __init__(self) -> None:
-        self.parts: list[bytes] = []
-
-    def write(self, data: Any) -> int:
-        self.parts.append(bytes(data))
-        return len(data)
-
-    def flush(self) -> None:
-        pass
-
-    def close(self) -> None:
-        pass
-
-    def take(self) -> bytes:
-        out = b"".join(self.parts)
-        self.parts.clear()
-        return out
-
-
-def _serialize(schema: Any, batch: Any = None, metadata: dict[str, str] | None = None) -> bytes:
-    """The IPC stream bytes of ``schema`` [+ ``batch``] without the end-of-stream marker."""
+def _schema_message(schema: Any) -> bytes:
+    """The IPC stream bytes of ``schema`` alone (its schema message), without the
+    end-of-stream marker."""
     import pyarrow as pa
 
-    c = _Collector()
-    w = pa.ipc.new_stream(pa.PythonFile(c, mode="w"), schema)
-    if batch is not None:
-        w.write_batch(batch, custom_metadata=metadata)
-    w.close()
-    data = c.take()
+    sink = pa.BufferOutputStream()
+    pa.ipc.new_stream(sink, schema).close()
+    data = sink.getvalue().to_pybytes()
     return data[: -len(_EOS)] if data.endswith(_EOS) else data
 
 
@@ -224,9 +198,7 @@ class _BatchSerializer:
 
         self._pa = pa
         self._bare = _bare_schema(schema)
-        sink = pa.BufferOutputStream()
-        pa.ipc.new_stream(sink, self._bare).close()
-        self._skip = sink.getvalue().size - len(_EOS)  # the bare schema message
+        self._skip = len(_schema_message(self._bare))
 
     def __call__(self, batch: Any, metadata: dict[str, str]) -> Any:
         pa = self._pa
@@ -249,7 +221,7 @@ class _StreamFile:
         self.path = path
         self._fd = fd
         self.schema = schema
-        self.schema_bytes = _serialize(schema)
+        self.schema_bytes = _schema_message(schema)
         self._schema_crc = zlib.crc32(self.schema_bytes)
         self._batch_bytes = _BatchSerializer(schema)
         self._good = 0

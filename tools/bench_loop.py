@@ -140,7 +140,6 @@ def run(long: bool = False) -> dict:
                 first = summary["counters"]["pacing"].get("first_sample_wait_s", 0.0)
                 out["lockstep_first_sample_ms_mavlink"] = round(first * 1e3, 1)
                 out["lockstep_rtf_mavlink_stepping"] = round(sim_s / (summary["wall_s"] - first), 1)
-            if link == "mavlink":
                 c = run["compute_s"][np.isfinite(run["compute_s"])] * 1e6
                 out["cycle_us_median"] = round(float(np.median(c)), 1)
                 out["cycle_us_p99"] = round(float(np.percentile(c, 99)), 1)

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from trms_hil.design.lti import StateSpace
-from trms_hil.design.weights import WeightSet, diag_ss
+from trms_hil.design.weights import WeightSet
 
 __all__ = [
     "GeneralizedPlant",
@@ -94,8 +94,7 @@ def _assemble(G: StateSpace, weights: WeightSet, reference: bool) -> Generalized
     measurement r (see the module docstring for the signal and state order)."""
     if G.ninputs != 2 or G.noutputs != 2:
         raise ValueError("build_generalized_plant: G must be 2x2")
-    names = ("Wp", "Wu", "Wn", "M") if reference else ("Wp", "Wu", "Wn")
-    W = {k: diag_ss([w.to_ss() for w in getattr(weights, k)]) for k in names}
+    W = weights.ss(("Wp", "Wu", "Wn", "M") if reference else ("Wp", "Wu", "Wn"))
     Wp, Wu, Wn = W["Wp"], W["Wu"], W["Wn"]
     gi, go = weights.gd_matrices()
     Cg, Dg = G.C, G.D

@@ -331,14 +331,9 @@ class WeightSet:
     M: tuple[ReferenceModel, ReferenceModel] = (ReferenceModel(), ReferenceModel())
     Gd: DisturbanceModel = field(default_factory=DisturbanceModel)
 
-    def ss(self) -> dict[str, StateSpace]:
-        """The diagonal 2x2 systems Wp, Wu, Wn and M."""
-        return {
-            "Wp": diag_ss([w.to_ss() for w in self.Wp]),
-            "Wu": diag_ss([w.to_ss() for w in self.Wu]),
-            "Wn": diag_ss([w.to_ss() for w in self.Wn]),
-            "M": diag_ss([w.to_ss() for w in self.M]),
-        }
+    def ss(self, names: tuple[str, ...] = ("Wp", "Wu", "Wn", "M")) -> dict[str, StateSpace]:
+        """The diagonal 2x2 systems ``names`` (default Wp, Wu, Wn and M)."""
+        return {k: diag_ss([w.to_ss() for w in getattr(self, k)]) for k in names}
 
     def as_dict(self) -> dict[str, Any]:
         """JSON-ready description (goes into the artifact)."""

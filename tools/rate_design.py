@@ -50,6 +50,9 @@ from typing import Any
 
 import numpy as np
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from redesign_artifacts import matrices_moved  # the same check as that tool's
+
 ROOT = Path(__file__).resolve().parents[1]
 SPEC = ROOT / "trms_hil" / "controllers" / "moi.toml"
 
@@ -207,17 +210,6 @@ def design(
     })  # fmt: skip
     return make_artifact("hinf_moi", Kd, Gd, opts.structure, res.gamma, params, model.u0, info,
                          created_utc="")  # fmt: skip
-
-
-def matrices_moved(a: Any, b: Any) -> float:
-    """Largest change of A, B, C, D relative to max(1, max |entry|); inf on a shape change."""
-    return max(
-        float(np.max(np.abs(getattr(a, k) - getattr(b, k))))
-        / max(1.0, float(np.max(np.abs(getattr(a, k)))))
-        if getattr(a, k).shape == getattr(b, k).shape
-        else float("inf")
-        for k in "ABCD"
-    )
 
 
 def main(argv: list[str] | None = None) -> int:

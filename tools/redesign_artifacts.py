@@ -31,6 +31,17 @@ CONTROLLERS = ROOT / "trms_hil" / "controllers"
 DEFAULT = ("moi", "mixsyn", "lsc", "pid")
 
 
+def matrices_moved(a: object, b: object) -> float:
+    """Largest change of A, B, C, D relative to max(1, max |entry|); inf on a shape change."""
+    return max(
+        float(np.max(np.abs(getattr(a, k) - getattr(b, k))))
+        / max(1.0, float(np.max(np.abs(getattr(a, k)))))
+        if getattr(a, k).shape == getattr(b, k).shape
+        else float("inf")
+        for k in "ABCD"
+    )
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("names", nargs="*", default=list(DEFAULT))
@@ -61,13 +72,7 @@ def main() -> int:
         spec = parse_spec(copy.deepcopy(art.spec), path.name)
         point = dict(art.spec["optimum"])
         again, gamma = design_from_spec(spec, point)
-        dev = max(
-            float(np.max(np.abs(getattr(art, k) - getattr(again, k))))
-            / max(1.0, float(np.max(np.abs(getattr(art, k)))))
-            if getattr(art, k).shape == getattr(again, k).shape
-            else float("inf")
-            for k in "ABCD"
-        )
+        dev = matrices_moved(art, again)
         print(f"{name}: matrices moved {dev:.3g} (relative), gamma {art.gamma} -> {gamma}")
         moved |= dev > 1e-9
         if args.check:

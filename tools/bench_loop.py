@@ -133,7 +133,8 @@ def run(long: bool = False) -> dict:
             _demo(link, ctrl, tmp / link)
             run = read_run(tmp / link)
             sim_s = float(run["t_s"][-1])
-            # the service's own wall time (summary), without process start-up
+            # the service's own wall time (summary): no process start-up, but the wait for the
+            # rig's first sample (apart below, lockstep_first_sample_ms_mavlink)
             summary = json.loads((tmp / link / "summary.json").read_text())
             out[f"lockstep_rtf_{link}"] = round(sim_s / summary["wall_s"], 1)
             if link == "mavlink":

@@ -333,9 +333,9 @@ def test_can_rig_link_fuzz(servo_artifact, tmp_path):
 
 # ------------------------------------------------------------------ ground station
 def gcs_fuzz(n: int, seed: int, signing: SigningConfig | None
-             ) -> tuple[list[bytes], collections.Counter]:  # fmt: skip
-    """Hostile ground-station traffic, seeded; returns the frames and how many of each
-    kind there are: ``set``/``set_stranger`` (PARAM_SET from the ground station's id /
+             ) -> tuple[list[bytes], list[str], collections.Counter]:  # fmt: skip
+    """Hostile ground-station traffic, seeded; returns the frames, the kind of each and how
+    many of each kind there are: ``set``/``set_stranger`` (PARAM_SET from the ground station's id /
     another), ``cmd``/``cmd_stranger`` (a COMMAND_LONG that decodes: any command, or an
     ARM/DISARM with param1 0 or 1), ``arm_bad`` (ARM/DISARM with another param1: refused
     by the decoder), ``read``, ``garbage``, ``corrupt``."""
@@ -346,6 +346,7 @@ def gcs_fuzz(n: int, seed: int, signing: SigningConfig | None
              b"NO_SUCH_PARAM", b"\xff\xfe\x00"]  # fmt: skip
     values = [math.nan, math.inf, -math.inf, 1e38, -1e38, 0.0, -1.0, 3.0, 1e-30, 0.5, 1000.0]
     out = []
+    kind_of: list[str] = []
     kinds: collections.Counter = collections.Counter()
     while len(out) < n:
         kind = rng.randrange(6)
@@ -355,31 +356,33 @@ def gcs_fuzz(n: int, seed: int, signing: SigningConfig | None
             v = rng.choice(values) if rng.random() < 0.7 else rng.uniform(-1e6, 1e6)
             out.append(src.encode_message(MAV.MAVLink_param_set_message(1, 1, rng.choice(names),
                                                                         v, 9)))  # fmt: skip
-            kinds["set" + who] += 1
+            kd = "set" + who
         elif kind == 1:
             cmd = rng.randrange(65535)
             cmd += cmd >= 400  # any command but ARM/DISARM
             out.append(src.encode_message(MAV.MAVLink_command_long_message(
                 1, 1, cmd, 0, *(rng.choice(values) for _ in range(7)))))  # fmt: skip
-            kinds["cmd" + who] += 1
+            kd = "cmd" + who
         elif kind == 2:
             p1 = rng.choice((0.0, 1.0, 2.0, math.nan))
             out.append(src.encode_message(MAV.MAVLink_command_long_message(
                 1, 1, 400, 0, p1, 0, 0, 0, 0, 0, 0)))  # fmt: skip
-            kinds[("cmd" + who) if p1 in (0.0, 1.0) else "arm_bad"] += 1
+            kd = ("cmd" + who) if p1 in (0.0, 1.0) else "arm_bad"
         elif kind == 3:
             out.append(src.encode_message(MAV.MAVLink_param_request_read_message(
                 1, 1, rng.choice(names), rng.randrange(-32768, 32768))))  # fmt: skip
-            kinds["read"] += 1
+            kd = "read"
         elif kind == 4:
             out.append(b"\x01" + rng.randbytes(rng.randint(0, 59)).replace(b"\xfd", b"\x00"))
-            kinds["garbage"] += 1
+            kd = "garbage"
         else:
             b = bytearray(src.encode_message(MAV.MAVLink_param_request_list_message(1, 1)))
             b[rng.randrange(1, 10 + b[1] + 2)] ^= 0xFF  # under the CRC: it fails
             out.append(bytes(b))
-            kinds["corrupt"] += 1
-    return out, kinds
+            kd = "corrupt"
+        kind_of.append(kd)
+        kinds[kd] += 1
+    return out, kind_of, kinds
 
 
 @pytest.mark.parametrize("signed", [False, True], ids=["plain", "signed"])
@@ -399,14 +402,26 @@ def test_ground_station_fuzz(servo_artifact, tmp_path, signed):
         # ~1 s at load 4, more on a loaded CI machine, past the default 5 s. The widest
         # window (60 s) keeps this test about counting; the window has its own tests.
         signing = dataclasses.replace(SigningConfig.from_file(key, persist=False), window_s=60.0)
-    frames, kinds = gcs_fuzz(N_FUZZ, seed=4 + signed,
-                             signing=SigningConfig(signing.key) if signing else None)  # fmt: skip
+    frames, kind_of, kinds = gcs_fuzz(N_FUZZ, seed=4 + signed,
+                                      signing=SigningConfig(signing.key) if signing else None)  # fmt: skip
+    pairs = list(zip(frames, kind_of))
     unsigned = 0
     if signed:  # every other frame from someone without the key
         plain = MavlinkCodec(255, 190).encode_message(MAV.MAVLink_param_set_message(
             1, 1, b"LIM_PITCH_RAD", 9.0, 9))  # fmt: skip
-        frames = [f for i, f in enumerate(frames) for f in ((f, plain) if i % 4 == 0 else (f,))]
+        pairs = [p for i, fk in enumerate(pairs)
+                 for p in ((fk, (plain, "unsigned")) if i % 4 == 0 else (fk,))]  # fmt: skip
         unsigned = (N_FUZZ + 3) // 4  # in order: the signed ones' timestamps go forward
+    # The broken frames (garbage, corrupted) in datagrams of their own, after the others:
+    # a corrupted frame whose flipped byte is its length (1 in 13 of them: ~1300 a run)
+    # claims 253 bytes of payload, i.e. the frames behind it in its datagram, and when the
+    # CRC over those bytes matches by chance (1 in 65536; with signing the bytes, and so
+    # the chance, change from run to run: ~2 % of signed runs) the decoder skips the whole
+    # span as one frame (its signature then fails), and the genuine frames in it are never
+    # seen (seen in CI: one PARAM_SET of 11695 missing). As in test_mavlink_rig_link_fuzz:
+    # every frame is still sent and counted where it belongs.
+    framed = [f for f, kd in pairs if kd not in ("garbage", "corrupt")]
+    broken = [f for f, kd in pairs if kd in ("garbage", "corrupt")]
     long_run = tmp_path / "long.toml"  # the loop outlasts the attack; it is stopped then
     long_run.write_text('[scenario]\nname = "long"\nduration_s = 3600.0\nrate_hz = 100.0\n')
     sc = load_scenario(str(long_run))
@@ -417,7 +432,7 @@ def test_ground_station_fuzz(servo_artifact, tmp_path, signed):
     gcs = GroundStation("mavlink:udpin:127.0.0.1:0", loop, standard_params(loop),
                         signing=signing)  # fmt: skip
     port = gcs.endpoint.local_address[1]
-    blobs = batches(frames, 50)
+    blobs = batches(framed, 50) + batches(broken, 50)
     stop = threading.Event()
     sent = [0]
     seen: list[Any] = []

@@ -172,6 +172,10 @@ def parse_link_url(url: str) -> LinkUrl:
 
 
 _DONTWAIT = getattr(socket, "MSG_DONTWAIT", 0)
+#: Bits of ``pending()``: the peer's datagrams (unlocked: anyone's) wait to be read ...
+PENDING_PEER = 1
+#: ... and, on a locked ``udpin`` endpoint, datagrams of others than the peer.
+PENDING_STRANGERS = 2
 _SCRATCH: list[bytearray] = []
 
 
@@ -248,6 +252,13 @@ class _SocketEndpoint:
         poller = self._poller
         return poller is None or bool(poller.poll(0))
 
+    def pending(self) -> int:
+        """What waits to be read, in one poll of the sockets: bit :data:`PENDING_PEER` (a
+        read would find data, or an error to report); :class:`UdpInEndpoint` adds
+        :data:`PENDING_STRANGERS`."""
+        poller = self._poller
+        return PENDING_PEER if poller is None or poller.poll(0) else 0
+
     def _s(self) -> socket.socket:
         if self._sock is None:
             raise TransportError(f"{type(self).__name__}: endpoint is closed")
@@ -320,6 +331,9 @@ class UdpInEndpoint(_SocketEndpoint):
         probe.close()
         self._sock = self._bind(host, bound[1])
         self._watch(self._sock)
+        self._both: Any = None
+        self._main_fd = -1
+        self._watch_both(self._sock, None)
         self._bound = self._sock.getsockname()[:2]
         self._host = host
         self._sentinel: socket.socket | None = None
@@ -375,6 +389,7 @@ class UdpInEndpoint(_SocketEndpoint):
         self._watch(main)
         self._sentinel_poller = select.poll()
         self._sentinel_poller.register(sentinel.fileno(), select.POLLIN)
+        self._watch_both(main, sentinel)
         self.peer = addr
         self.locked = True
 
@@ -392,12 +407,36 @@ class UdpInEndpoint(_SocketEndpoint):
             main.close()
         if self._sock is not None:
             self._watch(self._sock)
+            self._watch_both(self._sock, None)
         self.peer = None
         self.locked = False
+
+    def _watch_both(self, main: socket.socket, sentinel: socket.socket | None) -> None:
+        """The poll object of :meth:`pending`: the main socket and the sentinel at once."""
+        poller = select.poll()
+        poller.register(main.fileno(), select.POLLIN)
+        if sentinel is not None:
+            poller.register(sentinel.fileno(), select.POLLIN)
+        self._both = poller
+        self._main_fd = main.fileno()
 
     def ready(self) -> bool:
         """Whether :meth:`recv_from` would find a datagram (or an error) now."""
         return bool(self._backlog) or super().ready()
+
+    def pending(self) -> int:
+        """What waits, in one poll of both sockets: :data:`PENDING_PEER` (for
+        :meth:`recv_from`), :data:`PENDING_STRANGERS` (locked: for :meth:`strangers`)."""
+        bits = PENDING_PEER if self._backlog else 0
+        if self._stranger_backlog:
+            bits |= PENDING_STRANGERS
+        poller = self._both
+        if poller is None:  # closed: a read reports it
+            return bits | PENDING_PEER
+        main = self._main_fd
+        for fd, _ in poller.poll(0):
+            bits |= PENDING_PEER if fd == main else PENDING_STRANGERS
+        return bits
 
     def strangers_waiting(self) -> bool:
         """Locked: whether :meth:`strangers` would find something now."""
@@ -424,6 +463,7 @@ class UdpInEndpoint(_SocketEndpoint):
     def close(self) -> None:
         sentinel, self._sentinel = self._sentinel, None
         self._sentinel_poller = None
+        self._both = None
         if sentinel is not None:
             sentinel.close()
         super().close()
@@ -453,10 +493,19 @@ class UdpInEndpoint(_SocketEndpoint):
         """Return one datagram and its sender's address, or (b"", None) on timeout."""
         if self._backlog:
             return self._backlog.popleft()
-        sock = self._s()
-        try:
-            data, addr = _rx(sock, timeout_s, sock.recvfrom)
-        except (TimeoutError, BlockingIOError, ConnectionRefusedError):
+        sock = self._sock
+        if sock is None:
+            raise TransportError("UdpInEndpoint: endpoint is closed")
+        try:  # what is queued: one system call (the hot path of a lockstep step)
+            data, addr = sock.recvfrom(_MAX_DATAGRAM, _DONTWAIT)
+        except BlockingIOError:
+            if (timeout_s is not None and timeout_s <= 0.0) or not _wait_readable(sock, timeout_s):
+                return b"", None
+            try:
+                data, addr = sock.recvfrom(_MAX_DATAGRAM, _DONTWAIT)
+            except (BlockingIOError, ConnectionRefusedError):
+                return b"", None
+        except ConnectionRefusedError:
             return b"", None
         if self.auto_peer and not self.locked:
             self.peer = addr
@@ -506,6 +555,28 @@ class UdpOutEndpoint(_SocketEndpoint):
         except ConnectionRefusedError:
             self.peer_unreachable += 1
             return b""
+
+    def recv_from(self, timeout_s: float | None) -> tuple[bytes, Any]:
+        """:meth:`recv` and None for the sender (a connected socket hears only its peer),
+        as :meth:`UdpInEndpoint.recv_from` gives them."""
+        sock = self._sock
+        if sock is None:
+            raise TransportError("UdpOutEndpoint: endpoint is closed")
+        try:  # what is queued: one system call (the hot path of a lockstep step)
+            return sock.recv(_MAX_DATAGRAM, _DONTWAIT), None
+        except BlockingIOError:
+            if (timeout_s is not None and timeout_s <= 0.0) or not _wait_readable(sock, timeout_s):
+                return b"", None
+        except ConnectionRefusedError:
+            self.peer_unreachable += 1
+            return b"", None
+        try:
+            return sock.recv(_MAX_DATAGRAM, _DONTWAIT), None
+        except BlockingIOError:
+            return b"", None
+        except ConnectionRefusedError:
+            self.peer_unreachable += 1
+            return b"", None
 
     def discard(self, limit: int) -> int:
         """Read and drop up to ``limit`` queued datagrams without waiting; return how many."""

@@ -186,7 +186,8 @@ class PeerLock:
         self.epoch = 0
         #: called with the new Peer, or None when the lock is released
         self.on_change: Callable[[Peer | None], None] | None = None
-        self._ident = -1
+        #: the peer's ``system_id << 8 | component_id`` (-1: not locked)
+        self.ident = -1
 
     @property
     def locked(self) -> bool:
@@ -195,7 +196,7 @@ class PeerLock:
     def lock(self, peer: Peer) -> None:
         """Lock to ``peer`` now (also used for links whose peer is known in advance)."""
         self.peer = peer
-        self._ident = peer.system_id << 8 | peer.component_id
+        self.ident = peer.system_id << 8 | peer.component_id
         self.last_heard = self.clock()
         self.epoch += 1
         self.counters.peer_locks += 1
@@ -206,7 +207,7 @@ class PeerLock:
         """Forget the peer."""
         if self.peer is not None:
             self.peer = None
-            self._ident = -1
+            self.ident = -1
             self.counters.peer_lost += 1
             if self.on_change is not None:
                 self.on_change(None)
@@ -230,7 +231,7 @@ class PeerLock:
                     return True
             self.counters.not_peer += 1
             return False
-        if ident >= 0 and ident != self._ident:
+        if ident >= 0 and ident != self.ident:
             self.counters.not_peer += 1
             return False
         if address != peer.address:

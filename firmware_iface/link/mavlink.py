@@ -14,12 +14,18 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-from firmware_iface.errors import LinkError, LinkUrlError, WireError
-from firmware_iface.frames import Frame
+from firmware_iface.errors import LinkError, LinkUrlError, TransportError, WireError
+from firmware_iface.frames import Frame, SensorFrame
 from firmware_iface.link.base import Link, Peer, ReadBudget, Role, TapClock
 from firmware_iface.mavlink.codec import MAX_FRAME_LEN, MavlinkCodec
 from firmware_iface.mavlink.signing import SigningConfig
-from firmware_iface.transport import UdpInEndpoint, open_endpoint, parse_link_url
+from firmware_iface.transport import (
+    PENDING_PEER,
+    PENDING_STRANGERS,
+    UdpInEndpoint,
+    open_endpoint,
+    parse_link_url,
+)
 
 #: (own system id, own component id, expected peer system id) per role.
 DEFAULT_IDS: dict[Role, tuple[int, int, int | None]] = {
@@ -29,6 +35,11 @@ DEFAULT_IDS: dict[Role, tuple[int, int, int | None]] = {
 _UNSET: Any = object()
 #: Datagrams from strangers decoded per read once locked (the rest: dropped and counted).
 STRANGERS_PER_READ = 16
+
+
+def _always_pending() -> int:
+    """``pending()`` of an endpoint that cannot tell: always worth a read."""
+    return PENDING_PEER
 
 
 class FrameSplitter:
@@ -142,23 +153,24 @@ class MavlinkLink(Link):
         self._rx_filter = rx_filter
         self._rx_split = FrameSplitter() if (tap is not None and self._stream) else None
         self._src: list[int] = []
-        # the datagram hot path (no fault filters, no traffic log): readiness by a poll
-        ready = getattr(self.endpoint, "ready", None)
-        self._plain = tx_filter is None and rx_filter is None and tap is None and not self._stream
-        self._ready: Callable[[], bool] | None = ready if self._plain else None
-        self._strangers_waiting: Callable[[], bool] | None = getattr(
-            self.endpoint, "strangers_waiting", None)  # fmt: skip
+        # the datagram hot path (no fault filters, no traffic log): see recv()
+        pending = getattr(self.endpoint, "pending", None)
+        self._plain = (tx_filter is None and rx_filter is None and tap is None
+                       and not self._stream and pending is not None
+                       and self._recv_from is not None)  # fmt: skip
+        self._pending: Callable[[], int] = _always_pending
+        if self._plain:
+            self._pending = pending  # type: ignore[assignment]
+        self._read: Callable[[float], tuple[bytes, Any]] = self._rx
+        if self._plain:
+            self._read = self._recv_from  # type: ignore[assignment]
 
     def input_waiting(self) -> bool:
         """Whether :meth:`recv` may find something now (one poll of the sockets; True
         when unsure: fault filters, a traffic log, a byte stream)."""
-        ready = self._ready
-        if ready is None or self._closed:
+        if not self._plain or self._closed:
             return True
-        if ready():
-            return True
-        sw = self._strangers_waiting
-        return sw is not None and self._udpin and self.endpoint.locked and sw()
+        return bool(self._pending())
 
     # ------------------------------------------------------------------ identity
     def _peer_changed(self, peer: Peer | None) -> None:
@@ -212,11 +224,80 @@ class MavlinkLink(Link):
         discard = getattr(self.endpoint, "discard", None)
         return 0 if discard is None else int(discard(self.budget.drain))
 
+    def recv(self, timeout_s: float = 0.0) -> list[Any]:
+        """:meth:`Link.recv`; for datagrams without fault filters or traffic log (the hot
+        path of every lockstep step) in one function: the same peer lock, read budget,
+        drain, strangers' check and sequence tracking as the general path, with one
+        read per datagram and one poll of both sockets to learn what else waits."""
+        if not self._plain:
+            return super().recv(timeout_s)
+        if self._closed:
+            raise LinkError(f"link {self.url} is closed")
+        if self._per_call_budget:
+            self._frames_left = self.budget.frames
+            self._bytes_left = self.budget.bytes
+        clock = self.clock
+        now = clock()
+        lock = self.peer_lock
+        if lock.peer is not None and now - lock.last_heard > lock.timeout_s:
+            lock.release()
+        read = self._read
+        pending = self._pending
+        decode = self.codec.decode
+        src = self._src
+        out: list[Any] = []
+        bits = -1  # what else waits: unknown
+        try:
+            data, addr = read(timeout_s)
+            if timeout_s > 0.0 and data:
+                now = clock()
+            while data:
+                bits = -1
+                src.clear()
+                frames = decode(data, src)
+                peer = lock.peer
+                for f, ident in zip(frames, src):
+                    if peer is not None and ident == lock.ident and addr == peer.address:
+                        lock.last_heard = now  # PeerLock.admit's case of the locked peer
+                        out.append(f)
+                    elif lock.admit(f, addr, ident):
+                        out.append(f)
+                        peer = lock.peer
+                self._frames_left -= len(frames) or 1
+                self._bytes_left -= len(data)
+                if self._frames_left <= 0 or self._bytes_left <= 0:
+                    self.counters.budget_dropped += self._drain()
+                    break
+                bits = pending()
+                if not bits & PENDING_PEER:
+                    break
+                data, addr = read(0.0)
+            if self._udpin and self.endpoint.locked:
+                if bits < 0:
+                    bits = pending()
+                if bits & PENDING_STRANGERS:
+                    self._check_strangers()
+        except (OSError, TransportError):
+            self.counters.recv_errors += 1
+            return []
+        tracker = self.tracker
+        if tracker is not None and out:
+            stream = self._stream_type
+            sensors = stream is SensorFrame
+            kept = []
+            for f in out:
+                if type(f) is stream:
+                    seq_f: Any = f
+                    if not tracker.admit(seq_f.seq, seq_f.rig_time_us if sensors else None, now):
+                        continue
+                kept.append(f)
+            out = kept
+        self.counters.rx_frames += len(out)
+        return out
+
     def _recv(self, timeout_s: float) -> list[Any]:
         lock = self.peer_lock
         lock.expire(self.clock())
-        if self._plain:
-            return self._recv_datagrams(timeout_s)
         out: list[Any] = []
         decode = self.codec.feed if self._stream else self.codec.decode
         src = self._src
@@ -262,37 +343,6 @@ class MavlinkLink(Link):
                 self._transmit(d)
         if self._udpin and self.endpoint.locked:
             self._check_strangers()
-        return out
-
-    def _recv_datagrams(self, timeout_s: float) -> list[Any]:
-        """:meth:`_recv` for datagrams without fault filters or traffic log (the hot
-        path of every lockstep step): the same admission, budget and drain."""
-        out: list[Any] = []
-        src = self._src
-        admit = self.peer_lock.admit
-        decode = self.codec.decode
-        rx = self._rx
-        ready = self._ready
-        if timeout_s <= 0.0 and ready is not None and not ready():
-            data, addr = b"", None  # nothing queued: no read (it would raise inside)
-        else:
-            data, addr = rx(timeout_s)
-        while data:
-            src.clear()
-            frames = decode(data, src)
-            for f, ident in zip(frames, src):
-                if admit(f, addr, ident):
-                    out.append(f)
-            if not self._take_budget(len(data), len(frames) or 1):
-                self.counters.budget_dropped += self._drain()
-                break
-            if ready is not None and not ready():
-                break  # the queue is empty: no read to find that out
-            data, addr = rx(0.0)
-        if self._udpin and self.endpoint.locked:
-            sw = self._strangers_waiting
-            if sw is None or sw():
-                self._check_strangers()
         return out
 
     def _check_strangers(self) -> None:

@@ -139,10 +139,23 @@ class SequenceTracker:
         dt = t - ref_t
         return 0 < dt <= self.max_step_us
 
-    def admit(self, seq: int, t_us: int | None = None) -> bool:
-        """Whether the frame ``(seq, t_us)`` continues the stream; counts what it is not."""
-        c = self.counters
+    def admit(self, seq: int, t_us: int | None = None, now: float | None = None) -> bool:
+        """Whether the frame ``(seq, t_us)`` continues the stream; counts what it is not.
+
+        ``now``: the clock's time, if the caller has just read it (saves a read).
+        """
         last = self._seq
+        if last is not None and self._cand_seq is None and (seq - last) & MASK32 == 1:
+            # the common case, the next frame and no candidate stream: _follows and _take
+            # inlined (a lockstep step's every frame comes this way)
+            t = self._t
+            if t_us is None or t is None or 0 < t_us - t <= self.max_step_us:
+                self._seq = seq
+                self._t = t_us
+                self._last_heard = self.clock() if now is None else now
+                self.counters.accepted += 1
+                return True
+        c = self.counters
         if last is None:
             self._take(seq, t_us)
             return True

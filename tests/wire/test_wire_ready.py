@@ -16,7 +16,12 @@ import time
 from firmware_iface.frames import Heartbeat, NodeRole, NodeState, SensorFrame
 from firmware_iface.link import open_link
 from firmware_iface.mavlink.codec import MavlinkCodec
-from firmware_iface.transport import UdpInEndpoint, UdpOutEndpoint
+from firmware_iface.transport import (
+    PENDING_PEER,
+    PENDING_STRANGERS,
+    UdpInEndpoint,
+    UdpOutEndpoint,
+)
 
 
 def _until(pred, timeout_s: float = 2.0) -> bool:
@@ -33,7 +38,7 @@ def test_udpout_ready_follows_the_queue_and_reports_an_icmp_error():
     srv = UdpInEndpoint("127.0.0.1", 0)
     out = UdpOutEndpoint("127.0.0.1", srv.local_address[1])
     try:
-        assert out.ready() is False
+        assert out.ready() is False and out.pending() == 0
         out.send(b"hello")
         assert _until(lambda: srv.ready())
         assert srv.recv(0.0) == b"hello" and srv.ready() is False
@@ -43,7 +48,8 @@ def test_udpout_ready_follows_the_queue_and_reports_an_icmp_error():
         srv.close()  # nobody listens any more: the next send earns an ICMP error
         out.send(b"anyone?")
         assert _until(out.ready)  # the error is something a read must see
-        assert out.recv(0.0) == b"" and out.peer_unreachable == 1
+        assert out.pending() == PENDING_PEER
+        assert out.recv_from(0.0) == (b"", None) and out.peer_unreachable == 1
     finally:
         out.close()
         srv.close()
@@ -61,22 +67,30 @@ def test_a_locked_udpin_sees_the_backlog_and_the_strangers():
         assert _until(ep.ready)
         ep.lock_peer(peer.getsockname()[:2])
         # the peer's early datagram moved to the backlog: ready says so
+        assert ep.pending() == PENDING_PEER  # the backlog counts as the peer's
         assert ep.ready() and ep.recv_from(0.0)[0] == b"early" and not ep.ready()
         assert ep.strangers_waiting() is False
         stranger.sendto(b"junk", ("127.0.0.1", port))
         assert _until(ep.strangers_waiting) and ep.ready() is False
+        assert ep.pending() == PENDING_STRANGERS  # one poll tells both sockets apart
+        peer.sendto(b"both", ("127.0.0.1", port))
+        assert _until(ep.ready) and ep.pending() == PENDING_PEER | PENDING_STRANGERS
+        assert ep.recv_from(0.0)[0] == b"both" and ep.pending() == PENDING_STRANGERS
         assert ep.strangers(16, 16)[0][0][0] == b"junk" and not ep.strangers_waiting()
+        assert ep.pending() == 0
         peer.sendto(b"next", ("127.0.0.1", port))
         assert _until(ep.ready) and ep.recv_from(0.0)[0] == b"next"
         ep.unlock_peer()
         assert ep.strangers_waiting() is False and ep.ready() is False
         stranger.sendto(b"again", ("127.0.0.1", port))
         assert _until(ep.ready)  # unlocked: everybody's datagrams are the main socket's
+        assert ep.pending() == PENDING_PEER
     finally:
         ep.close()
         peer.close()
         stranger.close()
     assert ep.ready() is True  # closed: "read and see" (the read reports it)
+    assert ep.pending() & PENDING_PEER
 
 
 def test_link_input_waiting_for_the_peer_and_for_a_stranger():

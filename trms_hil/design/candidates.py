@@ -7,6 +7,7 @@ its weights and returns the artifact and γ.
 
 from __future__ import annotations
 
+from dataclasses import asdict
 from typing import Any
 
 from sim.model import TRMSParams
@@ -67,6 +68,18 @@ def _reference_path(K: StateSpace, tbl: dict[str, Any], model: Any, opts: Design
     return two_dof_controller(Kd, gen, opts.Ts)
 
 
+def _rate_record(ws: WeightSet) -> dict[str, Any]:
+    """The artifact's ``rate_feedback`` block: what the controller's inputs are and the
+    rate-noise weights it was designed with (also in ``weights.Wn_rate``)."""
+    assert ws.Wn_rate is not None
+    return {
+        "inputs": ["r_pitch", "r_yaw", "y_pitch", "y_yaw", "pitch_rate", "yaw_rate"],
+        "design_plant_outputs": ["pitch", "yaw", "pitch_rate", "yaw_rate"],
+        "Wn_rate": [w.hf if w.wc_rad_s == 0.0 or w.lf == w.hf else asdict(w) for w in ws.Wn_rate],
+        "unit": "rad/s",
+    }
+
+
 def design_from_spec(spec: MOISpec, point: dict[str, float]) -> tuple[Any, float | None]:
     """Design the spec's controller kind at ``point``; returns (artifact, gamma)."""
     opts: DesignOptions = spec.options
@@ -75,16 +88,15 @@ def design_from_spec(spec: MOISpec, point: dict[str, float]) -> tuple[Any, float
     if spec.kind == "hinf_moi":
         ws = weights_at(spec, point)
         d = design_hinf(ws, opts)
-        info = ArtifactInfo(
-            weights=ws.as_dict(),
-            spec=dict(spec.raw),
-            extra={
-                "synthesis": {
-                    "gamma_lower": d.synthesis.gamma_lower,
-                    "iterations": d.synthesis.iterations,
-                }
-            },
-        )
+        extra: dict[str, Any] = {
+            "synthesis": {
+                "gamma_lower": d.synthesis.gamma_lower,
+                "iterations": d.synthesis.iterations,
+            }
+        }
+        if ws.Wn_rate is not None:
+            extra["rate_feedback"] = _rate_record(ws)
+        info = ArtifactInfo(weights=ws.as_dict(), spec=dict(spec.raw), extra=extra)
         art = make_artifact(
             "hinf_moi",
             d.Kd,

@@ -2,7 +2,9 @@
 
 ``design_hinf(weights, options)``: design model (NDI-decoupled or plain linearization) ->
 generalized plant -> γ iteration -> verification -> discretization (Tustin/ZOH) ->
-discrete closed-loop check. ``make_artifact(...)`` turns any designed controller into the
+discrete closed-loop check. With rate feedback (``weights.Wn_rate`` set) the design model
+also outputs the rates (:func:`with_rate_outputs`), the feedback plant measures them
+(``plant.build_rate_feedback_plant``) and the controller reads ``e = [r; y; θ̇, φ̇]``. ``make_artifact(...)`` turns any designed controller into the
 control helper's :class:`~trms_hil.control.artifact.ControllerArtifact`.
 """
 
@@ -32,9 +34,11 @@ __all__ = [
     "feedforward_generator",
     "library_versions",
     "make_artifact",
+    "rate_feedforward_generator",
     "sampled_design_model",
     "to_wplane",
     "two_dof_controller",
+    "with_rate_outputs",
 ]
 
 LOOP_PERIOD_S = 0.01
@@ -267,6 +271,30 @@ def feedforward_generator(G: StateSpace, models: Any) -> StateSpace:
     return StateSpace(AF, BF, np.vstack([Cy, Cu]), np.vstack([np.zeros((2, 2)), Du]))
 
 
+def with_rate_outputs(G: StateSpace) -> StateSpace:
+    """``G`` (2 outputs [θ, φ], no feedthrough, relative degree > 1) with the rates
+    appended: outputs ``[y; ẏ] = [C; C A] x`` (for the NDI and linear design models, whose
+    state is [θ, θ̇, φ, φ̇, ...], the rows pick the states θ̇ and φ̇)."""
+    if G.noutputs != 2 or np.max(np.abs(G.D)) != 0.0:
+        raise ConfigError("rate feedback: the design model must have 2 outputs and no feedthrough")
+    Cr = G.C @ G.A
+    if np.max(np.abs(G.C @ G.B)) != 0.0:
+        raise ConfigError("rate feedback: the rates of the design model depend on u directly")
+    return StateSpace(G.A, G.B, np.vstack([G.C, Cr]), np.zeros((4, G.ninputs)), G.dt)
+
+
+def rate_feedforward_generator(G: StateSpace, models: Any) -> StateSpace:
+    """:func:`feedforward_generator`'s ``r -> [y_ref; u_ff]`` with ``ẏ_ref`` appended
+    (outputs ``[y_ref; u_ff; ẏ_ref]``): the reference of the measured rates, the
+    derivative of M's output (M has no feedthrough to ẏ_ref at order >= 2)."""
+    gen = feedforward_generator(G, models)
+    Cy = gen.C[:2]
+    Dyd = Cy @ gen.B
+    if np.max(np.abs(Dyd)) != 0.0:
+        raise ConfigError("rate feedback: a reference model with a direct feedthrough to ẏ_ref")
+    return StateSpace(gen.A, gen.B, np.vstack([gen.C, Cy @ gen.A]), np.vstack([gen.D, Dyd]))
+
+
 def two_dof_controller(
     Kfb: StateSpace,
     generator: StateSpace,
@@ -281,8 +309,8 @@ def two_dof_controller(
     continuous feedforward over the period the voltage is held. ``Kfb`` (discrete, from
     the regulation problem) maps the measurement to u with its sign included.
     ``ref_rows`` / ``uff_rows``: the generator's outputs that are the measurement's
-    reference (``y_ref``; with rate feedback ``[y_ref; ẏ_ref]``, ``tools/rate_design.py``)
-    and ``u_ff``.
+    reference (``y_ref``; with rate feedback ``[y_ref; ẏ_ref]``, rows (0, 1, 4, 5) of
+    :func:`rate_feedforward_generator`) and ``u_ff``.
     """
     import scipy.linalg as sla
 
@@ -308,20 +336,38 @@ def design_hinf(weights: WeightSet, options: DesignOptions | None = None) -> Hin
     """Synthesize, verify and discretize the 2-DOF H∞ controller (see :class:`DesignOptions`
     for ``discretization`` and ``two_dof``).
 
+    With ``weights.Wn_rate`` set (rate feedback; ``two_dof = "feedforward"`` only) the
+    design model outputs ``[θ, φ, θ̇, φ̇]`` (:func:`with_rate_outputs`; so does ``Gd``), the
+    feedback is synthesized on ``plant.build_rate_feedback_plant`` and the 2-DOF controller
+    compares ``[y; ẏ]`` with ``[y_ref; ẏ_ref]``: ``Kd`` maps ``e = [r; y; θ̇, φ̇]`` (6
+    inputs) to u.
+
     Raises
     ------
     SynthesisError
         Synthesis or verification failed, or the discrete loop is unstable.
+    ConfigError
+        Rate feedback with ``two_dof`` other than ``"feedforward"``.
     """
-    from trms_hil.design.plant import build_feedback_plant
+    from trms_hil.design.plant import build_feedback_plant, build_rate_feedback_plant
 
     opts = options or DesignOptions()
     model = design_model(opts.structure, opts.nominal_params())
+    rates = weights.Wn_rate is not None
+    if rates and opts.two_dof != "feedforward":
+        raise ConfigError(
+            f"weights.Wn_rate: rate feedback needs design.two_dof = 'feedforward' "
+            f"(got {opts.two_dof!r})"
+        )
+    G = with_rate_outputs(model.G) if rates else model.G
     if opts.discretization == "wplane":
-        Gsyn = to_wplane(sampled_design_model(model.G, opts.Ts, opts.design_delay_s))
+        Gsyn = to_wplane(sampled_design_model(G, opts.Ts, opts.design_delay_s))
     else:
-        Gsyn = model.G
-    if opts.two_dof == "feedforward":
+        Gsyn = G
+    if rates:
+        gen = rate_feedforward_generator(model.G, weights.M)
+        gp = build_rate_feedback_plant(Gsyn, weights)
+    elif opts.two_dof == "feedforward":
         gen = feedforward_generator(model.G, weights.M)
         gp = build_feedback_plant(Gsyn, weights)
     else:
@@ -333,9 +379,11 @@ def design_hinf(weights: WeightSet, options: DesignOptions | None = None) -> Hin
         Kd = c2d(res.K, opts.Ts, "tustin")
     else:
         Kd = c2d(res.K, opts.Ts, opts.discretization, opts.prewarp_rad_s)
-    if opts.two_dof == "feedforward":
+    if rates:  # u_ff rows 2, 3; the feedback compares [y; ẏ] with rows 0, 1, 4, 5
+        Kd = two_dof_controller(Kd, gen, opts.Ts, ref_rows=(0, 1, 4, 5), uff_rows=(2, 3))
+    elif opts.two_dof == "feedforward":
         Kd = two_dof_controller(Kd, gen, opts.Ts)
-    Gd = c2d(model.G, opts.Ts, "zoh")
+    Gd = c2d(G, opts.Ts, "zoh")
     chk = check_discrete_loop(Kd, Gd)
     if not chk.stable:
         raise SynthesisError(

@@ -27,6 +27,7 @@ __all__ = [
     "GeneralizedPlant",
     "build_feedback_plant",
     "build_generalized_plant",
+    "build_rate_feedback_plant",
 ]
 
 
@@ -87,6 +88,49 @@ def build_feedback_plant(G: StateSpace, weights: WeightSet) -> GeneralizedPlant:
     out, so the matrices equal that plant's sub-matrices bit for bit.
     """
     return _assemble(G, weights, reference=False)
+
+
+def build_rate_feedback_plant(G: StateSpace, weights: WeightSet) -> GeneralizedPlant:
+    """The regulation problem of :func:`build_feedback_plant` with the rates measured too
+    (rate feedback: ``weights.Wn_rate`` set).
+
+    ``G`` has the outputs ``[θ, φ, θ̇, φ̇]`` (``pipeline.with_rate_outputs``). ``w = [d; n;
+    n_r]``, ``z = [Wp y; Wu u]``, ``y_m = [y + Wn n; ẏ + Wn_rate n_r]``, ``u = K y_m``: the
+    feedback plant of the angle rows of ``G`` (the same matrices) with the states of
+    ``Wn_rate`` appended and the rate rows ``ẏ = C_r x_G + D_r (u + gi d)``, ``+ Wn_rate
+    n_r`` (an output disturbance does not reach the rates). nw = 6, nu = 2, nz = 4, ny = 4.
+    """
+    if G.ninputs != 2 or G.noutputs != 4:
+        raise ValueError("build_rate_feedback_plant: G must be 4x2 ([θ, φ, θ̇, φ̇] from u)")
+    if weights.Wn_rate is None:
+        raise ValueError("build_rate_feedback_plant: weights.Wn_rate is not set")
+    Gy = StateSpace(G.A, G.B, G.C[:2], G.D[:2], G.dt)
+    P = build_feedback_plant(Gy, weights).P
+    n0, ng = P.nstates, G.nstates
+    gi, _ = weights.gd_matrices()
+    Cr, Dr = G.C[2:], G.D[2:]
+    Wr = weights.ss(("Wn_rate",))["Wn_rate"]
+    nr = Wr.nstates
+    n = n0 + nr
+    # P's inputs [d 2, n 2, u 2] -> [d 2, n 2, n_r 2, u 2]; outputs [z 4, y 2] -> [z 4, y_m 4]
+    A = np.zeros((n, n))
+    A[:n0, :n0] = P.A
+    A[n0:, n0:] = Wr.A
+    B = np.zeros((n, 8))
+    B[:n0, :4] = P.B[:, :4]
+    B[:n0, 6:] = P.B[:, 4:]
+    B[n0:, 4:6] = Wr.B
+    Crow = np.zeros((2, n))
+    Crow[:, :ng] = Cr
+    Crow[:, n0:] = Wr.C
+    C = np.vstack([np.hstack([P.C, np.zeros((6, nr))]), Crow])
+    D = np.zeros((8, 8))
+    D[:6, :4] = P.D[:, :4]
+    D[:6, 6:] = P.D[:, 4:]
+    D[6:, 0:2] = Dr @ gi
+    D[6:, 4:6] = Wr.D
+    D[6:, 6:] = Dr
+    return GeneralizedPlant(P=StateSpace(A, B, C, D), nw=6, nu=2, nz=4, ny=4, n_design=ng)
 
 
 def _assemble(G: StateSpace, weights: WeightSet, reference: bool) -> GeneralizedPlant:

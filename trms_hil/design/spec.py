@@ -4,7 +4,10 @@ Spec layout::
 
     [design]      kind, structure ("ndi"|"linear"), discretization, prewarp_rad_s,
                   gamma_min, gamma_max, gamma_rtol, backoff
-    [weights]     the base WeightSet (Wp, Wu, Wn, M: one table per axis; Gd)
+    [weights]     the base WeightSet (Wp, Wu, Wn, M: one table per axis; Gd); optional
+                  Wn_rate = [pitch, yaw]: rate feedback, the rates measured with these
+                  noise weights [rad/s] (a number: constant; or a Wn-like table);
+                  absent: angles only
     [[variable]]  name, paths = ["Wp.0.wb_rad_s", ...] (all set to the same value),
                   min, max, scale = "log"|"linear", start
     [[inequality]] metric, bound, (name)
@@ -217,7 +220,15 @@ def parse_spec(data: dict[str, Any], source: str = "spec") -> MOISpec:
         raise ConfigError(f"{source}: design: {exc}") from None
     weights = copy.deepcopy(data.get("weights", {}))
     if kind == "hinf_moi":
-        WeightSet.from_dict(weights)  # validates
+        ws = WeightSet.from_dict(weights)  # validates
+        if ws.Wn_rate is not None and options.two_dof != "feedforward":
+            raise ConfigError(
+                f"{source}: weights.Wn_rate: rate feedback needs design.two_dof = "
+                f"'feedforward' (got {options.two_dof!r})"
+            )
+    elif "Wn_rate" in weights:
+        raise ConfigError(f"{source}: weights.Wn_rate: rate feedback needs design.kind = "
+                          f"'hinf_moi' (got {kind!r})")  # fmt: skip
     variables = []
     names = set()
     for i, v in enumerate(data.get("variable", [])):

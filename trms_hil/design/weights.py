@@ -321,23 +321,66 @@ def diag_ss(parts: list[StateSpace]) -> StateSpace:
     return StateSpace(A, B, C, D, parts[0].dt)
 
 
+def _rate_noise_weights(v: Any) -> tuple[NoiseWeight, NoiseWeight]:
+    """``weights.Wn_rate``: per axis (pitch, yaw) a number, the constant rate-noise level
+    [rad/s per unit of noise] (> 0), or a NoiseWeight table (``hf``, ``lf`` [rad/s],
+    ``wc_rad_s``, ``order``); one value or table for both axes, or a list of two."""
+    where = "weights.Wn_rate"
+    items = v if isinstance(v, (list, tuple)) else [v, v]
+    if len(items) != 2:
+        raise ConfigError(f"{where}: needs one value per axis (pitch, yaw), got {len(items)}")
+    out = []
+    for axis, x in zip(("pitch", "yaw"), items):
+        if isinstance(x, dict):
+            try:
+                out.append(NoiseWeight(**x))
+            except TypeError as exc:
+                raise ConfigError(f"{where} ({axis}): {exc}") from None
+            except ConfigError as exc:
+                raise ConfigError(f"{where} ({axis}): {exc}") from None
+            continue
+        if isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x) or x <= 0:
+            raise ConfigError(
+                f"{where} ({axis}): must be a finite number > 0 [rad/s] or a noise-weight "
+                f"table (got {x!r})"
+            )
+        out.append(NoiseWeight(hf=float(x), lf=float(x), wc_rad_s=0.0))
+    return (out[0], out[1])
+
+
 @dataclass(frozen=True)
 class WeightSet:
-    """One weight of each kind per axis (index 0 pitch, 1 yaw) and the disturbance model."""
+    """One weight of each kind per axis (index 0 pitch, 1 yaw) and the disturbance model.
+
+    ``Wn_rate``: the noise weights of the two measured rates [rad/s] (pitch, yaw); set, the
+    design measures ``[θ, φ, θ̇, φ̇]`` (rate feedback, a 6-input controller
+    ``e = [r; y; θ̇, φ̇]``); None (default): angles only.
+    """
 
     Wp: tuple[PerformanceWeight, PerformanceWeight] = (PerformanceWeight(), PerformanceWeight())
     Wu: tuple[ControlWeight, ControlWeight] = (ControlWeight(), ControlWeight())
     Wn: tuple[NoiseWeight, NoiseWeight] = (NoiseWeight(), NoiseWeight())
     M: tuple[ReferenceModel, ReferenceModel] = (ReferenceModel(), ReferenceModel())
     Gd: DisturbanceModel = field(default_factory=DisturbanceModel)
+    Wn_rate: tuple[NoiseWeight, NoiseWeight] | None = None
+
+    @property
+    def rate_feedback(self) -> bool:
+        """The design measures the rates too (``Wn_rate`` set)."""
+        return self.Wn_rate is not None
 
     def ss(self, names: tuple[str, ...] = ("Wp", "Wu", "Wn", "M")) -> dict[str, StateSpace]:
-        """The diagonal 2x2 systems ``names`` (default Wp, Wu, Wn and M)."""
+        """The diagonal 2x2 systems ``names`` (default Wp, Wu, Wn and M; ``Wn_rate`` only
+        with rate feedback)."""
         return {k: diag_ss([w.to_ss() for w in getattr(self, k)]) for k in names}
 
     def as_dict(self) -> dict[str, Any]:
-        """JSON-ready description (goes into the artifact)."""
-        return asdict(self)
+        """JSON-ready description (goes into the artifact); ``Wn_rate`` only when set, so
+        an angle-only set gives the same dictionary as before the rate option."""
+        d = asdict(self)
+        if self.Wn_rate is None:
+            del d["Wn_rate"]
+        return d
 
     @staticmethod
     def from_dict(d: dict[str, Any]) -> WeightSet:
@@ -365,6 +408,7 @@ class WeightSet:
                     gain=tuple(gd.get("gain", (1.0, 1.0))),
                     output_gain=tuple(gd.get("output_gain", (1.0, 1.0))),
                 ),
+                Wn_rate=None if d.get("Wn_rate") is None else _rate_noise_weights(d["Wn_rate"]),
             )
         except TypeError as exc:
             raise ConfigError(f"weights: {exc}") from None

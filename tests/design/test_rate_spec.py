@@ -17,8 +17,11 @@ import pytest
 from design_specs import SMALL
 from test_cli_baselines import _write_spec
 
+from support.rate import RATE_CONTROLLER
 from trms_hil.cli import main
+from trms_hil.control.artifact import load_artifact
 from trms_hil.core.errors import ConfigError
+from trms_hil.design.evaluate import EvalSettings, Evaluator
 from trms_hil.design.pipeline import DesignOptions, design_hinf, design_model, with_rate_outputs
 from trms_hil.design.spec import parse_spec, weights_at
 from trms_hil.design.weights import NoiseWeight, WeightSet
@@ -95,6 +98,14 @@ def test_design_command_bad_wn_rate_is_one_line(
     assert len(err) == 1 and "weights.Wn_rate (yaw)" in err[0] and "-1.0" in err[0]
 
 
+def test_rate_noise_level_of_the_evaluation_is_validated() -> None:
+    for bad in (0.0, -0.003, float("nan"), "0.003"):
+        data = copy.deepcopy(SMALL)
+        data["evaluation"] = {"rate_noise_std_rad_s": bad}
+        with pytest.raises(ConfigError, match="rate_noise_std_rad_s"):
+            parse_spec(data, "small.toml")
+
+
 @pytest.mark.parametrize("structure", ["ndi", "linear"])
 def test_rate_outputs_are_the_angle_derivatives(structure: str) -> None:
     G = design_model(structure).G
@@ -121,3 +132,21 @@ def test_pipeline_builds_the_6_input_controller() -> None:
     sp = parse_spec(plain, "plain.toml")
     d4 = design_hinf(weights_at(sp, {}), sp.options)
     assert d4.Kd.B.shape[1] == 4 and d4.Gd.C.shape[0] == 2
+
+
+def test_rate_noise_metrics_of_the_shipped_rate_controller() -> None:
+    """``robust.<axis>.u_noise_rate_v`` / ``u_noise_total_v``: the rate noise's share of the
+    motor noise. Golden (the rate spike's table in docs/design.md, Lyapunov on the runtime
+    loop): moi_rate.json puts 0.244 / 0.119 V rms on u1 / u2 at 0.1° angle and 0.003 rad/s
+    rate noise, 0.242 / 0.117 V of it from the rates."""
+    names = {f"robust.{a}.{m}" for a in ("pitch", "yaw")
+             for m in ("u_noise_v", "u_noise_rate_v", "u_noise_total_v")}  # fmt: skip
+    art = load_artifact(RATE_CONTROLLER)
+    v, _ = Evaluator(EvalSettings(), names).linear_staged(art, None)
+    for a, total, rate in (("pitch", 0.244, 0.242), ("yaw", 0.119, 0.117)):
+        assert v[f"robust.{a}.u_noise_total_v"] == pytest.approx(total, abs=1e-3)
+        assert v[f"robust.{a}.u_noise_rate_v"] == pytest.approx(rate, abs=1e-3)
+        assert v[f"robust.{a}.u_noise_total_v"] == pytest.approx(
+            np.hypot(v[f"robust.{a}.u_noise_v"], v[f"robust.{a}.u_noise_rate_v"]), rel=1e-12)
+    v2, _ = Evaluator(EvalSettings(rate_noise_std_rad_s=0.006), names).linear_staged(art, None)
+    assert v2["robust.pitch.u_noise_rate_v"] == pytest.approx(2 * v["robust.pitch.u_noise_rate_v"])

@@ -22,6 +22,10 @@ Stage 1, linear (cheap, per candidate, providers of :data:`LINEAR_METRICS`)::
     robust.ms, robust.mt                peaks of σ̄(S), σ̄(T) (worst of input and output)
     robust.<axis>.u_noise_v             u1/u2 rms [V] at ``noise_std_rad`` of white sensor
                                         noise on both angles (discrete Lyapunov)
+    robust.<axis>.u_noise_rate_v        ... at ``rate_noise_std_rad_s`` of white noise on
+                                        both measured rates (what the NDI reads and, with
+                                        rate feedback, the controller)
+    robust.<axis>.u_noise_total_v       both, independent: the root sum of squares
     robust.closed_loop_radius           spectral radius of that loop
     robust.box.<figure>                 the linear box screen (trms_hil.design.robust):
                                         ``worst_radius``, ``unstable_fraction``,
@@ -131,6 +135,9 @@ class EvalSettings:
         Plant variant of the linear box screen (6 or 7).
     noise_std_rad : float
         Sensor-noise level of ``robust.<axis>.u_noise_v`` [rad] (default the paper's 0.1°).
+    rate_noise_std_rad_s : float
+        Rate-sensor noise level of ``robust.<axis>.u_noise_rate_v`` [rad/s] (default the
+        default scenario's 0.003: a gyro or tachometer).
     """
 
     scenario: str = "default"
@@ -149,6 +156,7 @@ class EvalSettings:
     linear_box_plants: int = 64
     linear_box_variant: int = 6
     noise_std_rad: float = math.pi / 1800.0
+    rate_noise_std_rad_s: float = 0.003
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.robust_delay_s) and 0 <= self.robust_delay_s < 1):
@@ -164,6 +172,11 @@ class EvalSettings:
         if not (math.isfinite(self.noise_std_rad) and self.noise_std_rad > 0):
             raise ConfigError(
                 f"evaluation.noise_std_rad: must be a number > 0 (got {self.noise_std_rad!r})"
+            )
+        r = self.rate_noise_std_rad_s
+        if isinstance(r, bool) or not (isinstance(r, (int, float)) and math.isfinite(r) and r > 0):
+            raise ConfigError(
+                f"evaluation.rate_noise_std_rad_s: must be a number > 0 [rad/s] (got {r!r})"
             )
         if not (0 <= self.perturbation < 1):
             raise ConfigError(
@@ -263,7 +276,9 @@ def _radius(art: Any, settings: EvalSettings) -> dict[str, float]:
 _ROBUST_MARGINS = (
     "robust.inv_sim_alpha.input", "robust.inv_sim_alpha.output",
     "robust.inv_loop_alpha.input", "robust.inv_loop_alpha.output", "robust.ms", "robust.mt",
-    "robust.pitch.u_noise_v", "robust.yaw.u_noise_v", "robust.closed_loop_radius",
+    "robust.pitch.u_noise_v", "robust.yaw.u_noise_v",
+    "robust.pitch.u_noise_rate_v", "robust.yaw.u_noise_rate_v",
+    "robust.pitch.u_noise_total_v", "robust.yaw.u_noise_total_v", "robust.closed_loop_radius",
     "robust.inv_delay_margin_estimate",
 )  # fmt: skip
 _ROBUST_SENSOR = ("robust.inv_sim_alpha.sensor", "robust.inv_loop_alpha.sensor")
@@ -284,11 +299,13 @@ def _inv(x: float) -> float:
 def _robust_margins(art: Any, settings: EvalSettings) -> dict[str, float]:
     """``robust.*`` margins: 1/α simultaneous and loop-at-a-time at the input, the sensors
     and the angle-only output, the peaks of σ̄(S) and σ̄(T) (worst of input and output),
-    u rms at ``noise_std_rad`` of sensor noise (Lyapunov), the closed-loop radius."""
+    u rms at ``noise_std_rad`` of angle noise and at ``rate_noise_std_rad_s`` of rate noise
+    (Lyapunov; alone and together), the closed-loop radius."""
     from trms_hil.design.margins import robustness
 
     r = robustness(art, delay_s=settings.robust_delay_s, delay_margins=False,
-                   noise_std_rad=settings.noise_std_rad, sensor=False)  # fmt: skip
+                   noise_std_rad=settings.noise_std_rad, sensor=False,
+                   rate_noise_std_rad_s=settings.rate_noise_std_rad_s)  # fmt: skip
     if not r.stable:
         out = {k: math.inf for k in _ROBUST_MARGINS}
         out["robust.closed_loop_radius"] = r.spectral_radius
@@ -297,6 +314,11 @@ def _robust_margins(art: Any, settings: EvalSettings) -> dict[str, float]:
            "robust.ms": max(r.ms_input, r.ms_output), "robust.mt": max(r.mt_input, r.mt_output),
            "robust.pitch.u_noise_v": float(r.noise.u_rms_v[0]) if r.noise else math.inf,
            "robust.yaw.u_noise_v": float(r.noise.u_rms_v[1]) if r.noise else math.inf}  # fmt: skip
+    ur = r.noise.u_rms_rate_v if r.noise else None
+    for i, a in enumerate(AXES):
+        rate = math.inf if ur is None else float(ur[i])
+        out[f"robust.{a}.u_noise_rate_v"] = rate
+        out[f"robust.{a}.u_noise_total_v"] = math.hypot(out[f"robust.{a}.u_noise_v"], rate)
     # phase margin / crossover of each motor's loop: the delay margin of a loop with one
     # crossover (a cheap estimate; robust.inv_delay_margin is the exact sampled figure)
     est = [math.radians(c.phase_margin_deg) / c.crossover_w_rad_s for c in r.channels

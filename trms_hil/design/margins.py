@@ -1216,6 +1216,7 @@ def robustness(
     w: FloatArray | None = None,
     delay_margins: bool = True,
     sensor: bool = True,
+    rate_noise_std_rad_s: float = RATE_NOISE_RAD_S,
 ) -> Robustness:
     """Disk, gain, phase and delay margins, Ms/Mt and noise-to-control of the runtime loop.
 
@@ -1237,6 +1238,9 @@ def robustness(
     sensor : bool
         Compute the margins at the sensors (angle and rate of an axis together, see
         :func:`_sensor_channels`).
+    rate_noise_std_rad_s : float
+        Rate-sensor noise std of the noise-to-control figure's rate part (default the
+        default scenario's 0.003 rad/s).
 
     Returns
     -------
@@ -1282,7 +1286,7 @@ def robustness(
         mt_input=mt_i,
         ms_output=ms_o,
         mt_output=mt_o,
-        noise=noise_to_control(loop, noise_std_rad),
+        noise=noise_to_control(loop, noise_std_rad, rate_noise_std_rad_s),
     )
 
 

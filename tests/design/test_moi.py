@@ -196,3 +196,23 @@ def test_campaign_spec_per_plant_matches_the_engine_campaign_score() -> None:
         ref = score(v, cs)
         assert spec_violation(v) == (pytest.approx(ref) if math.isfinite(ref) else 100.0)
     assert not meets_spec({**base, "yaw.n_unsettled": 1.0})
+
+
+def test_no_search_designs_exactly_at_an_optimum_table() -> None:
+    """``[optimum]`` is a design point: ``trms-hil design --no-search`` (method none) designs
+    at its values exactly, not at their image in the unit cube mapped back (an ulp off
+    here: 0.47 -> 0.4699999999999999, 0.05 -> 0.05000000000000001; an ulp of a weight moves
+    moi_rate.json's near-optimal controller by 2e-5). Start values without ``[optimum]``
+    keep the old mapping (the shipped baselines' recorded optima are those images)."""
+    point = {"T_pitch": 0.47, "wu": 0.05}
+    data = {**copy.deepcopy(SMALL), "search": {"method": "none"}, "optimum": dict(point)}
+    res = run_moi(parse_spec(data))
+    assert res.point == point and res.artifact.spec["optimum"] == point
+    exact, _ = design_from_spec(parse_spec(copy.deepcopy(data)), point)
+    assert np.array_equal(res.artifact.A, exact.A) and np.array_equal(res.artifact.B, exact.B)
+    starts = copy.deepcopy(SMALL)
+    for v in starts["variable"]:
+        v["start"] = point[v["name"]]
+    spec = parse_spec({**starts, "search": {"method": "none"}})
+    mapped = {v.name: v.from_unit(v.to_unit(point[v.name])) for v in spec.variables}
+    assert mapped != point and run_moi(spec).point == mapped

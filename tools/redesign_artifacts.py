@@ -3,9 +3,10 @@
 
     python tools/redesign_artifacts.py [NAME ...] [--workers N] [--check]
 
-For each ``trms_hil/controllers/NAME.json`` (default: every shipped artifact designed
-from its spec: moi, mixsyn and the other baselines lsc, pid): read the spec it carries (the
-TOML beside it plus ``[optimum]``), design again at that optimum
+For each ``trms_hil/controllers/NAME.json`` (default: every shipped artifact, each designed
+from its spec: moi, its rate-feedback variant moi_rate, mixsyn and the other baselines lsc,
+pid): read the spec it carries (the TOML beside it plus ``[optimum]``), design again at
+that optimum
 (``design.candidates.design_from_spec``, what ``trms-hil design --no-search`` does),
 evaluate it over the spec's whole evaluation (the engine, in process or on a
 LocalCluster of ``--workers``), and write the artifact back with its ``achieved`` block
@@ -28,7 +29,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 CONTROLLERS = ROOT / "trms_hil" / "controllers"
-DEFAULT = ("moi", "mixsyn", "lsc", "pid")
+DEFAULT = ("moi", "moi_rate", "mixsyn", "lsc", "pid")
 
 
 def matrices_moved(a: object, b: object) -> float:
@@ -42,12 +43,12 @@ def matrices_moved(a: object, b: object) -> float:
     )
 
 
-def main() -> int:
+def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("names", nargs="*", default=list(DEFAULT))
     ap.add_argument("--workers", type=int, default=1)
     ap.add_argument("--check", action="store_true")
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     sys.path.insert(0, str(ROOT))
     from trms_hil.control.artifact import load_artifact, save_artifact
     from trms_hil.design.candidates import design_from_spec
@@ -65,9 +66,9 @@ def main() -> int:
     for name in args.names:
         path = CONTROLLERS / f"{name}.json"
         art = load_artifact(path, expected_Ts=0.01)
-        if art.B.shape[1] != 4:
-            print(f"{name}: a rate-feedback artifact (no spec): use tools/rate_design.py "
-                  f"--check {path}", file=sys.stderr)  # fmt: skip
+        if "optimum" not in art.spec:
+            print(f"{name}: {path} records no spec with an [optimum] to design at",
+                  file=sys.stderr)  # fmt: skip
             return 2
         spec = parse_spec(copy.deepcopy(art.spec), path.name)
         point = dict(art.spec["optimum"])

@@ -31,7 +31,8 @@ from trms_hil.design.moi import (
 )
 
 CONTROLLERS = Path(__file__).resolve().parents[2] / "trms_hil" / "controllers"
-KINDS = {"moi": "hinf_moi", "lsc": "hinf_lsc", "mixsyn": "hinf_mixsyn", "pid": "pid"}
+KINDS = {"moi": "hinf_moi", "moi_rate": "hinf_moi", "lsc": "hinf_lsc", "mixsyn": "hinf_mixsyn",
+         "pid": "pid"}  # fmt: skip
 
 
 def test_shipped_specs_parse() -> None:
@@ -46,10 +47,13 @@ def test_shipped_artifact_reproduces_from_its_spec(name: str) -> None:
     art = load_artifact(CONTROLLERS / f"{name}.json", expected_Ts=0.01)
     assert art.kind == KINDS[name]
     optimum = art.spec["optimum"]
-    # the artifact's spec is the TOML beside it, plus the optimum the search found
+    # the artifact's spec is the TOML beside it, plus the optimum the search found (a TOML
+    # with its own [optimum], moi_rate's, is designed at exactly that point)
     with open(CONTROLLERS / f"{name}.toml", "rb") as fh:
         toml_spec = tomllib.load(fh)
-    assert {k: v for k, v in art.spec.items() if k != "optimum"} == toml_spec
+    assert {k: v for k, v in art.spec.items() if k != "optimum"} == {
+        k: v for k, v in toml_spec.items() if k != "optimum"}
+    assert optimum == toml_spec.get("optimum", optimum)
     spec = parse_spec(copy.deepcopy(art.spec), f"{name}.json")
     again, gamma = design_from_spec(spec, optimum)
     for key in ("A", "B", "C", "D"):

@@ -10,7 +10,10 @@ synthesis here is a few milliseconds; no search runs.
 from __future__ import annotations
 
 import copy
+import importlib
+import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -150,3 +153,60 @@ def test_rate_noise_metrics_of_the_shipped_rate_controller() -> None:
             np.hypot(v[f"robust.{a}.u_noise_v"], v[f"robust.{a}.u_noise_rate_v"]), rel=1e-12)
     v2, _ = Evaluator(EvalSettings(rate_noise_std_rad_s=0.006), names).linear_staged(art, None)
     assert v2["robust.pitch.u_noise_rate_v"] == pytest.approx(2 * v["robust.pitch.u_noise_rate_v"])
+
+
+# ------------------------------------------------------------------ the shipped files
+CONTROLLERS = Path(__file__).resolve().parents[2] / "trms_hil" / "controllers"
+TOOLS = Path(__file__).resolve().parents[2] / "tools"
+
+
+def _tool(name: str) -> Any:
+    sys.path.insert(0, str(TOOLS))
+    try:
+        return importlib.import_module(name)
+    finally:
+        sys.path.remove(str(TOOLS))
+
+
+def test_pipeline_with_rates_reproduces_moi_rate_json() -> None:
+    """Golden: ``moi_rate.json``'s matrices. Provenance: computed in session 6 by
+    ``tools/rate_design.py`` as of commit ae3a84b (the es1 point as Python constants over
+    ``moi.toml``, its own rate rows around the pipeline's functions) with numpy 2.4.6,
+    scipy 1.17.1, slycot 0.7.1 (the artifact's ``versions``); when the spec got its rate
+    option the file was re-written by ``trms-hil design --spec moi_rate.toml --no-search``
+    with those matrices unchanged (bit for bit; only spec, achieved, weights and the
+    rate_feedback record added). Here: the pipeline on ``moi_rate.toml`` at its
+    ``[optimum]``, within the shipped check's 1e-9 (0 on those library versions)."""
+    from trms_hil.design.candidates import design_from_spec
+    from trms_hil.design.spec import load_spec
+
+    ref = load_artifact(CONTROLLERS / "moi_rate.json")
+    spec = load_spec(CONTROLLERS / "moi_rate.toml")
+    art, gamma = design_from_spec(spec, spec.start_point())
+    moved = _tool("redesign_artifacts").matrices_moved
+    assert moved(ref, art) <= 1e-9
+    assert moved(ref.design_plant, art.design_plant) <= 1e-9
+    assert gamma == pytest.approx(ref.gamma, rel=1e-9) and ref.gamma == pytest.approx(0.010549, abs=1e-6)
+    assert art.B.shape == (27, 6) and art.design_plant.C.shape[0] == 4
+    # the records: the rate noise weights, in the weights and in rate_feedback
+    wr = [0.0016088506843097144, 0.0028464668208996887]
+    assert ref.extra["rate_feedback"]["Wn_rate"] == wr == art.extra["rate_feedback"]["Wn_rate"]
+    assert [w["hf"] for w in ref.weights["Wn_rate"]] == wr
+    assert ref.spec["optimum"] == spec.start_point()
+
+
+def test_redesign_check_covers_every_shipped_artifact(capsys: pytest.CaptureFixture[str]) -> None:
+    """``tools/redesign_artifacts.py --check``: every shipped artifact (the angle-only ones
+    unchanged by the rate option, and moi_rate) re-designs from its recorded spec with its
+    matrices moved 0 (measured: 0 for each); ``tools/rate_design.py`` checks the TOML files
+    (moi_rate.toml -> moi_rate.json, ``--angle-only``: moi.toml -> moi.json)."""
+    assert _tool("redesign_artifacts").main(["--check"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert [ln.split(":")[0] for ln in lines] == ["moi", "moi_rate", "mixsyn", "lsc", "pid"]
+    assert all("matrices moved 0 (relative)" in ln for ln in lines), lines
+    rd = _tool("rate_design")
+    assert rd.main(["--check", str(CONTROLLERS / "moi_rate.json")]) == 0
+    assert rd.main(["--angle-only", "--check", str(CONTROLLERS / "moi.json")]) == 0
+    assert rd.main(["--check", str(CONTROLLERS / "moi.json")]) == 1  # 6 inputs against 4
+    out = capsys.readouterr().out
+    assert out.count("matrices moved 0 (relative)") == 2 and "moved inf" in out

@@ -384,9 +384,11 @@ def _run(spec: MOISpec, ex: Any, progress: Any, max_evaluations: int | None,
     state: dict[str, Any] = {"n": 0, "best_f": math.inf, "best_u": u0}
 
     def point(u: np.ndarray) -> dict[str, float]:
-        # a spec's [optimum] is a design point: designed exactly, not through its image in
-        # the unit cube (which maps back within an ulp; an ulp of a weight moves a
-        # near-optimal H∞ controller by up to 3e-5: controllers/moi_rate.toml). A spec
+        # a spec's [optimum] is a design point: with method "none" (--no-search) it is
+        # designed exactly, not through its image in the unit cube (which maps back within
+        # an ulp; an ulp of a weight moves a near-optimal H∞ controller by up to 3e-5:
+        # controllers/moi_rate.toml). In the DE search the start member passes through
+        # scipy's scaling of the population, exact only where that keeps u0's bits. A spec
         # without [optimum] maps its start values as before (the shipped baselines'
         # recorded optima are those images).
         if spec.optimum and np.array_equal(u, u0):

@@ -31,7 +31,8 @@ from trms_hil.design.moi import (
 )
 
 CONTROLLERS = Path(__file__).resolve().parents[2] / "trms_hil" / "controllers"
-KINDS = {"moi": "hinf_moi", "lsc": "hinf_lsc", "mixsyn": "hinf_mixsyn", "pid": "pid"}
+KINDS = {"moi": "hinf_moi", "moi_rate": "hinf_moi", "lsc": "hinf_lsc", "mixsyn": "hinf_mixsyn",
+         "pid": "pid"}  # fmt: skip
 
 
 def test_shipped_specs_parse() -> None:
@@ -46,10 +47,13 @@ def test_shipped_artifact_reproduces_from_its_spec(name: str) -> None:
     art = load_artifact(CONTROLLERS / f"{name}.json", expected_Ts=0.01)
     assert art.kind == KINDS[name]
     optimum = art.spec["optimum"]
-    # the artifact's spec is the TOML beside it, plus the optimum the search found
+    # the artifact's spec is the TOML beside it, plus the optimum the search found (a TOML
+    # with its own [optimum], moi_rate's, is designed at exactly that point)
     with open(CONTROLLERS / f"{name}.toml", "rb") as fh:
         toml_spec = tomllib.load(fh)
-    assert {k: v for k, v in art.spec.items() if k != "optimum"} == toml_spec
+    assert {k: v for k, v in art.spec.items() if k != "optimum"} == {
+        k: v for k, v in toml_spec.items() if k != "optimum"}
+    assert optimum == toml_spec.get("optimum", optimum)
     spec = parse_spec(copy.deepcopy(art.spec), f"{name}.json")
     again, gamma = design_from_spec(spec, optimum)
     for key in ("A", "B", "C", "D"):
@@ -196,3 +200,23 @@ def test_campaign_spec_per_plant_matches_the_engine_campaign_score() -> None:
         ref = score(v, cs)
         assert spec_violation(v) == (pytest.approx(ref) if math.isfinite(ref) else 100.0)
     assert not meets_spec({**base, "yaw.n_unsettled": 1.0})
+
+
+def test_no_search_designs_exactly_at_an_optimum_table() -> None:
+    """``[optimum]`` is a design point: ``trms-hil design --no-search`` (method none) designs
+    at its values exactly, not at their image in the unit cube mapped back (an ulp off
+    here: 0.47 -> 0.4699999999999999, 0.05 -> 0.05000000000000001; an ulp of a weight moves
+    moi_rate.json's near-optimal controller by 2e-5). Start values without ``[optimum]``
+    keep the old mapping (the shipped baselines' recorded optima are those images)."""
+    point = {"T_pitch": 0.47, "wu": 0.05}
+    data = {**copy.deepcopy(SMALL), "search": {"method": "none"}, "optimum": dict(point)}
+    res = run_moi(parse_spec(data))
+    assert res.point == point and res.artifact.spec["optimum"] == point
+    exact, _ = design_from_spec(parse_spec(copy.deepcopy(data)), point)
+    assert np.array_equal(res.artifact.A, exact.A) and np.array_equal(res.artifact.B, exact.B)
+    starts = copy.deepcopy(SMALL)
+    for v in starts["variable"]:
+        v["start"] = point[v["name"]]
+    spec = parse_spec({**starts, "search": {"method": "none"}})
+    mapped = {v.name: v.from_unit(v.to_unit(point[v.name])) for v in spec.variables}
+    assert mapped != point and run_moi(spec).point == mapped

@@ -24,6 +24,7 @@ import argparse
 import copy
 import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -32,14 +33,20 @@ CONTROLLERS = ROOT / "trms_hil" / "controllers"
 DEFAULT = ("moi", "moi_rate", "mixsyn", "lsc", "pid")
 
 
-def matrices_moved(a: object, b: object) -> float:
-    """Largest change of A, B, C, D relative to max(1, max |entry|); inf on a shape change."""
+def matrices_moved(a: Any, b: Any) -> float:
+    """Largest change of A, B, C, D (and the stored anti-windup gain L, when both have
+    one) relative to max(1, max |entry|); inf on a shape change."""
+    pairs = [(getattr(a, k), getattr(b, k)) for k in "ABCD"]
+    aw_a, aw_b = getattr(a, "antiwindup", None), getattr(b, "antiwindup", None)
+    La = None if aw_a is None else aw_a.L
+    Lb = None if aw_b is None else aw_b.L
+    if La is not None and Lb is not None:
+        pairs.append((La, Lb))
     return max(
-        float(np.max(np.abs(getattr(a, k) - getattr(b, k))))
-        / max(1.0, float(np.max(np.abs(getattr(a, k)))))
-        if getattr(a, k).shape == getattr(b, k).shape
+        float(np.max(np.abs(x - y), initial=0.0)) / max(1.0, float(np.max(np.abs(x), initial=0.0)))
+        if x.shape == y.shape
         else float("inf")
-        for k in "ABCD"
+        for x, y in pairs
     )
 
 

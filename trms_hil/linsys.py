@@ -20,7 +20,6 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-import scipy.linalg as sla
 from numpy.typing import NDArray
 
 __all__ = [
@@ -147,7 +146,7 @@ class StateSpace:
 
     def append(self, other: StateSpace) -> StateSpace:
         """Block-diagonal combination (inputs and outputs stacked)."""
-        A = sla.block_diag(self.A, other.A) if self.nstates + other.nstates else np.zeros((0, 0))
+        A = _blockdiag_rect(self.A, other.A)
         B = _blockdiag_rect(self.B, other.B)
         C = _blockdiag_rect(self.C, other.C)
         D = _blockdiag_rect(self.D, other.D)
@@ -190,7 +189,9 @@ def zoh(A: FloatArray, B: FloatArray, Ts: float) -> tuple[FloatArray, FloatArray
     M = np.zeros((n + m, n + m))
     M[:n, :n] = A * Ts
     M[:n, n:] = B * Ts
-    E = sla.expm(M)
+    import scipy.linalg  # lazily: the runtime (artifact checks) never needs it
+
+    E = scipy.linalg.expm(M)
     return E[:n, :n], E[:n, n:]
 
 

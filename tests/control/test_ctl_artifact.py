@@ -130,6 +130,10 @@ def test_refuses_controller_that_does_not_stabilize_its_plant(
 ) -> None:
     d = _base(lqi_ndi)
     d["C"] = (-np.array(d["C"])).tolist()  # positive feedback: a sign error
+    # the stored anti-windup gain belongs to the old C: with it the file is refused first
+    # for that (A - L C unstable); without it, for the loop
+    _refused(tmp_path, d, "anti-windup gain leaves A - L C unstable")
+    d["antiwindup"]["L"] = None
     _refused(tmp_path, d, "does not stabilize its design plant")
 
 

@@ -154,7 +154,14 @@ class ControllerArtifact:
         return int(self.A.shape[0])
 
     def replace(self, **changes: Any) -> ControllerArtifact:
-        """A copy with ``changes`` applied (not validated: call :func:`validate_artifact`)."""
+        """A copy with ``changes`` applied (not validated: call :func:`validate_artifact`).
+
+        A stored anti-windup gain belongs to ``A`` and ``C``: a copy with another ``A`` or
+        ``C`` and no ``antiwindup`` of its own computes its gain at load again (``L`` None).
+        """
+        if ("A" in changes or "C" in changes) and "antiwindup" not in changes:
+            if self.antiwindup.L is not None:
+                changes["antiwindup"] = replace(self.antiwindup, L=None)
         return replace(self, **changes)
 
 

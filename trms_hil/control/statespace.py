@@ -29,7 +29,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.linalg
 from numpy.typing import ArrayLike, NDArray
 
 __all__ = [
@@ -82,6 +81,8 @@ def antiwindup_gain(A: ArrayLike, C: ArrayLike, q: float = 1.0, r: float = 1.0) 
         return np.zeros((0, p))
     if not (q > 0 and r > 0):
         raise ValueError(f"anti-windup weights must be > 0, got q={q!r}, r={r!r}")
+    import scipy.linalg  # lazily: an artifact that stores L needs no scipy at run time
+
     try:
         P = scipy.linalg.solve_discrete_are(a.T, c.T, q * np.eye(n), r * np.eye(p))
     except (np.linalg.LinAlgError, ValueError) as exc:

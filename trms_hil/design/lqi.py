@@ -17,8 +17,9 @@ import numpy as np
 import scipy.linalg
 from numpy.typing import NDArray
 
-from trms_hil.control.artifact import ControllerArtifact, DesignPlant
+from trms_hil.control.artifact import AntiWindupSpec, ControllerArtifact, DesignPlant
 from trms_hil.control.ndi import LinearModel
+from trms_hil.control.statespace import antiwindup_gain
 from trms_hil.linsys import zoh
 
 __all__ = ["lqi_artifact"]
@@ -115,6 +116,7 @@ def lqi_artifact(
         gamma=None,
         structure=structure,
         u0=(float(model.u0[0]), float(model.u0[1])),
+        antiwindup=AntiWindupSpec(L=antiwindup_gain(Ak, Ck)),  # stored: no Riccati at load
         weights={
             "q_angle": list(q_angle),
             "q_integral": list(q_integral),

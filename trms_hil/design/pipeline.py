@@ -443,12 +443,27 @@ def make_artifact(
     created_utc : str, optional
         Timestamp; pass a fixed value for reproducible files.
     """
-    from trms_hil.control.artifact import ControllerArtifact, DesignPlant, validate_artifact
+    from trms_hil.control.artifact import (
+        AntiWindupSpec,
+        ControllerArtifact,
+        DesignPlant,
+        validate_artifact,
+    )
+    from trms_hil.control.statespace import antiwindup_gain
 
     inf = info or ArtifactInfo()
     ts = created_utc
     if ts is None:
         ts = _dt.datetime.now(_dt.UTC).replace(microsecond=0).isoformat()
+    # the anti-windup gain stored with the controller: the runtime then solves no Riccati
+    # equation (and imports no scipy) when it loads the artifact; the same function and
+    # inputs as the runtime's own computation, so the same bits
+    # (from C-ordered copies, as a loaded artifact's: LAPACK's last bit follows the layout)
+    aw = AntiWindupSpec()
+    if np.asarray(Kd.A).shape[0] > 0:
+        aw = AntiWindupSpec(L=antiwindup_gain(np.ascontiguousarray(Kd.A, dtype=float),
+                                              np.ascontiguousarray(Kd.C, dtype=float),
+                                              aw.q, aw.r))  # fmt: skip
     art = ControllerArtifact(
         kind=kind,
         Ts=float(Kd.dt),
@@ -467,6 +482,7 @@ def make_artifact(
         structure=structure,
         u0=(float(u0[0]), float(u0[1])),
         pid=pid,
+        antiwindup=aw,
         weights=inf.weights,
         spec=inf.spec,
         achieved=inf.achieved,

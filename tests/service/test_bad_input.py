@@ -56,7 +56,8 @@ def test_the_1_s_sensor_timeout_is_judged_at_the_rate_the_run_uses(tmp_path):
     """1000 periods is 10 s at the configuration's default 100 Hz (refused), but 1 s at a
     1 kHz scenario's rate, which is the rate a demo runs at (accepted): the bench's 1 kHz
     real-time run was refused before."""
-    from trms_hil.runtime.service import ConfigError, load_service_config
+    from trms_hil.core.errors import ConfigError
+    from trms_hil.runtime.service import load_service_config
 
     cfg = tmp_path / "service.toml"
     cfg.write_text("[safety]\nsensor_timeout_periods = 1000\n")

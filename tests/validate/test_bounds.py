@@ -155,7 +155,7 @@ def test_every_field_of_every_validated_dataclass_has_unit_bounds_default_and_do
     found = _validated_dataclasses()
     # the sections of the service config, the rig config, the scenario's actuators,
     # the faults and the loop's tunables and limits at least
-    for name in ("trms_hil.runtime.service.LoopSection", "trms_hil.runtime.state.Tunables",
+    for name in ("trms_hil.runtime.config.LoopSection", "trms_hil.runtime.state.Tunables",
                  "trms_hil.runtime.state.SafetyLimits", "sim.rig.RigConfig",
                  "sim.faults.WireFaultSpec", "sim.scenario.ActuatorSpec"):  # fmt: skip
         assert name in found, sorted(found)

@@ -12,17 +12,14 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
-from firmware_iface.errors import WireError
-from firmware_iface.mavlink.signing import SigningConfig
 from sim.model import TRMSParams
 from sim.scenario import Scenario
 from trms_hil.control.artifact import artifact_to_dict, check_plant_hash, load_artifact
 from trms_hil.control.controller import Controller
-from trms_hil.core.errors import ConfigError
 from trms_hil.links.base import Link
+from trms_hil.runtime.config import signing_for as signing_for  # re-exported
 from trms_hil.runtime.loop import LoopConfig, ServiceLoop
 from trms_hil.runtime.service import (
-    LinkSection,
     RunSummary,
     ServiceConfig,
     TelemetryAlarm,
@@ -138,23 +135,6 @@ def run_session(
     return run_service(link, loop, config, run_dir=run_dir, recorder=recorder,
                        duration_s=duration_s, arm=arm, gcs=gcs, alarm=alarm,
                        crash=crash, status=status)  # fmt: skip
-
-
-def signing_for(url: str, link: LinkSection, name: str) -> SigningConfig | None:
-    """MAVLink signing for the link at ``url`` under ``[link]`` (see
-    :func:`firmware_iface.link.resolve_signing`: on with a key, required when the link is
-    not loopback). ``name`` keeps one timestamp file per use of the key."""
-    if not url.startswith("mavlink:"):
-        return None
-    from firmware_iface.link import resolve_signing
-
-    try:
-        signing: SigningConfig | None = resolve_signing(
-            url, link.signing, link.signing_key or None, name=name, window_s=link.signing_window_s
-        )
-    except WireError as exc:
-        raise ConfigError(str(exc)) from None
-    return signing
 
 
 def _jsonable(obj: Any) -> Any:

@@ -50,6 +50,9 @@ import numpy as np
 
 from trms_hil.core.errors import ConfigError
 from trms_hil.core.types import FailsafeReason, State
+from trms_hil.core.viewer import DEFAULT_CONNECT_URL as DEFAULT_CONNECT_URL  # re-exported
+from trms_hil.core.viewer import ViewerSpec as ViewerSpec
+from trms_hil.core.viewer import parse_viewer as parse_viewer
 from trms_hil.telemetry.recorder import Event
 from trms_hil.telemetry.schema import LOOP_SCHEMA, TelemetrySchema
 
@@ -75,7 +78,6 @@ RRD_FILE = "telemetry.rrd"
 LIMIT_POS = "+limit"
 LIMIT_NEG = "-limit"
 DEADLINE = "deadline"
-DEFAULT_CONNECT_URL = "rerun+http://127.0.0.1:9876/proxy"
 TIMELINE = "time"
 #: rows kept for the end-of-run Table 5 (beyond: the text view says so)
 TABLE5_MAX_ROWS = 1_000_000
@@ -418,69 +420,6 @@ def _blueprint_class() -> Any:
 
 
 # ----------------------------------------------------------------------------- viewer
-@dataclass(frozen=True)
-class ViewerSpec:
-    """How to show the recording live.
-
-    Attributes
-    ----------
-    mode : str
-        "spawn" (native viewer subprocess, bound to 127.0.0.1), "web" (gRPC server and
-        web viewer bound to 127.0.0.1) or "connect" (stream to a running viewer).
-    url : str
-        gRPC URL for "connect".
-    grpc_port, web_port : int
-        Ports for "spawn"/"web" (a port held by another program is replaced by a free
-        one, see :func:`plan_viewer`).
-    """
-
-    mode: str
-    url: str = DEFAULT_CONNECT_URL
-    grpc_port: int = 9876
-    web_port: int = 9090
-
-    def __post_init__(self) -> None:
-        if self.mode not in ("spawn", "web", "connect"):
-            raise ConfigError(f"viewer: unknown mode {self.mode!r} (spawn, web or connect URL)")
-        if not self.url.startswith(("rerun://", "rerun+http://", "rerun+https://")):
-            raise ConfigError(
-                f"viewer: URL {self.url!r} must start with rerun://, rerun+http:// or rerun+https://"
-            )
-        try:
-            port = urlparse(self.url).port
-        except ValueError:
-            port = -1
-        if port is not None and not 0 < port <= 65535:
-            raise ConfigError(f"viewer: URL {self.url!r} has no valid port")
-        for name in ("grpc_port", "web_port"):
-            p = getattr(self, name)
-            if not 0 <= p <= 65535:
-                raise ConfigError(f"viewer: {name} {p} out of range")
-
-
-def parse_viewer(words: str | Sequence[str] | None) -> ViewerSpec | None:
-    """Parse ``--viewer`` words: ``spawn``, ``web``, ``connect [URL]`` or a bare URL.
-
-    Returns None for None/empty/"none".
-    """
-    if words is None:
-        return None
-    parts = words.split() if isinstance(words, str) else list(words)
-    if not parts or parts == ["none"]:
-        return None
-    mode = parts[0]
-    if mode.startswith("rerun"):
-        parts = ["connect", mode, *parts[1:]]
-        mode = "connect"
-    if mode == "connect":
-        if len(parts) > 2:
-            raise ConfigError("viewer: 'connect' takes one URL")
-        return ViewerSpec("connect", url=parts[1] if len(parts) == 2 else DEFAULT_CONNECT_URL)
-    if len(parts) != 1:
-        raise ConfigError(f"viewer: {mode!r} takes no argument")
-    return ViewerSpec(mode)
-
-
 def rerun_executable() -> str:
     """The rerun viewer binary itself (not the Python launcher script, which would leave
     the binary orphaned when killed): ``RERUN_CLI_PATH``, the ``rerun_cli`` package's

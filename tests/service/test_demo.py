@@ -349,3 +349,40 @@ def test_lockstep_with_30_percent_loss_keeps_time_monotone(tmp_path, servo_artif
     assert np.all(np.diff(run["sensor_seq"]) == 1)  # one cycle per sample, none repeated
     res = json.loads(proc.stdout)
     assert res["counters"]["rig"]["stats"]["resent_frames"] > 20
+
+
+def _rigs_of(pid: int) -> list[int]:
+    """Processes started as the virtual rig of the demo process ``pid`` (its command line
+    names the parent it exits with)."""
+    out = []
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            with open(f"/proc/{entry}/cmdline", "rb") as f:
+                argv = f.read().split(b"\0")
+        except OSError:
+            continue
+        if b"--exit-with-parent" in argv and argv[argv.index(b"--exit-with-parent") + 1 :][:1] == [str(pid).encode()]:
+            out.append(int(entry))
+    return out
+
+
+@pytest.mark.parametrize("bad", ["controller", "scenario", "fault"])
+def test_a_refused_mavlink_demo_leaves_no_rig_running(tmp_path, bad):
+    """The MAVLink demo starts its rig process first (its start-up overlaps the demo's);
+    input refused after that still gives one line and exit 2, and the rig is stopped
+    before the demo exits, with no run directory left behind."""
+    args = {"controller": ["--controller", str(tmp_path / "broken.json")],
+            "scenario": ["--scenario", str(tmp_path / "broken.toml")],
+            "fault": ["--fault", "loss:p=2"]}[bad]  # fmt: skip
+    (tmp_path / "broken.json").write_text('{"schema": 1, ')
+    (tmp_path / "broken.toml").write_text("duration_s = [")
+    proc = subprocess.Popen([*CLI, "demo", "--no-rerun", "--out", str(tmp_path / "run"), *args],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)  # fmt: skip
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 2, err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in err
+    assert _rigs_of(proc.pid) == []
+    assert not (tmp_path / "run").exists()

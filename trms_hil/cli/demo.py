@@ -98,8 +98,69 @@ def _check_rate(config: str | None, scenario: Any) -> None:
         )
 
 
-def run(args: argparse.Namespace) -> int:
+class _EarlyRig:
+    """The virtual rig's process, started before anything else of a MAVLink demo.
 
+    A rig process takes ~0.2 s to its first sample (interpreter, numpy, codec); so does
+    the demo to its loop. Started first, the two start-ups overlap, and a lockstep run's
+    loop waits far less for the first sample (docs/service.md). What it needs is read
+    first, without numpy:
+    the ``[link]`` configuration (signing), the host link's port. Whatever the demo then
+    refuses (one line, exit 2) stops the rig again (:meth:`abort`). With ``raw_log`` the
+    host link's traffic log lives in the run directory, which exists only after the
+    checks: the rig then starts at its usual place.
+    """
+
+    def __init__(self, link: Any, proc: subprocess.Popen[str], url: str, opts: dict[str, object]) -> None:
+        self.link = link
+        self.proc = proc
+        self.reopen_url = url
+        self.reopen_opts = opts
+
+    @classmethod
+    def start(cls, args: argparse.Namespace) -> _EarlyRig | None:
+        from trms_hil.links.base import open_link
+        from trms_hil.runtime.config import load_service_config, signing_for
+
+        link_cfg = load_service_config(args.config).link  # a bad file: one line, no rig
+        if link_cfg.raw_log:
+            return None
+        opts: dict[str, object] = {}
+        signing = signing_for("mavlink:udpin:127.0.0.1:0", link_cfg, "host")
+        if signing is not None:
+            opts["signing"] = signing
+        link = open_link("mavlink:udpin:127.0.0.1:0", **opts)
+        port = link.endpoint.local_address[1]  # type: ignore[attr-defined]
+        # the rig's faults (every kind but the demo's own restart; the rig checks them too)
+        faults = [f for f in args.fault if f.strip().partition(":")[0] != "restart"]
+        proc = subprocess.Popen(
+            _rig_cmd(f"mavlink:udpout:127.0.0.1:{port}", args.scenario, args.realtime,
+                     args.rig_config, link_cfg.signing_key if signing is not None else "",
+                     faults),
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        )  # fmt: skip
+        return cls(link, proc, f"mavlink:udpin:127.0.0.1:{port}", opts)
+
+    def abort(self) -> None:
+        """Stop the rig and close the link (the demo refused its input, or failed); safe
+        to call more than once."""
+        self.link.close()
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.communicate()
+
+
+def run(args: argparse.Namespace) -> int:
+    early = _EarlyRig.start(args) if args.link == "mavlink" else None
+    try:
+        return _run(args, early)
+    except BaseException:
+        if early is not None:
+            early.abort()
+        raise
+
+
+def _run(args: argparse.Namespace, early: _EarlyRig | None) -> int:
     from sim.faults import WIRE_KINDS, parse_fault
     from sim.scenario import load_scenario
     from trms_hil.core.errors import TrmsError
@@ -154,6 +215,9 @@ def run(args: argparse.Namespace) -> int:
 
             rig_opts["rig_config"] = load_rig_config(args.rig_config).replace(pacing="lockstep")
         link = open_link("inproc", scenario=scenario, **rig_opts)
+    elif early is not None:  # started first (see _EarlyRig)
+        link, rig_proc = early.link, early.proc
+        reopen_url, reopen_opts = early.reopen_url, early.reopen_opts
     elif args.link == "mavlink":
         # a lockstep run's traffic log carries the rig's clock (the run's time line)
         tap_time = "rig" if pacing == "lockstep" else "wall"

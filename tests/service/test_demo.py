@@ -386,3 +386,25 @@ def test_a_refused_mavlink_demo_leaves_no_rig_running(tmp_path, bad):
     assert len(lines) == 1 and "Traceback" not in err
     assert _rigs_of(proc.pid) == []
     assert not (tmp_path / "run").exists()
+
+
+def test_the_early_rig_waits_for_a_config_judged_at_the_scenarios_rate(tmp_path):
+    """A configuration whose limits hold only at the scenario's rate (1000 periods is 1 s
+    at 1 kHz, 10 s at the default 100 Hz) is not refused by the early read of ``[link]``:
+    the rig then starts at its usual place, after the checks at the run's rate (the
+    bench's 1 kHz runs failed before)."""
+    import argparse
+
+    from trms_hil.cli.demo import _EarlyRig
+
+    cfg = tmp_path / "service.toml"
+    cfg.write_text("[safety]\nsensor_timeout_periods = 1000\n")
+    args = argparse.Namespace(config=str(cfg), fault=[], scenario="default", realtime=False,
+                              rig_config=None)  # fmt: skip
+    assert _EarlyRig.start(args) is None
+    args.config = None
+    early = _EarlyRig.start(args)
+    assert early is not None and early.proc.poll() is None  # started at once
+    early.abort()
+    early.abort()  # idempotent
+    assert early.proc.returncode is not None and early.link.closed

@@ -119,10 +119,16 @@ class _EarlyRig:
 
     @classmethod
     def start(cls, args: argparse.Namespace) -> _EarlyRig | None:
+        from trms_hil.core.errors import ConfigError
         from trms_hil.links.base import open_link
         from trms_hil.runtime.config import load_service_config, signing_for
 
-        link_cfg = load_service_config(args.config).link  # a bad file: one line, no rig
+        try:
+            link_cfg = load_service_config(args.config).link
+        except ConfigError:
+            # judged later at the scenario's rate (a limit in periods may hold only at its
+            # rate), or refused there in one line: the rig starts at its usual place
+            return None
         if link_cfg.raw_log:
             return None
         opts: dict[str, object] = {}

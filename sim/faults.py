@@ -209,9 +209,14 @@ class Fault:
 
 
 def _fmt(v: Any) -> str:
+    """A value as spec text that parses back to the same value (floats: the shortest
+    exact repr, ``10`` rather than ``10.0``; ``:g`` kept 6 digits: 12.3456789 -> 12.3457)."""
     if isinstance(v, bool):
         return "yes" if v else "no"
-    return f"{v:g}" if isinstance(v, float) else str(v)
+    if isinstance(v, float):
+        text = repr(v)
+        return text[:-2] if text.endswith(".0") else text
+    return str(v)
 
 
 def parse_fault(spec: str) -> Fault:

@@ -34,14 +34,16 @@ DEFAULT = ("moi", "moi_rate", "mixsyn", "lsc", "pid")
 
 
 def matrices_moved(a: Any, b: Any) -> float:
-    """Largest change of A, B, C, D (and the stored anti-windup gain L, when both have
-    one) relative to max(1, max |entry|); inf on a shape change."""
+    """Largest change of A, B, C, D and the stored anti-windup gain L relative to
+    max(1, max |entry|); inf on a shape change or when only one of the two stores L."""
     pairs = [(getattr(a, k), getattr(b, k)) for k in "ABCD"]
     aw_a, aw_b = getattr(a, "antiwindup", None), getattr(b, "antiwindup", None)
     La = None if aw_a is None else aw_a.L
     Lb = None if aw_b is None else aw_b.L
     if La is not None and Lb is not None:
         pairs.append((La, Lb))
+    elif (La is None) != (Lb is None):
+        return float("inf")  # one stores its anti-windup gain, the other does not
     return max(
         float(np.max(np.abs(x - y), initial=0.0)) / max(1.0, float(np.max(np.abs(x), initial=0.0)))
         if x.shape == y.shape

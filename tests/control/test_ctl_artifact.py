@@ -60,7 +60,12 @@ def test_pid_block_round_trip(tmp_path: Path, lqi_ndi: ControllerArtifact) -> No
 
 
 def _base(lqi_ndi: ControllerArtifact) -> dict:
-    return artifact_to_dict(lqi_ndi)
+    """The servo as a file without its stored anti-windup gain (recomputed at load): the
+    tests below edit A, C and the rest, which the stored gain's fingerprint would refuse
+    first (tests/control/test_ctl_stored_antiwindup.py)."""
+    d = artifact_to_dict(lqi_ndi)
+    d["antiwindup"] = {k: v for k, v in d["antiwindup"].items() if k not in ("L", "L_for")}
+    return d
 
 
 def _refused(tmp_path: Path, data: dict, match: str, expected_Ts: float | None = None) -> str:
@@ -130,10 +135,6 @@ def test_refuses_controller_that_does_not_stabilize_its_plant(
 ) -> None:
     d = _base(lqi_ndi)
     d["C"] = (-np.array(d["C"])).tolist()  # positive feedback: a sign error
-    # the stored anti-windup gain belongs to the old C: with it the file is refused first
-    # for that (A - L C unstable); without it, for the loop
-    _refused(tmp_path, d, "anti-windup gain leaves A - L C unstable")
-    d["antiwindup"]["L"] = None
     _refused(tmp_path, d, "does not stabilize its design plant")
 
 

@@ -68,3 +68,36 @@ def test_a_copy_with_other_matrices_drops_the_stored_gain():
     assert art.replace(A=art.A * 0.5).antiwindup.L is None  # recomputed at load
     assert art.replace(C=art.C * 0.5).antiwindup.L is None
     assert art.replace(gamma=1.0).antiwindup.L is art.antiwindup.L  # unrelated change
+
+
+def test_a_file_whose_matrices_were_edited_after_its_gain_is_refused(tmp_path):
+    from trms_hil.control.artifact import load_artifact
+    from trms_hil.core.errors import ArtifactError
+
+    d = json.loads((CONTROLLERS / "moi.json").read_text())
+    assert d["antiwindup"]["L_for"]  # the fingerprint of the A, C, q, r it belongs to
+    d["A"][0][0] *= 1.0 + 1e-12  # an edit far too small for any other check to see
+    path = tmp_path / "edited.json"
+    path.write_text(json.dumps(d))
+    with pytest.raises(ArtifactError, match=r"antiwindup\.L': computed for other A, C"):
+        load_artifact(path)
+    del d["antiwindup"]["L"]  # without the stored gain it is recomputed: accepted
+    path.write_text(json.dumps(d))
+    assert load_artifact(path).antiwindup.L is None
+    d = json.loads((CONTROLLERS / "moi.json").read_text())
+    del d["antiwindup"]["L_for"]  # a gain given by hand, without fingerprint: as before
+    path.write_text(json.dumps(d))
+    assert load_artifact(path).antiwindup.L is not None
+
+
+def test_a_copy_with_other_weights_drops_the_stored_gain():
+    import dataclasses
+
+    from trms_hil.control.ndi import ndi_design_model
+    from trms_hil.design.lqi import lqi_artifact
+
+    art = lqi_artifact(ndi_design_model(), 0.01)
+    other_q = dataclasses.replace(art.antiwindup, q=2.0)
+    assert art.replace(antiwindup=other_q).antiwindup.L is None
+    fresh = dataclasses.replace(art.antiwindup, L=np.zeros_like(art.antiwindup.L))
+    assert art.replace(A=art.A, antiwindup=fresh).antiwindup.L is fresh.L  # given anew

@@ -259,3 +259,12 @@ def test_the_reliability_table_is_what_its_script_makes(tmp_path):
     assert len(rel.check(bad, fresh)) == 1
     bad.write_text(doc.replace(next(ln for ln in doc.splitlines() if "`reboot:at=45`" in ln) + "\n", ""))
     assert "not this script's" in rel.check(bad, fresh)[0]
+
+
+@pytest.mark.parametrize("spec", ["stuck:sensor=pitch,at=12.3456789", "loss:p=0.1234567",
+                                  "reboot:at=1234567", "delay:ms=12.5,jitter_ms=0.1"])  # fmt: skip
+def test_a_fault_written_back_as_spec_text_is_the_same_fault(spec):
+    """``Fault.spec`` (run metadata, the rig's command line) parses back to the same values:
+    it kept 6 digits before (12.3456789 -> 12.3457, 1234567 -> 1.23457e+06)."""
+    f = parse_fault(spec)
+    assert parse_fault(f.spec) == f

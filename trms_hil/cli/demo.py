@@ -73,6 +73,13 @@ def _rig_cmd(link: str, scenario: str, realtime: bool, rig_config: str | None,
     return cmd + (["--config", rig_config] if rig_config else [])
 
 
+def _rig_fault_specs(specs: list[str]) -> list[str]:
+    """The rig process's ``--fault`` specs: the user's own text (parsed again by the rig),
+    every kind but the demo's ``restart``, the kind read as :func:`sim.faults.parse_fault`
+    reads it."""
+    return [s for s in specs if s.strip().partition(":")[0] != "restart"]
+
+
 def _gcs_url(arg: str | None, realtime: bool, configured: str) -> str:
     """The ground-station URL of a demo ("": none); see the module docstring."""
     if arg is None:
@@ -99,7 +106,7 @@ def _check_rate(config: str | None, scenario: Any) -> None:
 
 
 class _EarlyRig:
-    """The virtual rig's process, started before anything else of a MAVLink demo.
+    """The virtual rig's process, started before anything else of a lockstep MAVLink demo.
 
     A rig process takes ~0.2 s to its first sample (interpreter, numpy, codec); so does
     the demo to its loop. Started first, the two start-ups overlap, and a lockstep run's
@@ -108,7 +115,8 @@ class _EarlyRig:
     the ``[link]`` configuration (signing), the host link's port. Whatever the demo then
     refuses (one line, exit 2) stops the rig again (:meth:`abort`). With ``raw_log`` the
     host link's traffic log lives in the run directory, which exists only after the
-    checks: the rig then starts at its usual place.
+    checks: the rig then starts at its usual place. Not in real time: a real-time rig
+    streams from its start, while the service's clock starts at its first read.
     """
 
     def __init__(self, link: Any, proc: subprocess.Popen[str], url: str, opts: dict[str, object]) -> None:
@@ -137,14 +145,16 @@ class _EarlyRig:
             opts["signing"] = signing
         link = open_link("mavlink:udpin:127.0.0.1:0", **opts)
         port = link.endpoint.local_address[1]  # type: ignore[attr-defined]
-        # the rig's faults (every kind but the demo's own restart; the rig checks them too)
-        faults = [f for f in args.fault if f.strip().partition(":")[0] != "restart"]
-        proc = subprocess.Popen(
-            _rig_cmd(f"mavlink:udpout:127.0.0.1:{port}", args.scenario, args.realtime,
-                     args.rig_config, link_cfg.signing_key if signing is not None else "",
-                     faults),
-            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-        )  # fmt: skip
+        try:
+            proc = subprocess.Popen(
+                _rig_cmd(f"mavlink:udpout:127.0.0.1:{port}", args.scenario, args.realtime,
+                         args.rig_config, link_cfg.signing_key if signing is not None else "",
+                         _rig_fault_specs(args.fault)),
+                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+            )  # fmt: skip
+        except BaseException:
+            link.close()
+            raise
         return cls(link, proc, f"mavlink:udpin:127.0.0.1:{port}", opts)
 
     def abort(self) -> None:
@@ -157,16 +167,24 @@ class _EarlyRig:
 
 
 def run(args: argparse.Namespace) -> int:
-    early = _EarlyRig.start(args) if args.link == "mavlink" else None
+    # lockstep only: a real-time rig streams from its start, and the service's clock
+    # starts at its first read (an early rig would run ahead of the loop's time)
+    early = _EarlyRig.start(args) if args.link == "mavlink" and not args.realtime else None
+    late: list[subprocess.Popen[str]] = []  # the rig process _run starts, if it does
     try:
-        return _run(args, early)
+        return _run(args, early, late)
     except BaseException:
         if early is not None:
             early.abort()
+        for proc in late:  # stopped on any failure too, never left to its parent watch
+            if proc.poll() is None:
+                proc.kill()
+                proc.communicate()
         raise
 
 
-def _run(args: argparse.Namespace, early: _EarlyRig | None) -> int:
+def _run(args: argparse.Namespace, early: _EarlyRig | None,
+         late: list[subprocess.Popen[str]]) -> int:  # fmt: skip
     from sim.faults import WIRE_KINDS, parse_fault
     from sim.scenario import load_scenario
     from trms_hil.core.errors import TrmsError
@@ -238,9 +256,10 @@ def _run(args: argparse.Namespace, early: _EarlyRig | None) -> int:
         rig_proc = subprocess.Popen(
             _rig_cmd(f"mavlink:udpout:127.0.0.1:{port}", args.scenario, args.realtime,
                      args.rig_config, cfg.link.signing_key if signing is not None else "",
-                     [f.spec for f in rig_faults]),
+                     _rig_fault_specs(args.fault)),
             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
         )  # fmt: skip
+        late.append(rig_proc)
     else:
         from sim.rig import RigConfig, RigCore, RigRunner, open_rig_link
 

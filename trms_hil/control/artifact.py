@@ -14,9 +14,12 @@ Format (schema 1), keys in this order::
     gamma         achieved H∞ norm (null for PID)
     structure     "ndi" | "linear"
     u0            [u1, u2] trim voltage added for the "linear" structure (default [0, 0])
-    antiwindup    {"method": "observer", "L": [[...]] | null, "q": 1.0, "r": 1.0}
-                  or {"method": "none"}; L null = computed when the runtime Controller is built (Riccati, see
-                  trms_hil.control.statespace.antiwindup_gain)
+    antiwindup    {"method": "observer", "L": [[...]] | null, "q": 1.0, "r": 1.0,
+                  "L_for": "sha256"} or {"method": "none"}; L null = computed when the
+                  runtime Controller is built (Riccati, see
+                  trms_hil.control.statespace.antiwindup_gain; the designers store it);
+                  L_for (written with L) fingerprints the A, C, q, r it belongs to: a file
+                  whose A or C was edited after is refused (delete L to recompute it)
     pid           optional, kind "pid": {"pitch": {kp, ki, kd, tf_s, tt_s,
                   setpoint_weight}, "yaw": {...}}; the runtime then runs the PID law (with
                   back-calculation) and A..D is its realization (pid_realization)
@@ -37,6 +40,7 @@ unit circle are allowed, > 1 is refused), an anti-windup gain that does not make
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import os
@@ -156,13 +160,27 @@ class ControllerArtifact:
     def replace(self, **changes: Any) -> ControllerArtifact:
         """A copy with ``changes`` applied (not validated: call :func:`validate_artifact`).
 
-        A stored anti-windup gain belongs to ``A`` and ``C``: a copy with another ``A`` or
-        ``C`` and no ``antiwindup`` of its own computes its gain at load again (``L`` None).
+        A stored anti-windup gain belongs to ``A``, ``C`` and its weights ``q``, ``r``: a
+        copy with another of them and the same stored ``L`` computes its gain at load
+        again (``L`` None).
         """
-        if ("A" in changes or "C" in changes) and "antiwindup" not in changes:
-            if self.antiwindup.L is not None:
-                changes["antiwindup"] = replace(self.antiwindup, L=None)
+        old, aw = self.antiwindup, changes.get("antiwindup", self.antiwindup)
+        moved = "A" in changes or "C" in changes or (aw.q, aw.r) != (old.q, old.r)
+        if moved and aw.L is not None and aw.L is old.L:
+            changes["antiwindup"] = replace(aw, L=None)
         return replace(self, **changes)
+
+
+def antiwindup_fingerprint(A: FloatArray, C: FloatArray, q: float, r: float) -> str:
+    """sha256 of the exact ``A``, ``C`` (float64, shape and bytes) and weights a stored
+    anti-windup gain was computed for (``antiwindup.L_for``)."""
+    h = hashlib.sha256()
+    for m in (A, C):
+        a = np.ascontiguousarray(m, dtype=np.float64)
+        h.update(repr(a.shape).encode())
+        h.update(a.tobytes())
+    h.update(repr((float(q), float(r))).encode())
+    return h.hexdigest()
 
 
 # ------------------------------------------------------------------ parsing helpers
@@ -345,6 +363,13 @@ def artifact_from_dict(
         q=_number(aw_raw.get("q", 1.0), where, "antiwindup.q", positive=True),
         r=_number(aw_raw.get("r", 1.0), where, "antiwindup.r", positive=True),
     )
+    L_for = aw_raw.get("L_for")
+    if L is not None and L_for is not None:
+        if L_for != antiwindup_fingerprint(A, C, aw.q, aw.r):
+            raise ArtifactError(
+                f"{where}: field 'antiwindup.L': computed for other A, C, q or r than the "
+                "file's (edited after?); delete antiwindup.L to have it recomputed"
+            )
 
     pid = None
     if data.get("pid") is not None:
@@ -548,6 +573,8 @@ def artifact_to_dict(art: ControllerArtifact) -> dict[str, Any]:
             "q": aw.q,
             "r": aw.r,
         }
+        if aw.L is not None:
+            out["antiwindup"]["L_for"] = antiwindup_fingerprint(art.A, art.C, aw.q, aw.r)
     if art.pid is not None:
         out["pid"] = {"pitch": art.pid[0].as_dict(), "yaw": art.pid[1].as_dict()}
     out.update(

@@ -408,3 +408,27 @@ def test_the_early_rig_waits_for_a_config_judged_at_the_scenarios_rate(tmp_path)
     early.abort()
     early.abort()  # idempotent
     assert early.proc.returncode is not None and early.link.closed
+
+
+def test_a_real_time_demo_that_fails_after_starting_its_rig_stops_it(tmp_path, servo_artifact):
+    """Real time starts the rig at its usual place (after the checks); a failure after
+    that (here: the ground-station port is taken, exit 3) still stops the rig before
+    the demo exits."""
+    import socket
+
+    busy = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    busy.bind(("127.0.0.1", 0))
+    try:
+        port = busy.getsockname()[1]
+        proc = subprocess.Popen(
+            [*CLI, "demo", "--realtime", "--no-rerun", "--controller", str(servo_artifact),
+             "--gcs", f"mavlink:udpin:127.0.0.1:{port}", "--out", str(tmp_path / "run")],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        )  # fmt: skip
+        _, err = proc.communicate(timeout=60)
+    finally:
+        busy.close()
+    assert proc.returncode == 3, err  # a port it cannot bind: unreachable, as documented
+    assert "Traceback" not in err and len(err.strip().splitlines()) == 1
+    assert "cannot bind" in err
+    assert _rigs_of(proc.pid) == []

@@ -330,14 +330,12 @@ class UdpInEndpoint(_SocketEndpoint):
         bound = probe.getsockname()[:2]
         probe.close()
         self._sock = self._bind(host, bound[1])
-        self._watch(self._sock)
-        self._both: Any = None
+        self._both: Any = None  # one poll object over the main socket and the sentinel
         self._main_fd = -1
         self._watch_both(self._sock, None)
         self._bound = self._sock.getsockname()[:2]
         self._host = host
         self._sentinel: socket.socket | None = None
-        self._sentinel_poller: Any = None
         self._backlog: deque[tuple[bytes, Any]] = deque()
         self._stranger_backlog: deque[tuple[bytes, Any]] = deque(maxlen=64)
         self.peer: tuple[Any, ...] | None = None
@@ -386,9 +384,6 @@ class UdpInEndpoint(_SocketEndpoint):
             pass
         self._sentinel = sentinel
         self._sock = main
-        self._watch(main)
-        self._sentinel_poller = select.poll()
-        self._sentinel_poller.register(sentinel.fileno(), select.POLLIN)
         self._watch_both(main, sentinel)
         self.peer = addr
         self.locked = True
@@ -400,13 +395,11 @@ class UdpInEndpoint(_SocketEndpoint):
             return
         main, self._sock = self._sock, self._sentinel
         self._sentinel = None
-        self._sentinel_poller = None
         self._backlog.clear()
         self._stranger_backlog.clear()
         if main is not None:
             main.close()
         if self._sock is not None:
-            self._watch(self._sock)
             self._watch_both(self._sock, None)
         self.peer = None
         self.locked = False
@@ -422,7 +415,7 @@ class UdpInEndpoint(_SocketEndpoint):
 
     def ready(self) -> bool:
         """Whether :meth:`recv_from` would find a datagram (or an error) now."""
-        return bool(self._backlog) or super().ready()
+        return bool(self.pending() & PENDING_PEER)
 
     def pending(self) -> int:
         """What waits, in one poll of both sockets: :data:`PENDING_PEER` (for
@@ -440,9 +433,7 @@ class UdpInEndpoint(_SocketEndpoint):
 
     def strangers_waiting(self) -> bool:
         """Locked: whether :meth:`strangers` would find something now."""
-        if self._sentinel is None:
-            return False
-        return bool(self._stranger_backlog) or bool(self._sentinel_poller.poll(0))
+        return self._sentinel is not None and bool(self.pending() & PENDING_STRANGERS)
 
     def strangers(self, limit: int, drain: int) -> tuple[list[tuple[bytes, Any]], int]:
         """Locked: up to ``limit`` queued datagrams from others than the peer (with their
@@ -462,7 +453,6 @@ class UdpInEndpoint(_SocketEndpoint):
 
     def close(self) -> None:
         sentinel, self._sentinel = self._sentinel, None
-        self._sentinel_poller = None
         self._both = None
         if sentinel is not None:
             sentinel.close()

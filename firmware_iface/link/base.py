@@ -464,21 +464,26 @@ class Link(ABC):
         except (OSError, TransportError):
             self.counters.recv_errors += 1
             return []
-        tracker = self.tracker
-        if tracker is not None and frames:
-            sensors = self._stream_type is SensorFrame
-            kept = []
-            for f in frames:
-                tf = type(f)
-                if sensors:
-                    if tf is SensorFrame and not tracker.admit(f.seq, f.rig_time_us):
-                        continue
-                elif tf is ActuatorFrame and not tracker.admit(f.seq):
-                    continue
-                kept.append(f)
-            frames = kept
+        if self.tracker is not None and frames:
+            frames = self._in_sequence(frames)
         self.counters.rx_frames += len(frames)
         return frames
+
+    def _in_sequence(self, frames: list[Any], now: float | None = None) -> list[Any]:
+        """``frames`` without the peer's stream frames the sequence tracker drops (the
+        other frames pass); ``now``: the clock's time, if just read."""
+        tracker = self.tracker
+        assert tracker is not None
+        stream = self._stream_type
+        sensors = stream is SensorFrame
+        kept = []
+        for f in frames:
+            if type(f) is stream:
+                g: Any = f
+                if not tracker.admit(g.seq, g.rig_time_us if sensors else None, now):
+                    continue
+            kept.append(f)
+        return kept
 
     def close(self) -> None:
         """Close the link; safe to call more than once."""

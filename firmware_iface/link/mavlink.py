@@ -15,7 +15,7 @@ from collections.abc import Callable
 from typing import Any
 
 from firmware_iface.errors import LinkError, LinkUrlError, TransportError, WireError
-from firmware_iface.frames import Frame, SensorFrame
+from firmware_iface.frames import Frame
 from firmware_iface.link.base import Link, Peer, ReadBudget, Role, TapClock
 from firmware_iface.mavlink.codec import MAX_FRAME_LEN, MavlinkCodec
 from firmware_iface.mavlink.signing import SigningConfig
@@ -35,11 +35,6 @@ DEFAULT_IDS: dict[Role, tuple[int, int, int | None]] = {
 _UNSET: Any = object()
 #: Datagrams from strangers decoded per read once locked (the rest: dropped and counted).
 STRANGERS_PER_READ = 16
-
-
-def _always_pending() -> int:
-    """``pending()`` of an endpoint that cannot tell: always worth a read."""
-    return PENDING_PEER
 
 
 class FrameSplitter:
@@ -158,12 +153,9 @@ class MavlinkLink(Link):
         self._plain = (tx_filter is None and rx_filter is None and tap is None
                        and not self._stream and pending is not None
                        and self._recv_from is not None)  # fmt: skip
-        self._pending: Callable[[], int] = _always_pending
-        if self._plain:
-            self._pending = pending  # type: ignore[assignment]
-        self._read: Callable[[float], tuple[bytes, Any]] = self._rx
-        if self._plain:
-            self._read = self._recv_from  # type: ignore[assignment]
+        # used only while _plain: the endpoint's poll of what waits, and its read
+        self._pending: Any = pending
+        self._read: Any = self._recv_from
 
     def input_waiting(self) -> bool:
         """Whether :meth:`recv` may find something now (one poll of the sockets; True
@@ -280,18 +272,8 @@ class MavlinkLink(Link):
         except (OSError, TransportError):
             self.counters.recv_errors += 1
             return []
-        tracker = self.tracker
-        if tracker is not None and out:
-            stream = self._stream_type
-            sensors = stream is SensorFrame
-            kept = []
-            for f in out:
-                if type(f) is stream:
-                    seq_f: Any = f
-                    if not tracker.admit(seq_f.seq, seq_f.rig_time_us if sensors else None, now):
-                        continue
-                kept.append(f)
-            out = kept
+        if self.tracker is not None and out:
+            out = self._in_sequence(out, now)
         self.counters.rx_frames += len(out)
         return out
 

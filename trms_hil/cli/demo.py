@@ -128,8 +128,7 @@ class _EarlyRig:
     @classmethod
     def start(cls, args: argparse.Namespace) -> _EarlyRig | None:
         from trms_hil.core.errors import ConfigError
-        from trms_hil.links.base import open_link
-        from trms_hil.runtime.config import load_service_config, signing_for
+        from trms_hil.runtime.config import load_service_config
 
         try:
             link_cfg = load_service_config(args.config).link
@@ -139,31 +138,46 @@ class _EarlyRig:
             return None
         if link_cfg.raw_log:
             return None
-        opts: dict[str, object] = {}
-        signing = signing_for("mavlink:udpin:127.0.0.1:0", link_cfg, "host")
-        if signing is not None:
-            opts["signing"] = signing
-        link = open_link("mavlink:udpin:127.0.0.1:0", **opts)
-        port = link.endpoint.local_address[1]  # type: ignore[attr-defined]
-        try:
-            proc = subprocess.Popen(
-                _rig_cmd(f"mavlink:udpout:127.0.0.1:{port}", args.scenario, args.realtime,
-                         args.rig_config, link_cfg.signing_key if signing is not None else "",
-                         _rig_fault_specs(args.fault)),
-                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-            )  # fmt: skip
-        except BaseException:
-            link.close()
-            raise
-        return cls(link, proc, f"mavlink:udpin:127.0.0.1:{port}", opts)
+        return cls(*_open_with_rig(args, link_cfg, {}))
 
     def abort(self) -> None:
         """Stop the rig and close the link (the demo refused its input, or failed); safe
         to call more than once."""
         self.link.close()
-        if self.proc.poll() is None:
-            self.proc.kill()
-            self.proc.communicate()
+        _kill(self.proc)
+
+
+def _open_with_rig(args: argparse.Namespace, link_cfg: Any, opts: dict[str, object]
+                   ) -> tuple[Any, subprocess.Popen[str], str, dict[str, object]]:  # fmt: skip
+    """Open the host's MAVLink link on a free loopback port (``opts``: the link's options;
+    signing added from ``[link]``) and start the rig process on it; return the link, the
+    process, and the URL and options that open the same link again (a restart)."""
+    from trms_hil.links.base import open_link
+    from trms_hil.runtime.config import signing_for
+
+    signing = signing_for("mavlink:udpin:127.0.0.1:0", link_cfg, "host")
+    if signing is not None:
+        opts["signing"] = signing
+    link = open_link("mavlink:udpin:127.0.0.1:0", **opts)
+    port = link.endpoint.local_address[1]  # type: ignore[attr-defined]
+    try:
+        proc = subprocess.Popen(
+            _rig_cmd(f"mavlink:udpout:127.0.0.1:{port}", args.scenario, args.realtime,
+                     args.rig_config, link_cfg.signing_key if signing is not None else "",
+                     _rig_fault_specs(args.fault)),
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        )  # fmt: skip
+    except BaseException:
+        link.close()
+        raise
+    return link, proc, f"mavlink:udpin:127.0.0.1:{port}", opts
+
+
+def _kill(proc: subprocess.Popen[str]) -> None:
+    """Kill a rig process that still runs and wait for it."""
+    if proc.poll() is None:
+        proc.kill()
+        proc.communicate()
 
 
 def run(args: argparse.Namespace) -> int:
@@ -177,9 +191,7 @@ def run(args: argparse.Namespace) -> int:
         if early is not None:
             early.abort()
         for proc in late:  # stopped on any failure too, never left to its parent watch
-            if proc.poll() is None:
-                proc.kill()
-                proc.communicate()
+            _kill(proc)
         raise
 
 
@@ -197,7 +209,6 @@ def _run(args: argparse.Namespace, early: _EarlyRig | None,
         choose_viewer,
         config_for_scenario,
         run_session,
-        signing_for,
     )
     from trms_hil.telemetry.archive import read_run
     from trms_hil.telemetry.rundir import RunDir, RunDirError
@@ -247,18 +258,7 @@ def _run(args: argparse.Namespace, early: _EarlyRig | None,
         tap_time = "rig" if pacing == "lockstep" else "wall"
         opts: dict[str, object] = ({"tlog": str(run_dir / "traffic.tlog"), "tap_time": tap_time}
                                    if cfg.link.raw_log else {})  # fmt: skip
-        signing = signing_for("mavlink:udpin:127.0.0.1:0", cfg.link, "host")
-        if signing is not None:
-            opts["signing"] = signing
-        link = open_link("mavlink:udpin:127.0.0.1:0", **opts)
-        port = link.endpoint.local_address[1]  # type: ignore[attr-defined]
-        reopen_url, reopen_opts = f"mavlink:udpin:127.0.0.1:{port}", opts
-        rig_proc = subprocess.Popen(
-            _rig_cmd(f"mavlink:udpout:127.0.0.1:{port}", args.scenario, args.realtime,
-                     args.rig_config, cfg.link.signing_key if signing is not None else "",
-                     _rig_fault_specs(args.fault)),
-            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-        )  # fmt: skip
+        link, rig_proc, reopen_url, reopen_opts = _open_with_rig(args, cfg.link, opts)
         late.append(rig_proc)
     else:
         from sim.rig import RigConfig, RigCore, RigRunner, open_rig_link

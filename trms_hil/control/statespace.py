@@ -74,8 +74,10 @@ def antiwindup_gain(A: ArrayLike, C: ArrayLike, q: float = 1.0, r: float = 1.0) 
         If the weights are not positive or the Riccati equation has no stabilizing
         solution (``(C, A)`` not detectable).
     """
-    a = np.asarray(A, dtype=float)
-    c = np.asarray(C, dtype=float)
+    # C order whatever the caller's layout: LAPACK's last bit follows it, and a stored gain
+    # must be the one the runtime computes from a loaded (C-ordered) artifact
+    a = np.ascontiguousarray(A, dtype=float)
+    c = np.ascontiguousarray(C, dtype=float)
     n, p = a.shape[0], c.shape[0]
     if n == 0:
         return np.zeros((0, p))

@@ -458,12 +458,9 @@ def make_artifact(
     # the anti-windup gain stored with the controller: the runtime then solves no Riccati
     # equation (and imports no scipy) when it loads the artifact; the same function and
     # inputs as the runtime's own computation, so the same bits
-    # (from C-ordered copies, as a loaded artifact's: LAPACK's last bit follows the layout)
     aw = AntiWindupSpec()
     if np.asarray(Kd.A).shape[0] > 0:
-        aw = AntiWindupSpec(L=antiwindup_gain(np.ascontiguousarray(Kd.A, dtype=float),
-                                              np.ascontiguousarray(Kd.C, dtype=float),
-                                              aw.q, aw.r))  # fmt: skip
+        aw = AntiWindupSpec(L=antiwindup_gain(Kd.A, Kd.C, aw.q, aw.r))
     art = ControllerArtifact(
         kind=kind,
         Ts=float(Kd.dt),

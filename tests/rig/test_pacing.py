@@ -75,6 +75,20 @@ def test_realtime_counts_overruns_and_skips_missed_deadlines_never_bunching(pair
     assert p.stats.cycles == 5
 
 
+def test_realtime_idle_s_is_the_time_to_the_loops_next_wake_up(pair):
+    # what the recorder's writer reads (from its thread) to keep its steps out of the way
+    host, _rig = pair
+    clock = Clock()
+    p = RealTimePacer(T, clock=clock, sleep=clock.sleep, spin_s=0.002)
+    assert p.idle_s() == float("inf")  # not started: no wake-up to keep clear of
+    p.start()
+    p.next_cycle(host)  # the cycle of deadline t0
+    clock.t += 0.003  # 3 ms of work: the loop wakes at t0 + T - spin, 5 ms from now
+    assert p.idle_s() == pytest.approx(T - 0.002 - 0.003)
+    clock.t += 0.006  # in its spin: the loop runs now
+    assert p.idle_s() == pytest.approx(-0.001)
+
+
 @pytest.mark.parametrize("period", [0.0, -1.0, float("nan"), float("inf")])
 def test_a_bad_period_is_refused(period):
     with pytest.raises(ValueError, match="period_s"):

@@ -9,6 +9,7 @@ its period has passed (in the cycle's slack), and on its own when no row comes.
 
 from __future__ import annotations
 
+import itertools
 import struct
 import threading
 import time
@@ -127,3 +128,107 @@ def test_the_writer_drains_without_rows_too():
         while not sink.got.wait(0.05) and time.monotonic() < deadline:
             pass
         assert [e.text for e in sink.events] == ["DISARMED -> ARMED"]
+
+
+class _SteppedSink(_Sink):
+    """A sink whose write comes in steps; each step notes how many rows the loop had
+    recorded by then (the loop's progress between the steps of one flush)."""
+
+    def __init__(self, rec_box: list[Recorder], steps: int = 4) -> None:
+        super().__init__()
+        self.rec_box = rec_box
+        self.steps = steps
+        self.flushes: list[list[int]] = []
+
+    def write_batch_steps(self, columns: dict[str, np.ndarray]):
+        seen = []
+        for _ in range(self.steps):
+            seen.append(self.rec_box[0]._recorded)
+            yield
+        seen.append(self.rec_box[0]._recorded)
+        self.flushes.append(seen)
+        self.rows += len(columns["t_s"])
+        self.got.set()
+
+
+def _record_for(rec: Recorder, rows: list[tuple], every_s: float) -> None:
+    for r in rows:
+        rec.record(r)
+        time.sleep(every_s)
+
+
+def test_without_slack_each_flush_step_waits_for_the_end_of_a_loop_cycle():
+    # the loop is always about to wake (no slack): every step of a flush waits for the
+    # loop's next row; the rows all arrive, in order, nothing is dropped
+    box: list[Recorder] = []
+    sink = _SteppedSink(box)
+    rec = Recorder(LOOP_SCHEMA, [sink], flush_period_s=0.02, loop_idle_s=lambda: 0.0)
+    box.append(rec)
+    _record_for(rec, _rows(300), 1e-3)
+    st = rec.close()
+    assert st.rows_written == 300 == sink.rows and st.rows_dropped == 0
+    assert rec.steps_deferred > 0
+    # inside a flush the loop moved on between steps (a step started after a cycle);
+    # on a stalled machine a wait may run out (the step then goes ahead), so: most pairs
+    pairs = [(a, b) for f in sink.flushes[:-1] for a, b in itertools.pairwise(f)]  # the last: close()
+    assert pairs and sum(b > a for a, b in pairs) >= 0.5 * len(pairs)
+
+
+def test_with_slack_a_flush_runs_straight_through():
+    box: list[Recorder] = []
+    sink = _SteppedSink(box)
+    rec = Recorder(LOOP_SCHEMA, [sink], flush_period_s=0.02, loop_idle_s=lambda: 1.0)
+    box.append(rec)
+    _record_for(rec, _rows(100), 1e-3)
+    rec.close()
+    assert rec.steps_deferred == 0 and sink.rows == 100
+
+
+def test_a_stalled_loop_does_not_hold_the_flush_back():
+    # no slack and no more rows (the loop stopped or stalls): the writer waits a period
+    # for a cycle that does not come, then writes everything
+    box: list[Recorder] = []
+    sink = _SteppedSink(box, steps=10)
+    rec = Recorder(LOOP_SCHEMA, [sink], flush_period_s=0.01, loop_idle_s=lambda: -1.0)
+    box.append(rec)
+    for r in _rows(20):
+        rec.record(r)
+    deadline = time.monotonic() + 10.0  # a bound for a loaded machine, not a timing
+    while rec.stats().rows_written < 20 and time.monotonic() < deadline:
+        time.sleep(0.005)
+    assert rec.stats().rows_written == 20 and sink.rows == 20
+    assert rec.steps_deferred == 1  # one wait ran out; the rest of that flush went on
+    rec.close()
+
+
+def test_the_gated_writer_archives_what_a_straight_flush_does(tmp_path: Path):
+    rows = _rows(400)
+    straight = tmp_path / "straight"
+    with Recorder(LOOP_SCHEMA, [ArchiveSink(straight)], start=False) as rec:
+        for r in rows:
+            rec.record(r)
+        rec.flush()
+    gated = tmp_path / "gated"
+    rec = Recorder(LOOP_SCHEMA, [ArchiveSink(gated)], flush_period_s=0.01,
+                   loop_idle_s=lambda: 0.0)  # fmt: skip
+    _record_for(rec, rows, 2e-4)
+    rec.close()
+    a, b = read_run(straight), read_run(gated)
+    assert b.n_batches > 1 and b.corrupt_batches == 0 and not b.truncated
+    for name in a.columns:
+        np.testing.assert_array_equal(a[name], b[name])
+
+
+def test_a_broken_stepped_sink_is_counted_and_the_others_still_get_the_batch():
+    class _Broken(_Sink):
+        def write_batch_steps(self, columns):
+            yield
+            raise OSError(28, "No space left on device")
+
+    good, bad = _Sink(), _Broken()
+    rec = Recorder(LOOP_SCHEMA, [bad, good], start=False)
+    for r in _rows(5):
+        rec.record(r)
+    assert rec.flush() == 5 and good.rows == 5
+    st = rec.close()
+    assert st.sink_errors == 1 and "_Broken.write_batch: [Errno 28]" in st.last_sink_error

@@ -122,6 +122,15 @@ class RealTimePacer:
         assert self._t0 is not None
         return self._t0 + self._k * self.period_s
 
+    def idle_s(self) -> float:
+        """Seconds until the loop thread wakes for its next deadline (the spin included;
+        negative when it is due or late). Safe to call from another thread: the
+        recorder's writer uses it to keep its GIL-holding steps out of the loop's way."""
+        t0 = self._t0
+        if t0 is None:
+            return math.inf
+        return t0 + self._k * self.period_s - self.spin_s - self.clock()
+
     def wait(self) -> float:
         """Wait for the next deadline; return the cycle's start time (clock seconds)."""
         deadline = self.next_deadline

@@ -223,6 +223,9 @@ def run_service(
         # a thread that wants the GIL gets it within this much of the holder's running
         # (default 5 ms: a 1 kHz loop woken while the writer converts a batch was late)
         sys.setswitchinterval(REALTIME_SWITCH_INTERVAL_S)
+        # and the writer does its steps in the loop's slack, not into its wake-up
+        if isinstance(pacer, RealTimePacer) and hasattr(recorder, "loop_idle_s"):
+            recorder.loop_idle_s = pacer.idle_s
     wall0 = time.perf_counter()
     t_sim = 0.0
     exit_reason = "duration reached"
@@ -285,6 +288,8 @@ def run_service(
         if privileges is not None:
             privileges.release()
             sys.setswitchinterval(switch_interval)
+            if recorder is not None and hasattr(recorder, "loop_idle_s"):
+                recorder.loop_idle_s = None  # no loop to keep out of the way of
         if line is not None:
             line.stop()
         for sig, h in old_handlers.items():

@@ -44,7 +44,7 @@ import struct
 import sys
 import time
 import zlib
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -139,6 +139,8 @@ def _event_schema() -> Any:
 
 
 CRC_KEY = "trms.crc32"
+#: Arrow arrays built per step of :meth:`ArchiveSink.write_batch_steps` (~7 us each cold)
+ARROW_CHUNK = 13
 _EOS = _IPC_CONTINUATION + b"\x00\x00\x00\x00"
 
 
@@ -249,9 +251,18 @@ class _StreamFile:
 
     def write(self, batch: Any, columns: Any = None) -> None:
         """Append ``batch`` (``columns``: the arrays it was built from, if at hand)."""
+        for _ in self.write_steps(batch, columns):
+            pass
+
+    def write_steps(self, batch: Any, columns: Any = None) -> Iterator[None]:
+        """:meth:`write` in three steps (CRC, serialisation, ``write(2)``; ~70, ~200 and
+        ~80 us when the caches are cold): the recorder's writer may pause between them."""
         cols = batch.columns if columns is None else columns
         crc = _batch_crc_from(self._schema_crc, batch.num_rows, cols)
-        self._write_all(self._batch_bytes(batch, {CRC_KEY: f"{crc:08x}"}))
+        yield
+        data = self._batch_bytes(batch, {CRC_KEY: f"{crc:08x}"})
+        yield
+        self._write_all(data)
         if self._fsync_period_s is not None:
             now = time.monotonic()
             if now - self._last_sync >= self._fsync_period_s:
@@ -329,11 +340,22 @@ class ArchiveSink:
 
     def write_batch(self, columns: dict[str, np.ndarray]) -> None:
         """Append one batch (one Arrow record batch) and flush it to the kernel."""
+        for _ in self.write_batch_steps(columns):
+            pass
+
+    def write_batch_steps(self, columns: dict[str, np.ndarray]) -> Iterator[None]:
+        """:meth:`write_batch` in steps of ~0.1-0.2 ms (the recorder's writer may pause at
+        each yield, see :mod:`trms_hil.telemetry.recorder`)."""
         array = self._pa.array
-        arrays = [array(columns[name], type=t) for name, t in self._column_types]
+        arrays = []
+        for i, (name, t) in enumerate(self._column_types):
+            if i and i % ARROW_CHUNK == 0:
+                yield
+            arrays.append(array(columns[name], type=t))
+        yield
         batch = self._pa.RecordBatch.from_arrays(arrays, schema=self._arrow_schema)
         try:
-            self._telemetry.write(batch, arrays)
+            yield from self._telemetry.write_steps(batch, arrays)
         except OSError:
             self.rows_lost += batch.num_rows
             raise

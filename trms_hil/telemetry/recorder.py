@@ -11,12 +11,20 @@ the drop counter starts.
 A writer thread drains the queue every ``flush_period_s`` (default 50 ms, at most 100 ms),
 converts the batch to typed numpy columns and hands it to every sink. It does so right
 after the loop's next :meth:`Recorder.record`, i.e. after a cycle's write, in the slack
-before the loop's next deadline: the conversion holds the GIL (~0.1-1 ms a batch), and
-while it ran into the loop's wake-up, the loop waited for the GIL and started late (at
-1 kHz most of the late cycles fell inside a flush). When the loop records nothing for
+before the loop's next deadline: the conversion holds the GIL, and while it ran into the
+loop's wake-up, the loop waited for the GIL and started late. A batch costs ~0.2 ms when
+the caches are warm but ~0.9 ms right after the writer's 50 ms sleep (measured on the
+2-core VM: 26 columns, 50 rows), more than a 1 kHz loop's slack, so the flush is done in
+steps of at most ~0.2 ms (a few columns each; the archive serialises in three) and, when
+the loop tells when it next wakes (:attr:`Recorder.loop_idle_s`, set by the real-time
+service), a step only starts with at least ``step_guard_s`` of that slack left; otherwise
+the writer waits for the end of the loop's next cycle. When the loop records nothing for
 another period (it stopped, or is stalled) the writer drains anyway. A sink has
 
     sink.write_batch(columns: dict[str, np.ndarray]) -> None
+    sink.write_batch_steps(columns) -> Iterator[None]    (optional: the same write, in
+                                                          steps; the writer may pause at
+                                                          each yield)
     sink.write_events(events: list[Event]) -> None
     sink.write_summary(stats: RecorderStats) -> None     (optional, once, before close)
     sink.close() -> None
@@ -33,7 +41,7 @@ from __future__ import annotations
 
 import threading
 from collections import deque
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Generator, Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol
 
@@ -45,6 +53,11 @@ __all__ = ["Event", "Recorder", "RecorderStats", "Sink"]
 
 #: consecutive failures after which a sink is detached
 MAX_SINK_FAILURES = 5
+#: columns converted per step of a flush (~7 us each when cold: a step stays ~0.1 ms)
+CONVERT_CHUNK = 13
+#: a flush step starts only with this much of the loop's slack left (the longest step,
+#: the archive's serialisation, takes ~0.2 ms cold; the loop spins its last 0.2 ms)
+DEFAULT_STEP_GUARD_S = 2e-4
 _CONVERSION_ERRORS = (ValueError, TypeError, OverflowError)
 
 
@@ -138,6 +151,13 @@ class Recorder:
         and lockstep runs that want determinism).
     on_error : callable, optional
         Called (from the writer thread) with a one-line message for every sink failure.
+    loop_idle_s : callable, optional
+        Returns the seconds until the loop thread next runs (its next wake-up; None: not
+        known, every flush runs straight through). Also an attribute: the real-time
+        service sets it to its pacer's :meth:`~trms_hil.runtime.pacing.RealTimePacer.idle_s`
+        for the run.
+    step_guard_s : float
+        A flush step starts only with at least this much of ``loop_idle_s`` left.
 
     Examples
     --------
@@ -155,6 +175,8 @@ class Recorder:
         flush_period_s: float = 0.05,
         start: bool = True,
         on_error: Callable[[str], None] | None = None,
+        loop_idle_s: Callable[[], float] | None = None,
+        step_guard_s: float = DEFAULT_STEP_GUARD_S,
     ) -> None:
         if capacity < 1 or event_capacity < 1:
             raise ValueError("capacity must be >= 1")
@@ -162,6 +184,10 @@ class Recorder:
             raise ValueError(f"flush_period_s must be in (0, 0.1], got {flush_period_s}")
         self.schema = schema
         self.on_error = on_error
+        self.loop_idle_s = loop_idle_s
+        self.step_guard_s = step_guard_s
+        #: flush steps that waited for the end of a loop cycle (the loop was about to wake)
+        self.steps_deferred = 0
         self._sinks: list[Sink] = list(sinks)
         self._primary = next((k for k in self._sinks if getattr(k, "primary", False)), None)
         self._failures = [0] * len(self._sinks)
@@ -233,17 +259,38 @@ class Recorder:
     # ---------------------------------------------------------------- consumer side
     def _run(self) -> None:
         period = self._flush_period_s
-        stop, kick = self._stop, self._kick
+        stop = self._stop
         while not stop.wait(period):
             # wait for the loop's next row (the end of a cycle), at most another period
-            self._due = True
-            kick.wait(period)
-            self._due = False
-            kick.clear()
+            self._next_cycle(period)
             try:
-                self.flush()
+                with self._drain_lock:
+                    gated = True
+                    for _ in self._flush_steps():
+                        if gated and not self._slack_left():
+                            self.steps_deferred += 1
+                            # the loop stalled or stopped: no cycle to wait for, go on
+                            gated = self._next_cycle(period) and not stop.is_set()
             except Exception as exc:  # the writer thread must survive anything
                 self._note_error("flush", exc)
+
+    def _next_cycle(self, timeout_s: float) -> bool:
+        """Wait for the loop's next :meth:`record` (the end of a cycle), at most
+        ``timeout_s``; returns whether it came."""
+        self._due = True
+        came = self._kick.wait(timeout_s)
+        self._due = False
+        self._kick.clear()
+        return came
+
+    def _slack_left(self) -> bool:
+        idle = self.loop_idle_s
+        if idle is None:
+            return True
+        try:
+            return idle() >= self.step_guard_s
+        except Exception:  # a broken clock must not stop the writer
+            return True
 
     def flush(self) -> int:
         """Drain the queues now and hand everything to the sinks (not from the loop thread).
@@ -254,27 +301,53 @@ class Recorder:
             Rows written by this call.
         """
         with self._drain_lock:
-            rows = self._rows
-            n = len(rows)
-            self._max_depth = max(self._max_depth, n)
-            batch = [rows.popleft() for _ in range(n)]
-            ne = len(self._events)
-            events = [self._events.popleft() for _ in range(ne)]
-            written = 0
-            if batch:
+            steps = self._flush_steps()
+            while True:
                 try:
-                    cols = self.schema.rows_to_columns(batch)
-                except _CONVERSION_ERRORS:
-                    cols = self._convert_row_by_row(batch)
-                k = len(next(iter(cols.values())))
-                if k:
-                    self._dispatch("write_batch", cols)
-                    self._written += k
-                    self._batches += 1
-                    written = k
-            if events:
-                self._dispatch("write_events", events)
-            return written
+                    next(steps)
+                except StopIteration as done:
+                    return int(done.value)
+
+    def _flush_steps(self) -> Generator[None, None, int]:
+        """One flush as steps (the caller holds ``_drain_lock``); returns the rows written."""
+        rows = self._rows
+        n = len(rows)
+        self._max_depth = max(self._max_depth, n)
+        batch = [rows.popleft() for _ in range(n)]
+        ne = len(self._events)
+        events = [self._events.popleft() for _ in range(ne)]
+        written = 0
+        if batch:
+            yield
+            cols = yield from self._convert_steps(batch)
+            k = len(next(iter(cols.values())))
+            if k:
+                yield from self._dispatch_batch(cols)
+                self._written += k
+                self._batches += 1
+                written = k
+        if events:
+            yield
+            self._dispatch("write_events", events)
+        return written
+
+    def _convert_steps(self, batch: list[tuple[Any, ...]]) -> Generator[None, None, dict[str, np.ndarray]]:
+        """:meth:`TelemetrySchema.rows_to_columns` in steps of :data:`CONVERT_CHUNK`
+        columns; a batch with a row that does not fit is converted row by row."""
+        columns = self.schema.columns
+        n = len(columns)
+        if any(len(r) != n for r in batch):
+            return self._convert_row_by_row(batch)
+        values = list(zip(*batch, strict=True))
+        cols: dict[str, np.ndarray] = {}
+        try:
+            for i, c in enumerate(columns):
+                if i and i % CONVERT_CHUNK == 0:
+                    yield
+                cols[c.name] = np.asarray(values[i], dtype=c.numpy_dtype)
+        except _CONVERSION_ERRORS:
+            return self._convert_row_by_row(batch)
+        return cols
 
     def _convert_row_by_row(self, batch: list[tuple[Any, ...]]) -> dict[str, np.ndarray]:
         good = []
@@ -286,6 +359,26 @@ class Recorder:
             else:
                 good.append(r)
         return self.schema.rows_to_columns(good)
+
+    def _dispatch_batch(self, cols: dict[str, np.ndarray]) -> Generator[None, None, None]:
+        """:meth:`_dispatch` of ``write_batch``, a step per sink (a sink's own steps where
+        it has ``write_batch_steps``)."""
+        for i, sink in enumerate(self._sinks):
+            if self._failures[i] >= MAX_SINK_FAILURES and sink is not self._primary:
+                continue
+            yield
+            try:
+                steps = getattr(sink, "write_batch_steps", None)
+                if steps is None:
+                    sink.write_batch(cols)
+                else:
+                    for _ in steps(cols):
+                        yield
+            except Exception as exc:  # a broken sink must not stop the others
+                self._failures[i] += 1
+                self._note_error(f"{type(sink).__name__}.write_batch", exc)
+            else:
+                self._failures[i] = 0
 
     def _dispatch(self, method: str, payload: Any) -> None:
         for i, sink in enumerate(self._sinks):

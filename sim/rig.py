@@ -246,7 +246,18 @@ class RigStats:
     backlog_dropped: int = 0
     #: lockstep: waits that stopped polling because another task wanted the core
     spin_backoffs: int = 0
+    #: real time: the longest stall of this process (how late it woke for a sample, in
+    #: s) and the rig time of the sample it was late for
+    max_stall_s: float = 0.0
+    max_stall_at_s: float = 0.0
+    #: real time: [rig time, s late] of the first STALL_LOG_LEN stalls of two periods or
+    #: more (what a host heard as the rig's silence; ``tools/bench_loop.py`` matches its
+    #: failsafes against them)
+    long_stalls: list[list[float]] = field(default_factory=list)
 
+
+#: stalls kept in :attr:`RigStats.long_stalls`
+STALL_LOG_LEN = 100
 
 _ARMED = int(StatusFlags.ARMED)
 _MOTOR_CUT = int(StatusFlags.MOTOR_CUT_TIMEOUT)
@@ -1021,8 +1032,15 @@ class RigRunner:
             stalled = due - self._k > 1
             heard = stalled and any(type(f) is ActuatorFrame for f in pending)
             if stalled:
-                core.stats.stalls += 1
-                core.stats.overruns += due - self._k - 1
+                st = core.stats
+                st.stalls += 1
+                st.overruns += due - self._k - 1
+                late = wall - (t0 + self._k * period)
+                if late > st.max_stall_s:
+                    st.max_stall_s = late
+                    st.max_stall_at_s = self._k * period
+                if late >= 2.0 * period and len(st.long_stalls) < STALL_LOG_LEN:
+                    st.long_stalls.append([round(self._k * period, 6), round(late, 6)])
             first_sent = due - cfg.backlog_samples
             for k in range(self._k, due):
                 t_s = k * period

@@ -22,13 +22,22 @@ rt1k_late_vs_bare : late cycles of the service loop at 1 kHz (real-time demos ov
     ``rt1k_bare_late_per_block``; ``rt1k_overruns`` is ``rt1k_late`` (its old name),
     ``rt1k_jitter_p99_us`` the 99th percentile of |period - 1 ms| from the archive,
     ``rt1k_max_lateness_ms``, ``rt1k_bare_max_lateness_ms``.
-rt100_spurious_failsafes : failsafes of a fault-free real-time demo at 100 Hz with the
-    default configuration (the service's 3-period sensor timeout, the rig's 100 ms
-    command timeout), the default scenario's steps repeated, ``RT100_S`` seconds (default
-    60; 600 with ``--long``, the issue's 10-minute figure). Beside it: ``rt100_seconds``,
-    ``rt100_failsafe_reason``, ``rt100_overruns``, ``rt100_max_lateness_ms``, and the
-    rig's ``rt100_rig_stalls`` / ``rt100_rig_late_samples`` (samples it owed after a
-    stall of its process and sent late, stamped).
+rt100_failsafes, rt100_spurious_failsafes : failsafes of a fault-free real-time demo at
+    100 Hz with the default configuration (the service's 3-period sensor timeout, the
+    rig's 100 ms command timeout), the default scenario's steps repeated, ``RT100_S``
+    seconds (default 60; 600 with ``--long``, the issue's 10-minute figure). A failsafe
+    is *explained* when a process was in fact stalled past the timeout that tripped,
+    within 1 s of it: SENSOR_TIMEOUT when the rig process woke at least (periods - 1)
+    periods late for a sample (the host then heard nothing for the whole timeout;
+    ``rt100_rig_max_stall_ms``), MOTOR_CUT when the service's cycles stopped for the
+    rig's command timeout (``rt100_max_cycle_gap_ms``); the safety envelope did its job
+    there, on a machine that froze a process. *Spurious* ones are the rest (a timeout
+    that tripped while both processes ran). Beside them: ``rt100_seconds``,
+    ``rt100_failsafe_reason``, ``rt100_failsafe_at_s``, ``rt100_explained`` (the evidence,
+    a line per explained failsafe), ``rt100_overruns``,
+    ``rt100_max_lateness_ms``, and the rig's ``rt100_rig_stalls`` /
+    ``rt100_rig_late_samples`` (samples it owed after a stall of its process and sent
+    late, stamped).
 rt_privileges : what the real-time runs were granted (SCHED_FIFO, locked memory).
 spin_gaps_over_1ms_per_s, spin_gap_max_ms : how often, and how long, a bare Python spin
     loop is descheduled on this machine; the floor under the real-time figures.
@@ -206,8 +215,17 @@ def run(long: bool = False) -> dict:
         summary = json.loads((tmp / "rt100" / "summary.json").read_text())
         pacing = summary["counters"]["pacing"]
         rig = res["counters"].get("rig") or {}
-        out["rt100_spurious_failsafes"] = int(summary["counters"]["loop"]["failsafes"])
+        failsafes = int(summary["counters"]["loop"]["failsafes"])
+        rt100 = read_run(tmp / "rt100")
+        explained = _explained_failsafes(rt100, rig.get("stats", {}), summary)
+        out["rt100_failsafes"] = failsafes
+        out["rt100_spurious_failsafes"] = failsafes - len(explained)
         out["rt100_failsafe_reason"] = summary["failsafe_reason"]
+        out["rt100_failsafe_at_s"] = [round(t, 3) for t, _ in _failsafe_events(rt100)]
+        out["rt100_explained"] = explained
+        t = rt100["t_s"]
+        out["rt100_max_cycle_gap_ms"] = round(float(np.max(np.diff(t))) * 1e3, 1) if len(t) > 1 else 0.0
+        out["rt100_rig_max_stall_ms"] = round(float(rig.get("stats", {}).get("max_stall_s", 0.0)) * 1e3, 1)
         out["rt100_seconds"] = round(float(summary["sim_s"]), 2)
         out["rt100_overruns"] = int(pacing["overruns"])
         out["rt100_max_lateness_ms"] = round(pacing["max_lateness_s"] * 1e3, 1)
@@ -216,6 +234,43 @@ def run(long: bool = False) -> dict:
     out.update(_machine_stalls(5.0))
     out["load_avg_1m_end"] = round(os.getloadavg()[0], 2)
     return out
+
+
+def _failsafe_events(run) -> list[tuple[float, str]]:
+    """(loop time, reason) of each entry into FAILSAFE in the run's archive (the state
+    event "RUNNING -> FAILSAFE: sensor_timeout: no sensor frame for 3 periods")."""
+    out = []
+    for e in run.events:
+        if e.kind == "state" and "-> FAILSAFE:" in e.text:
+            out.append((float(e.t_s), e.text.split("-> FAILSAFE:", 1)[1].strip().split(":")[0].upper()))
+    return out
+
+
+def _explained_failsafes(run, rig_stats: dict, summary: dict) -> list[str]:
+    """The failsafes of a fault-free real-time run that a measured stall explains (see the
+    module docstring), one line of evidence each."""
+    from sim.rig import RigConfig  # the defaults: the rt100 demo gets no --config/--rig-config
+    from trms_hil.runtime.config import ServiceConfig
+
+    period = 0.01  # the default scenario's 100 Hz
+    periods = ServiceConfig().safety.sensor_timeout_periods
+    command_timeout_s = RigConfig().command_timeout_s
+    t = run["t_s"]
+    gaps = np.diff(t)
+    lines = []
+    for at, reason in _failsafe_events(run):
+        if reason == "SENSOR_TIMEOUT":
+            stalls = [(a, late) for a, late in rig_stats.get("long_stalls", [])
+                      if late >= (periods - 1) * period and abs(a - at) <= 1.0]  # fmt: skip
+            if stalls:
+                a, late = max(stalls, key=lambda x: x[1])
+                lines.append(f"{reason} at {at:.2f} s: the rig process stalled {late * 1e3:.1f} ms at {a:.2f} s")
+        elif reason == "MOTOR_CUT" and len(gaps):
+            near = np.abs(t[1:] - at) <= 1.0
+            if near.any() and float(gaps[near].max()) >= command_timeout_s:
+                g = float(gaps[near].max())
+                lines.append(f"{reason} at {at:.2f} s: the service's cycles stopped for {g * 1e3:.1f} ms")
+    return lines
 
 
 def _machine_stalls(seconds: float) -> dict:

@@ -11,6 +11,8 @@ from __future__ import annotations
 import uuid
 from typing import Any
 
+import pytest
+
 from firmware_iface.can.codec import CanCodec
 from firmware_iface.frames import (
     ActuatorFrame,
@@ -89,7 +91,10 @@ def test_a_stalled_rig_sends_every_sample_it_owed_stamped_with_its_rig_time() ->
     assert late == ref
     st = stalled.runner.core.stats
     assert (st.stalls, st.late_samples, st.overruns, st.backlog_dropped) == (1, 7, 7, 0)
-    assert steady.runner.core.stats.stalls == 0
+    # it woke 75 ms after the deadline of the sample at rig time 10 ms
+    assert (st.max_stall_s, st.max_stall_at_s) == (pytest.approx(0.075), pytest.approx(0.01))
+    assert st.long_stalls == [[0.01, 0.075]]  # the log the bench matches failsafes against
+    assert steady.runner.core.stats.stalls == 0 and steady.runner.core.stats.max_stall_s == 0.0
 
 
 def test_the_backlog_is_bounded_the_oldest_owed_samples_are_not_sent() -> None:

@@ -96,7 +96,7 @@ class HarnessRun:
     failsafe_reason: str
     transitions: list[tuple[float, str, str, str]]
     params: TRMSParams
-    rig_stats: dict[str, int]
+    rig_stats: dict[str, Any]
 
     @property
     def saturated(self) -> NDArray[np.bool_]:

@@ -139,6 +139,7 @@ class _SteppedSink(_Sink):
         self.rec_box = rec_box
         self.steps = steps
         self.flushes: list[list[int]] = []
+        self.seq: list[int] = []
 
     def write_batch_steps(self, columns: dict[str, np.ndarray]):
         seen = []
@@ -148,7 +149,17 @@ class _SteppedSink(_Sink):
         seen.append(self.rec_box[0]._recorded)
         self.flushes.append(seen)
         self.rows += len(columns["t_s"])
+        self.seq.extend(int(k) for k in columns["sensor_seq"])
         self.got.set()
+
+
+def _stepped(idle_s: float, flush_period_s: float = 0.02, steps: int = 4) -> tuple[Recorder, _SteppedSink]:
+    """A started recorder whose loop always has ``idle_s`` of slack, with a stepped sink."""
+    box: list[Recorder] = []
+    sink = _SteppedSink(box, steps)
+    rec = Recorder(LOOP_SCHEMA, [sink], flush_period_s=flush_period_s, loop_idle_s=lambda: idle_s)
+    box.append(rec)
+    return rec, sink
 
 
 def _record_for(rec: Recorder, rows: list[tuple], every_s: float) -> None:
@@ -160,13 +171,11 @@ def _record_for(rec: Recorder, rows: list[tuple], every_s: float) -> None:
 def test_without_slack_each_flush_step_waits_for_the_end_of_a_loop_cycle():
     # the loop is always about to wake (no slack): every step of a flush waits for the
     # loop's next row; the rows all arrive, in order, nothing is dropped
-    box: list[Recorder] = []
-    sink = _SteppedSink(box)
-    rec = Recorder(LOOP_SCHEMA, [sink], flush_period_s=0.02, loop_idle_s=lambda: 0.0)
-    box.append(rec)
+    rec, sink = _stepped(0.0)
     _record_for(rec, _rows(300), 1e-3)
     st = rec.close()
     assert st.rows_written == 300 == sink.rows and st.rows_dropped == 0
+    assert sink.seq == list(range(300))
     assert rec.steps_deferred > 0
     # inside a flush the loop moved on between steps (a step started after a cycle);
     # on a stalled machine a wait may run out (the step then goes ahead), so: most pairs
@@ -175,10 +184,7 @@ def test_without_slack_each_flush_step_waits_for_the_end_of_a_loop_cycle():
 
 
 def test_with_slack_a_flush_runs_straight_through():
-    box: list[Recorder] = []
-    sink = _SteppedSink(box)
-    rec = Recorder(LOOP_SCHEMA, [sink], flush_period_s=0.02, loop_idle_s=lambda: 1.0)
-    box.append(rec)
+    rec, sink = _stepped(1.0)
     _record_for(rec, _rows(100), 1e-3)
     rec.close()
     assert rec.steps_deferred == 0 and sink.rows == 100
@@ -187,10 +193,7 @@ def test_with_slack_a_flush_runs_straight_through():
 def test_a_stalled_loop_does_not_hold_the_flush_back():
     # no slack and no more rows (the loop stopped or stalls): the writer waits a period
     # for a cycle that does not come, then writes everything
-    box: list[Recorder] = []
-    sink = _SteppedSink(box, steps=10)
-    rec = Recorder(LOOP_SCHEMA, [sink], flush_period_s=0.01, loop_idle_s=lambda: -1.0)
-    box.append(rec)
+    rec, sink = _stepped(-1.0, flush_period_s=0.01, steps=10)
     for r in _rows(20):
         rec.record(r)
     deadline = time.monotonic() + 10.0  # a bound for a loaded machine, not a timing

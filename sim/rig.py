@@ -252,12 +252,13 @@ class RigStats:
     max_stall_at_s: float = 0.0
     #: real time: [rig time, s late] of the first STALL_LOG_LEN stalls of two periods or
     #: more (what a host heard as the rig's silence; ``tools/bench_loop.py`` matches its
-    #: failsafes against them)
+    #: failsafes against them), and how many more there were
     long_stalls: list[list[float]] = field(default_factory=list)
+    long_stalls_dropped: int = 0
 
 
-#: stalls kept in :attr:`RigStats.long_stalls`
-STALL_LOG_LEN = 100
+#: stalls kept in :attr:`RigStats.long_stalls` (a 10-minute run on the 2-core VM had 10-17)
+STALL_LOG_LEN = 1000
 
 _ARMED = int(StatusFlags.ARMED)
 _MOTOR_CUT = int(StatusFlags.MOTOR_CUT_TIMEOUT)
@@ -1039,8 +1040,11 @@ class RigRunner:
                 if late > st.max_stall_s:
                     st.max_stall_s = late
                     st.max_stall_at_s = self._k * period
-                if late >= 2.0 * period and len(st.long_stalls) < STALL_LOG_LEN:
-                    st.long_stalls.append([round(self._k * period, 6), round(late, 6)])
+                if late >= 2.0 * period:
+                    if len(st.long_stalls) < STALL_LOG_LEN:
+                        st.long_stalls.append([round(self._k * period, 6), round(late, 6)])
+                    else:
+                        st.long_stalls_dropped += 1
             first_sent = due - cfg.backlog_samples
             for k in range(self._k, due):
                 t_s = k * period

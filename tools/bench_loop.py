@@ -27,8 +27,8 @@ rt100_failsafes, rt100_spurious_failsafes : failsafes of a fault-free real-time 
     rig's 100 ms command timeout), the default scenario's steps repeated, ``RT100_S``
     seconds (default 60; 600 with ``--long``, the issue's 10-minute figure). A failsafe
     is *explained* when a process was in fact stalled past the timeout that tripped,
-    within 1 s of it: SENSOR_TIMEOUT when the rig process woke at least (periods - 1)
-    periods late for a sample (the host then heard nothing for the whole timeout;
+    in the second before it: SENSOR_TIMEOUT when the rig process woke at least
+    (periods - 1) periods late for a sample (the host then heard nothing for the whole timeout;
     ``rt100_rig_max_stall_ms``), MOTOR_CUT when the service's cycles stopped for the
     rig's command timeout (``rt100_max_cycle_gap_ms``); the safety envelope did its job
     there, on a machine that froze a process. *Spurious* ones are the rest (a timeout
@@ -260,13 +260,15 @@ def _explained_failsafes(run, rig_stats: dict, summary: dict) -> list[str]:
     lines = []
     for at, reason in _failsafe_events(run):
         if reason == "SENSOR_TIMEOUT":
+            # the stall came first: the rig fell silent, the host timed out after it
             stalls = [(a, late) for a, late in rig_stats.get("long_stalls", [])
-                      if late >= (periods - 1) * period and abs(a - at) <= 1.0]  # fmt: skip
+                      if late >= (periods - 1) * period and at - 1.0 <= a <= at + period]  # fmt: skip
             if stalls:
                 a, late = max(stalls, key=lambda x: x[1])
                 lines.append(f"{reason} at {at:.2f} s: the rig process stalled {late * 1e3:.1f} ms at {a:.2f} s")
         elif reason == "MOTOR_CUT" and len(gaps):
-            near = np.abs(t[1:] - at) <= 1.0
+            # the gap came first: the service learns of the cut when its cycles resume
+            near = (t[1:] >= at - 1.0) & (t[1:] <= at + period)
             if near.any() and float(gaps[near].max()) >= command_timeout_s:
                 g = float(gaps[near].max())
                 lines.append(f"{reason} at {at:.2f} s: the service's cycles stopped for {g * 1e3:.1f} ms")

@@ -235,3 +235,28 @@ def test_a_broken_stepped_sink_is_counted_and_the_others_still_get_the_batch():
     assert rec.flush() == 5 and good.rows == 5
     st = rec.close()
     assert st.sink_errors == 1 and "_Broken.write_batch: [Errno 28]" in st.last_sink_error
+
+
+def test_a_row_that_is_no_tuple_is_dropped_alone_by_the_stepped_conversion(tmp_path: Path):
+    # the stepped conversion falls back to row by row like rows_to_columns did: the one
+    # bad row is counted, the batch's other rows are archived
+    with Recorder(LOOP_SCHEMA, [ArchiveSink(tmp_path)], start=False) as rec:
+        for r in _rows(10):
+            rec.record(r)
+        rec.record(None)  # type: ignore[arg-type]
+        rec.record(_rows(1, 10)[0])
+        assert rec.flush() == 11
+    assert rec.stats().rows_bad == 1
+    np.testing.assert_array_equal(read_run(tmp_path)["sensor_seq"], np.arange(11))
+
+
+def test_closing_a_gated_recorder_does_not_wait_for_a_cycle():
+    # the loop has stopped and reports no slack (a direct user that left loop_idle_s set):
+    # close() flushes at once, it does not wait a period for a cycle that will not come
+    rec, sink = _stepped(-1.0, flush_period_s=0.1, steps=10)
+    for r in _rows(20):
+        rec.record(r)
+    time.sleep(0.15)  # the writer is inside its wait for the loop's next row
+    rec.close()
+    assert sink.rows == 20
+    assert rec.steps_deferred == 0  # no step waited for a cycle once closing began

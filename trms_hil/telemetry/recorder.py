@@ -267,16 +267,22 @@ class Recorder:
                 with self._drain_lock:
                     gated = True
                     for _ in self._flush_steps():
-                        if gated and not self._slack_left():
+                        # closing (no more cycles to wait for): the rest straight through
+                        if gated and not stop.is_set() and not self._slack_left():
                             self.steps_deferred += 1
-                            # the loop stalled or stopped: no cycle to wait for, go on
-                            gated = self._next_cycle(period) and not stop.is_set()
+                            # no cycle within a period: the loop stalled or stopped, go on
+                            gated = self._next_cycle(period)
             except Exception as exc:  # the writer thread must survive anything
                 self._note_error("flush", exc)
 
     def _next_cycle(self, timeout_s: float) -> bool:
         """Wait for the loop's next :meth:`record` (the end of a cycle), at most
         ``timeout_s``; returns whether it came."""
+        # cleared first: a record() that saw _due just as the previous wait ran out sets
+        # the event after that wait, and would end this one at once
+        self._kick.clear()
+        if self._stop.is_set():  # closing: close()'s own kick may have been cleared
+            return False
         self._due = True
         came = self._kick.wait(timeout_s)
         self._due = False
@@ -336,11 +342,11 @@ class Recorder:
         columns; a batch with a row that does not fit is converted row by row."""
         columns = self.schema.columns
         n = len(columns)
-        if any(len(r) != n for r in batch):
-            return self._convert_row_by_row(batch)
-        values = list(zip(*batch, strict=True))
         cols: dict[str, np.ndarray] = {}
         try:
+            if any(len(r) != n for r in batch):  # a TypeError for a row without a length
+                return self._convert_row_by_row(batch)
+            values = list(zip(*batch, strict=True))
             for i, c in enumerate(columns):
                 if i and i % CONVERT_CHUNK == 0:
                     yield

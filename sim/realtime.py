@@ -32,6 +32,11 @@ from dataclasses import asdict, dataclass
 MCL_CURRENT, MCL_FUTURE, MCL_ONFAULT = 1, 2, 4
 #: The default SCHED_FIFO priority (1..99; PREEMPT_RT kernels run IRQ threads at 50).
 DEFAULT_PRIORITY = 50
+#: The virtual rig's process, one below the service's loop: where the two share a core,
+#: the loop preempts the rig instead of waiting for its step to end (the rig's samples
+#: carry their rig time, a late send costs nothing). At equal priorities, 6 interleaved
+#: 5 s pairs at 1 kHz: 163 late cycles against 118 with the rig one below (bare timer 81).
+DEFAULT_RIG_PRIORITY = DEFAULT_PRIORITY - 1
 
 
 @dataclass(frozen=True)
@@ -161,4 +166,4 @@ def _why(exc: BaseException, rlimit: int, rname: str, cap: str) -> str:
     return f"{text}; {rname} {lim}, needs it raised or {cap}"
 
 
-__all__ = ["DEFAULT_PRIORITY", "Privileges", "acquire"]
+__all__ = ["DEFAULT_PRIORITY", "DEFAULT_RIG_PRIORITY", "Privileges", "acquire"]

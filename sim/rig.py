@@ -71,7 +71,7 @@ from sim.faults import (
     wire_filters,
 )
 from sim.model import ActuatorPath, Plant, TRMSParams, lowpass_coefficients, lowpass_step
-from sim.realtime import DEFAULT_PRIORITY, Privileges, acquire
+from sim.realtime import DEFAULT_RIG_PRIORITY, Privileges, acquire
 from sim.scenario import Scenario
 from sim.sensors import SensorModel
 from sim.tomlfile import read_toml
@@ -116,7 +116,8 @@ class RigConfig:
         (``backlog_dropped``): the host sees the jump of the rig clock. Default 32, which a
         service cycle's read budget (64 frames) takes in one read.
     rt_priority, lock_memory : int, bool
-        Real time: ask for SCHED_FIFO at this priority for the rig's thread (0: do not)
+        Real time: ask for SCHED_FIFO at this priority for the rig's thread (0: do not;
+        default 49, one below the service's loop: :data:`sim.realtime.DEFAULT_RIG_PRIORITY`)
         and, when the rig is its process's main thread (``trms-hil sim``), locked memory,
         where permitted (:mod:`sim.realtime`; the summary says what was granted). A rig
         thread inside the service's process (the CAN demo) runs at the loop's priority,
@@ -154,7 +155,7 @@ class RigConfig:
                              doc="lockstep: resend the current sample after this silence")  # fmt: skip
     backlog_samples: int = integer(32, lo=1, hi=1024,
                                    doc="real time: samples owed after a stall sent at most")  # fmt: skip
-    rt_priority: int = integer(DEFAULT_PRIORITY, lo=0, hi=99,
+    rt_priority: int = integer(DEFAULT_RIG_PRIORITY, lo=0, hi=99,
                                doc="real time: SCHED_FIFO priority asked for (0: do not ask)")  # fmt: skip
     lock_memory: bool = flag(True, doc="real time: lock the process's memory (mlockall, on fault)")
     signing_key_file: str | None = text(None, max_len=4096, optional=True,

@@ -271,7 +271,8 @@ def _run(args: argparse.Namespace, early: _EarlyRig | None,
         from sim.rig import load_rig_config
 
         base = load_rig_config(args.rig_config) if args.rig_config else RigConfig()
-        rcfg = base.replace(pacing=pacing)
+        # a rig thread in this process runs at the loop's priority (RigConfig's docstring)
+        rcfg = base.replace(pacing=pacing, rt_priority=cfg.loop.rt_priority)
         rig_link = open_rig_link(f"can:virtual:{channel}", rcfg, rig_faults)
         rig_runner = RigRunner(RigCore(scenario, rcfg, lockstep=not args.realtime,
                                        faults=rig_faults), rig_link)  # fmt: skip

@@ -17,7 +17,7 @@ the caches are warm but ~0.9 ms right after the writer's 50 ms sleep (measured o
 2-core VM: 26 columns, 50 rows), more than a 1 kHz loop's slack, so the flush is done in
 steps of at most ~0.2 ms (a few columns each; the archive serialises in three) and, when
 the loop tells when it next wakes (:attr:`Recorder.loop_idle_s`, set by the real-time
-service), a step only starts with at least ``step_guard_s`` of that slack left; otherwise
+service), a step only starts with at least ``step_guard_s`` (0.4 ms) of that slack left; otherwise
 the writer waits for the end of the loop's next cycle. When the loop records nothing for
 another period (it stopped, or is stalled) the writer drains anyway. A sink has
 
@@ -56,8 +56,9 @@ MAX_SINK_FAILURES = 5
 #: columns converted per step of a flush (~7 us each when cold: a step stays ~0.1 ms)
 CONVERT_CHUNK = 13
 #: a flush step starts only with this much of the loop's slack left (the longest step,
-#: the archive's serialisation, takes ~0.2 ms cold; the loop spins its last 0.2 ms)
-DEFAULT_STEP_GUARD_S = 2e-4
+#: the archive's serialisation, takes ~0.2 ms cold, but 1 % of the steps took 0.3-0.37 ms
+#: in 1 kHz runs on the 2-core VM; the loop also spins its last 0.2 ms)
+DEFAULT_STEP_GUARD_S = 4e-4
 _CONVERSION_ERRORS = (ValueError, TypeError, OverflowError)
 
 

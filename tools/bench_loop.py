@@ -217,13 +217,14 @@ def run(long: bool = False) -> dict:
         rig = res["counters"].get("rig") or {}
         failsafes = int(summary["counters"]["loop"]["failsafes"])
         rt100 = read_run(tmp / "rt100")
-        explained = _explained_failsafes(rt100, rig.get("stats", {}), summary)
+        events = _failsafe_events(rt100)
+        t = rt100["t_s"]
+        explained = _explained_failsafes(events, t, rig.get("stats", {}))
         out["rt100_failsafes"] = failsafes
         out["rt100_spurious_failsafes"] = failsafes - len(explained)
         out["rt100_failsafe_reason"] = summary["failsafe_reason"]
-        out["rt100_failsafe_at_s"] = [round(t, 3) for t, _ in _failsafe_events(rt100)]
+        out["rt100_failsafe_at_s"] = [round(at, 3) for at, _ in events]
         out["rt100_explained"] = explained
-        t = rt100["t_s"]
         out["rt100_max_cycle_gap_ms"] = round(float(np.max(np.diff(t))) * 1e3, 1) if len(t) > 1 else 0.0
         out["rt100_rig_max_stall_ms"] = round(float(rig.get("stats", {}).get("max_stall_s", 0.0)) * 1e3, 1)
         out["rt100_seconds"] = round(float(summary["sim_s"]), 2)
@@ -246,19 +247,19 @@ def _failsafe_events(run) -> list[tuple[float, str]]:
     return out
 
 
-def _explained_failsafes(run, rig_stats: dict, summary: dict) -> list[str]:
-    """The failsafes of a fault-free real-time run that a measured stall explains (see the
-    module docstring), one line of evidence each."""
+def _explained_failsafes(events: list[tuple[float, str]], t: np.ndarray, rig_stats: dict) -> list[str]:
+    """The failsafes (``events``, :func:`_failsafe_events`) of a fault-free real-time run
+    that a measured stall explains (see the module docstring), one line of evidence each;
+    ``t``: the run's cycle start times."""
     from sim.rig import RigConfig  # the defaults: the rt100 demo gets no --config/--rig-config
     from trms_hil.runtime.config import ServiceConfig
 
     period = 0.01  # the default scenario's 100 Hz
     periods = ServiceConfig().safety.sensor_timeout_periods
     command_timeout_s = RigConfig().command_timeout_s
-    t = run["t_s"]
     gaps = np.diff(t)
     lines = []
-    for at, reason in _failsafe_events(run):
+    for at, reason in events:
         if reason == "SENSOR_TIMEOUT":
             # the stall came first: the rig fell silent, the host timed out after it
             stalls = [(a, late) for a, late in rig_stats.get("long_stalls", [])

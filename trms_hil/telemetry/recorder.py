@@ -329,7 +329,7 @@ class Recorder:
             cols = yield from self._convert_steps(batch)
             k = len(next(iter(cols.values())))
             if k:
-                yield from self._dispatch_batch(cols)
+                yield from self._dispatch_steps("write_batch", cols)
                 self._written += k
                 self._batches += 1
                 written = k
@@ -339,22 +339,12 @@ class Recorder:
         return written
 
     def _convert_steps(self, batch: list[tuple[Any, ...]]) -> Generator[None, None, dict[str, np.ndarray]]:
-        """:meth:`TelemetrySchema.rows_to_columns` in steps of :data:`CONVERT_CHUNK`
-        columns; a batch with a row that does not fit is converted row by row."""
-        columns = self.schema.columns
-        n = len(columns)
-        cols: dict[str, np.ndarray] = {}
+        """The batch's columns, in steps of :data:`CONVERT_CHUNK` columns; a batch with a
+        row that does not fit is converted row by row."""
         try:
-            if any(len(r) != n for r in batch):  # a TypeError for a row without a length
-                return self._convert_row_by_row(batch)
-            values = list(zip(*batch, strict=True))
-            for i, c in enumerate(columns):
-                if i and i % CONVERT_CHUNK == 0:
-                    yield
-                cols[c.name] = np.asarray(values[i], dtype=c.numpy_dtype)
+            return (yield from self.schema.rows_to_columns_steps(batch, CONVERT_CHUNK))
         except _CONVERSION_ERRORS:
             return self._convert_row_by_row(batch)
-        return cols
 
     def _convert_row_by_row(self, batch: list[tuple[Any, ...]]) -> dict[str, np.ndarray]:
         good = []
@@ -367,32 +357,24 @@ class Recorder:
                 good.append(r)
         return self.schema.rows_to_columns(good)
 
-    def _dispatch_batch(self, cols: dict[str, np.ndarray]) -> Generator[None, None, None]:
-        """:meth:`_dispatch` of ``write_batch``, a step per sink (a sink's own steps where
-        it has ``write_batch_steps``)."""
+    def _dispatch(self, method: str, payload: Any) -> None:
+        for _ in self._dispatch_steps(method, payload):
+            pass
+
+    def _dispatch_steps(self, method: str, payload: Any) -> Generator[None, None, None]:
+        """Hand ``payload`` to every attached sink's ``method``, a step per sink (the sink's
+        own steps where it has ``<method>_steps``)."""
         for i, sink in enumerate(self._sinks):
             if self._failures[i] >= MAX_SINK_FAILURES and sink is not self._primary:
                 continue
             yield
             try:
-                steps = getattr(sink, "write_batch_steps", None)
+                steps = getattr(sink, f"{method}_steps", None)
                 if steps is None:
-                    sink.write_batch(cols)
+                    getattr(sink, method)(payload)
                 else:
-                    for _ in steps(cols):
+                    for _ in steps(payload):
                         yield
-            except Exception as exc:  # a broken sink must not stop the others
-                self._failures[i] += 1
-                self._note_error(f"{type(sink).__name__}.write_batch", exc)
-            else:
-                self._failures[i] = 0
-
-    def _dispatch(self, method: str, payload: Any) -> None:
-        for i, sink in enumerate(self._sinks):
-            if self._failures[i] >= MAX_SINK_FAILURES and sink is not self._primary:
-                continue
-            try:
-                getattr(sink, method)(payload)
             except Exception as exc:  # a broken sink must not stop the others
                 self._failures[i] += 1
                 self._note_error(f"{type(sink).__name__}.{method}", exc)
